@@ -1,0 +1,188 @@
+//! Subcommands of the `modar` binary.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use clap::{Args, Parser, Subcommand};
+use modar_core::objective::{TrainingNoise, training_loss};
+use modar_core::{Config, Formulation, Modality, Stream, Wam, synthetic};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "modar",
+    version,
+    about = "ModAR Workbench: train, sample and inspect modality-autoregressive world-action models"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print a model's streams, token counts and parameter count.
+    Info(ModelArgs),
+    /// Run the training objective on a generated batch: per-stream losses and timings;
+    /// with --train-steps, AdamW steps on that fixed batch (the loss must fall).
+    Loss(LossArgs),
+}
+
+/// Which model: a preset or a TOML config, optionally overriding formulation and modalities.
+#[derive(Debug, Args)]
+struct ModelArgs {
+    /// Built-in preset: paper or tiny.
+    #[arg(long, default_value = "paper", conflicts_with = "config")]
+    preset: String,
+    /// A TOML config file (keys not given take the file's `preset`, default paper).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Predicted modalities in generation order, e.g. tracks,dino,depth.
+    #[arg(long)]
+    modalities: Option<String>,
+    /// modar, unified, independent-noise, disjoint or action-only.
+    #[arg(long)]
+    formulation: Option<String>,
+}
+
+#[derive(Debug, Args)]
+struct LossArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Samples in the generated batch (half labeled, half actionless).
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Seed for weights, batch and noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// AdamW steps on the fixed batch (0 = one forward/backward pass only).
+    #[arg(long, default_value_t = 0)]
+    train_steps: usize,
+    /// AdamW learning rate for --train-steps.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+}
+
+pub fn run() -> Result<()> {
+    match Cli::parse().command {
+        Command::Info(args) => info(&args),
+        Command::Loss(args) => loss(&args),
+    }
+}
+
+fn load_config(args: &ModelArgs) -> Result<Config> {
+    let mut cfg = match &args.config {
+        Some(path) => Config::from_toml_file(path)?,
+        None => Config::preset(&args.preset)?,
+    };
+    if let Some(list) = &args.modalities {
+        cfg = cfg.with_modalities(Modality::parse_list(list)?).context("--modalities")?;
+    }
+    if let Some(f) = &args.formulation {
+        cfg.objective.formulation = Formulation::parse(f)?;
+        cfg.validate().context("--formulation")?;
+    }
+    Ok(cfg)
+}
+
+fn info(args: &ModelArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    let model = Wam::new(&cfg, 0, &Device::Cpu)?;
+    let m = &cfg.model;
+    println!("preset: {}", cfg.preset);
+    println!("formulation: {}", cfg.objective.formulation.name());
+    println!(
+        "observation: {}x{} px, patch {} -> {}x{} grid ({} patches); inputs: {}",
+        m.image_height,
+        m.image_width,
+        m.patch,
+        m.grid_rows(),
+        m.grid_cols(),
+        m.patches(),
+        m.observation.iter().map(|o| o.name()).collect::<Vec<_>>().join(", ")
+    );
+    println!("future times: {:?}, action horizon {} x {}", m.future_times, m.horizon, m.action_dim);
+    println!("trunk: {} blocks x width {} ({} heads)", m.depth, m.width, m.heads);
+    println!("streams:");
+    for s in cfg.streams() {
+        let e = m.experts.get(s);
+        println!(
+            "  {:<8} tokens {:>4} x {:>4}  expert {} x width {}",
+            s.name(),
+            m.stream_tokens(s),
+            m.token_dim(s),
+            e.blocks,
+            e.width
+        );
+    }
+    let roles = cfg.objective.formulation.training_segments(&cfg.modalities());
+    let train_tokens: usize = roles
+        .iter()
+        .map(|r| match r {
+            modar_core::formulation::Role::Observation => model.observation_tokens(),
+            modar_core::formulation::Role::Context(mm) => m.stream_tokens(Stream::Modality(*mm)),
+            modar_core::formulation::Role::Prediction(s) => m.stream_tokens(*s),
+        })
+        .sum();
+    println!("observation tokens: {}", model.observation_tokens());
+    println!("training sequence: {} segments, {train_tokens} tokens", roles.len());
+    println!("parameter breakdown:");
+    for (part, n) in model.parameter_breakdown() {
+        println!("  {part:<44} {:>10} ({:.2}M)", n, n as f64 / 1e6);
+    }
+    let n = model.params().count();
+    println!("parameters: {n}");
+    Ok(())
+}
+
+fn loss(args: &LossArgs) -> Result<()> {
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    let cfg = load_config(&args.model)?;
+    let dev = Device::Cpu;
+    let model = Wam::new(&cfg, args.seed, &dev)?;
+    let batch = synthetic::batch(&cfg, args.batch, args.seed.wrapping_add(1), &dev)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(2));
+    let noise = TrainingNoise::sample(&cfg, args.batch, &mut rng, &dev)?;
+    println!(
+        "{} preset, {} formulation, batch {} (generated), {} parameters",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        args.batch,
+        model.params().count()
+    );
+    let t0 = Instant::now();
+    let loss = training_loss(&model, &batch, &noise)?;
+    let forward_secs = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let grads = loss.total.backward()?;
+    let backward_secs = t1.elapsed().as_secs_f64();
+    drop(grads);
+    print_loss("initial", loss.total.to_scalar::<f32>()?, &loss.per_stream);
+    println!("forward {forward_secs:.3} s, backward {backward_secs:.3} s");
+    if args.train_steps == 0 {
+        return Ok(());
+    }
+    let vars = model.params().vars().into_iter().map(|(_, v)| v).collect();
+    let params = ParamsAdamW { lr: args.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.0 };
+    let mut opt = AdamW::new(vars, params)?;
+    let t = Instant::now();
+    for step in 1..=args.train_steps {
+        let l = training_loss(&model, &batch, &noise)?;
+        opt.backward_step(&l.total)?;
+        if step % 50 == 0 || step == args.train_steps {
+            print_loss(&format!("step {step}"), l.total.to_scalar::<f32>()?, &l.per_stream);
+        }
+    }
+    let secs = t.elapsed().as_secs_f64() / args.train_steps as f64;
+    println!("train step (forward + backward + AdamW): {secs:.3} s at batch {}", args.batch);
+    Ok(())
+}
+
+fn print_loss(label: &str, total: f32, per_stream: &std::collections::BTreeMap<Stream, f32>) {
+    let parts: Vec<String> = per_stream.iter().map(|(s, v)| format!("{s} {v:.4}")).collect();
+    println!("{label}: loss {total:.4} ({})", parts.join(", "));
+}

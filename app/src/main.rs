@@ -1,0 +1,31 @@
+//! `modar`: the ModAR Workbench command-line tool.
+
+mod cli;
+
+// candle allocates a fresh buffer per op; glibc hands large ones back to the kernel and
+// every reuse page-faults (measured: a third of a tiny-preset training step in
+// clear_page). mimalloc keeps them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay`: its index in the mimalloc header of the pinned libmimalloc-sys.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Never return freed pages to the OS: a tiny-preset training step went from ~8 s to
+/// ~4 s (forward 4.0 s -> 0.9 s) once page faults stopped. Peak RSS is unchanged.
+#[allow(unsafe_code)]
+fn keep_freed_pages() {
+    // SAFETY: mi_option_set only stores an integer option; any value is valid for it.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
+
+fn main() -> std::process::ExitCode {
+    keep_freed_pages();
+    match cli::run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

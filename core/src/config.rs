@@ -1,0 +1,530 @@
+//! Model, objective and sampling configuration: serde/TOML with `paper` and `tiny` presets.
+//!
+//! Every field has a default from the paper preset, so a TOML file only names what it
+//! changes. Unknown keys are errors (a typo must not silently fall back to a default).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModarError, Result};
+use crate::formulation::Formulation;
+use crate::stream::{Modality, Stream};
+
+/// Size of one expert stack.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpertConfig {
+    /// Number of transformer blocks in the stack (0 = head directly on the trunk).
+    pub blocks: usize,
+    /// Width of the stack; heads = width / head_dim.
+    pub width: usize,
+}
+
+/// Logit-normal distribution of a flow timestep: tau = sigmoid(N(mu, sigma)).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogitNormal {
+    pub mu: f64,
+    pub sigma: f64,
+}
+
+/// Expert stacks per stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experts {
+    pub tracks: ExpertConfig,
+    pub dino: ExpertConfig,
+    pub depth: ExpertConfig,
+    pub rgb: ExpertConfig,
+    pub actions: ExpertConfig,
+}
+
+impl Experts {
+    pub fn get(&self, stream: Stream) -> ExpertConfig {
+        match stream {
+            Stream::Modality(Modality::Tracks) => self.tracks,
+            Stream::Modality(Modality::Dino) => self.dino,
+            Stream::Modality(Modality::Depth) => self.depth,
+            Stream::Modality(Modality::Rgb) => self.rgb,
+            Stream::Actions => self.actions,
+        }
+    }
+}
+
+/// Per-stream logit-normal timestep distributions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TauDistributions {
+    pub tracks: LogitNormal,
+    pub dino: LogitNormal,
+    pub depth: LogitNormal,
+    pub rgb: LogitNormal,
+    pub actions: LogitNormal,
+    /// The single distribution used by formulations with one shared timestep (Unified,
+    /// Disjoint, Action-only use it for every stream).
+    pub shared: LogitNormal,
+}
+
+impl TauDistributions {
+    pub fn get(&self, stream: Stream) -> LogitNormal {
+        match stream {
+            Stream::Modality(Modality::Tracks) => self.tracks,
+            Stream::Modality(Modality::Dino) => self.dino,
+            Stream::Modality(Modality::Depth) => self.depth,
+            Stream::Modality(Modality::Rgb) => self.rgb,
+            Stream::Actions => self.actions,
+        }
+    }
+}
+
+/// The network's shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Observation height in pixels (multiple of `patch`).
+    pub image_height: usize,
+    /// Observation width in pixels (multiple of `patch`).
+    pub image_width: usize,
+    /// Patch side in pixels; also the DINO feature stride, so the feature grid is the patch grid.
+    pub patch: usize,
+    /// Future target offsets in control steps (paper: t+8, t+16).
+    pub future_times: Vec<usize>,
+    /// Action chunk length H in control steps.
+    pub horizon: usize,
+    /// Action dimensions (two 6-DoF arms + two grippers = 14).
+    pub action_dim: usize,
+    /// Proprioception dimensions.
+    pub proprio_dim: usize,
+    /// Number of task labels with a learned embedding.
+    pub n_tasks: usize,
+    /// Channels of a DINO feature (ViT-S/14: 384).
+    pub dino_dim: usize,
+    /// Width of the shared trunk.
+    pub width: usize,
+    /// Blocks of the shared trunk.
+    pub depth: usize,
+    /// Attention heads of the shared trunk (head_dim = width / heads).
+    pub heads: usize,
+    pub mlp_ratio: usize,
+    /// Channels of one RoPE head split as (time, row, col); sums to the head dim.
+    pub rope_split: [usize; 3],
+    pub rope_theta: f64,
+    /// Predicted future modalities in generation order.
+    pub modalities: Vec<Modality>,
+    /// Current-frame inputs (the tracks' query grid is added when tracks are predicted).
+    pub observation: Vec<Modality>,
+    pub experts: Experts,
+}
+
+/// The training objective.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObjectiveConfig {
+    pub formulation: Formulation,
+    /// Loss weight clamp: 1 / max(1 - tau, delta)^2.
+    pub delta: f64,
+    /// Maximum context-noise level: tau_ctx ~ U(1 - beta, 1).
+    pub context_noise_beta: f64,
+    pub tau: TauDistributions,
+}
+
+/// Sampling defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplingConfig {
+    /// Euler steps per stream.
+    pub steps_per_stream: usize,
+    /// Flow time a finished stream is re-embedded at as context (1 = clean).
+    pub context_tau: f64,
+}
+
+/// Everything that defines a model and how it is trained and sampled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Preset the file started from (informational).
+    pub preset: String,
+    pub model: ModelConfig,
+    pub objective: ObjectiveConfig,
+    pub sampling: SamplingConfig,
+}
+
+fn expert(blocks: usize, width: usize) -> ExpertConfig {
+    ExpertConfig { blocks, width }
+}
+
+fn ln(mu: f64, sigma: f64) -> LogitNormal {
+    LogitNormal { mu, sigma }
+}
+
+impl Default for ModelConfig {
+    /// The paper's configuration (section "Implementation details").
+    fn default() -> Self {
+        Self {
+            image_height: 168,
+            image_width: 224,
+            patch: 14,
+            future_times: vec![8, 16],
+            horizon: 16,
+            action_dim: 14,
+            proprio_dim: 14,
+            n_tasks: 8,
+            dino_dim: 384,
+            width: 384,
+            depth: 6,
+            heads: 6,
+            mlp_ratio: 4,
+            rope_split: [16, 24, 24],
+            rope_theta: 1e4,
+            modalities: Modality::ALL.to_vec(),
+            observation: vec![Modality::Rgb, Modality::Depth, Modality::Dino],
+            experts: Experts {
+                tracks: expert(1, 128),
+                dino: expert(2, 384),
+                depth: expert(2, 384),
+                rgb: expert(2, 384),
+                actions: expert(2, 128),
+            },
+        }
+    }
+}
+
+impl Default for ObjectiveConfig {
+    fn default() -> Self {
+        Self {
+            formulation: Formulation::ModAr,
+            delta: 0.05,
+            context_noise_beta: 0.5,
+            tau: TauDistributions {
+                tracks: ln(0.0, 1.0),
+                dino: ln(-2.0, 1.0),
+                depth: ln(-1.0, 1.6),
+                rgb: ln(-1.0, 1.0),
+                actions: ln(-1.0, 1.0),
+                shared: ln(-1.0, 1.0),
+            },
+        }
+    }
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self { steps_per_stream: 8, context_tau: 1.0 }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// Names of the built-in presets.
+pub const PRESETS: [&str; 2] = ["paper", "tiny"];
+
+impl Config {
+    /// The paper's configuration: 168x224 observation, 6x384 trunk, paper experts.
+    pub fn paper() -> Self {
+        Self {
+            preset: "paper".into(),
+            model: ModelConfig::default(),
+            objective: ObjectiveConfig::default(),
+            sampling: SamplingConfig::default(),
+        }
+    }
+
+    /// The paper's structure (all streams, experts, masks) at a size that trains on a
+    /// 2-core CPU: 56x56 observation (4x4 patch grid), a 3x128 trunk, single-block experts.
+    pub fn tiny() -> Self {
+        let mut cfg = Self::paper();
+        cfg.preset = "tiny".into();
+        let m = &mut cfg.model;
+        m.image_height = 56;
+        m.image_width = 56;
+        m.width = 128;
+        m.depth = 3;
+        m.heads = 2;
+        m.mlp_ratio = 4;
+        m.experts = Experts {
+            tracks: expert(1, 64),
+            dino: expert(1, 128),
+            depth: expert(1, 128),
+            rgb: expert(1, 128),
+            actions: expert(2, 64),
+        };
+        cfg
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "tiny" => Ok(Self::tiny()),
+            _ => Err(ModarError::Unknown { kind: "preset", name: name.into(), expected: PRESETS.join(", ") }),
+        }
+    }
+
+    /// Parses TOML text. Keys left out take the value of the file's `preset`
+    /// (default `paper`).
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let value: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| ModarError::config("toml", e.to_string()))?;
+        let preset = match value.get("preset") {
+            Some(toml::Value::String(s)) => s.clone(),
+            Some(_) => return Err(ModarError::config("preset", "must be a string")),
+            None => "paper".into(),
+        };
+        let mut merged =
+            toml::Table::try_from(Self::preset(&preset)?).map_err(|e| ModarError::config("preset", e.to_string()))?;
+        merge_tables(&mut merged, value);
+        let cfg: Config = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| ModarError::config("toml", e.message().to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads and validates a TOML config file; errors name the file.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ModarError::ConfigFile { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::from_toml_str(&text)
+            .map_err(|e| ModarError::ConfigFile { path: path.to_path_buf(), reason: e.to_string() })
+    }
+
+    /// The config as TOML text.
+    pub fn to_toml_string(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| ModarError::config("toml", e.to_string()))
+    }
+
+    /// Replaces the predicted modalities (and their order).
+    pub fn with_modalities(mut self, modalities: Vec<Modality>) -> Result<Self> {
+        self.model.modalities = modalities;
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// Checks every invariant the network relies on; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.model;
+        let positive = [
+            ("model.image_height", m.image_height),
+            ("model.image_width", m.image_width),
+            ("model.patch", m.patch),
+            ("model.horizon", m.horizon),
+            ("model.action_dim", m.action_dim),
+            ("model.proprio_dim", m.proprio_dim),
+            ("model.n_tasks", m.n_tasks),
+            ("model.dino_dim", m.dino_dim),
+            ("model.width", m.width),
+            ("model.heads", m.heads),
+            ("model.mlp_ratio", m.mlp_ratio),
+            ("sampling.steps_per_stream", self.sampling.steps_per_stream),
+        ];
+        for (field, v) in positive {
+            if v == 0 {
+                return Err(ModarError::config(field, "must be at least 1"));
+            }
+        }
+        for (field, v) in [("model.image_height", m.image_height), ("model.image_width", m.image_width)] {
+            if v % m.patch != 0 {
+                return Err(ModarError::config(field, format!("{v} is not a multiple of the patch size {}", m.patch)));
+            }
+        }
+        if !m.width.is_multiple_of(m.heads) {
+            return Err(ModarError::config(
+                "model.width",
+                format!("width {} is not divisible by heads {}", m.width, m.heads),
+            ));
+        }
+        let head_dim = m.width / m.heads;
+        let rope: usize = m.rope_split.iter().sum();
+        if rope != head_dim || m.rope_split.iter().any(|c| c % 2 != 0) {
+            return Err(ModarError::config(
+                "model.rope_split",
+                format!("{:?} must be even channel counts summing to the head dim {head_dim}", m.rope_split),
+            ));
+        }
+        if m.future_times.is_empty() || m.future_times.windows(2).any(|w| w[0] >= w[1]) || m.future_times[0] == 0 {
+            return Err(ModarError::config(
+                "model.future_times",
+                format!("{:?} must be positive and strictly increasing", m.future_times),
+            ));
+        }
+        check_unique("model.modalities", &m.modalities)?;
+        check_unique("model.observation", &m.observation)?;
+        if m.observation.contains(&Modality::Tracks) {
+            return Err(ModarError::config(
+                "model.observation",
+                "tracks have no current-frame input (their query grid is added automatically)",
+            ));
+        }
+        for stream in self.streams() {
+            let e = m.experts.get(stream);
+            if e.width == 0 || !e.width.is_multiple_of(head_dim) {
+                return Err(ModarError::config(
+                    format!("model.experts.{stream}.width"),
+                    format!("{} must be a positive multiple of the head dim {head_dim}", e.width),
+                ));
+            }
+        }
+        let o = &self.objective;
+        if !(o.delta > 0.0 && o.delta <= 1.0) {
+            return Err(ModarError::config("objective.delta", format!("{} must be in (0, 1]", o.delta)));
+        }
+        if !(0.0..=1.0).contains(&o.context_noise_beta) {
+            return Err(ModarError::config(
+                "objective.context_noise_beta",
+                format!("{} must be in [0, 1]", o.context_noise_beta),
+            ));
+        }
+        let taus = [
+            ("tracks", o.tau.tracks),
+            ("dino", o.tau.dino),
+            ("depth", o.tau.depth),
+            ("rgb", o.tau.rgb),
+            ("actions", o.tau.actions),
+            ("shared", o.tau.shared),
+        ];
+        for (name, d) in taus {
+            if !(d.sigma > 0.0 && d.sigma.is_finite() && d.mu.is_finite()) {
+                return Err(ModarError::config(
+                    format!("objective.tau.{name}"),
+                    format!("needs a finite mu and sigma > 0, got mu={} sigma={}", d.mu, d.sigma),
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.sampling.context_tau) {
+            return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));
+        }
+        if o.formulation != Formulation::ActionOnly && m.modalities.is_empty() {
+            return Err(ModarError::config(
+                "model.modalities",
+                format!("formulation {} needs at least one predicted modality", o.formulation.name()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Output streams in generation order: the formulation's modalities, then actions.
+    pub fn streams(&self) -> Vec<Stream> {
+        self.modalities().into_iter().map(Stream::Modality).chain([Stream::Actions]).collect()
+    }
+
+    /// Predicted modalities (none for Action-only).
+    pub fn modalities(&self) -> Vec<Modality> {
+        if self.objective.formulation == Formulation::ActionOnly { Vec::new() } else { self.model.modalities.clone() }
+    }
+}
+
+fn check_unique(field: &str, list: &[Modality]) -> Result<()> {
+    let mut seen = BTreeMap::new();
+    for m in list {
+        if seen.insert(*m, ()).is_some() {
+            return Err(ModarError::config(field, format!("`{m}` is listed twice")));
+        }
+    }
+    Ok(())
+}
+
+/// Recursively overlays `over` onto `base` (tables merge, other values replace).
+fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Patch grid rows.
+    pub fn grid_rows(&self) -> usize {
+        self.image_height / self.patch
+    }
+    /// Patch grid columns.
+    pub fn grid_cols(&self) -> usize {
+        self.image_width / self.patch
+    }
+    /// Patches per frame (= track queries = DINO features per frame).
+    pub fn patches(&self) -> usize {
+        self.grid_rows() * self.grid_cols()
+    }
+    pub fn head_dim(&self) -> usize {
+        self.width / self.heads
+    }
+    /// Channels of one token of `stream` before the input projection.
+    pub fn token_dim(&self, stream: Stream) -> usize {
+        match stream {
+            Stream::Modality(Modality::Rgb) => 3 * self.patch * self.patch,
+            Stream::Modality(Modality::Depth) => self.patch * self.patch,
+            Stream::Modality(Modality::Dino) => self.dino_dim,
+            Stream::Modality(Modality::Tracks) => 3,
+            Stream::Actions => self.action_dim,
+        }
+    }
+    /// Tokens of one copy (all future times) of `stream`.
+    pub fn stream_tokens(&self, stream: Stream) -> usize {
+        match stream {
+            Stream::Actions => self.horizon,
+            Stream::Modality(_) => self.patches() * self.future_times.len(),
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip_through_toml() {
+        for name in PRESETS {
+            let cfg = Config::preset(name).unwrap();
+            cfg.validate().unwrap();
+            let text = cfg.to_toml_string().unwrap();
+            assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
+        }
+    }
+
+    #[test]
+    fn partial_toml_overlays_the_named_preset() {
+        let cfg = Config::from_toml_str("preset = \"tiny\"\n[model]\ndepth = 1\nmodalities = [\"dino\"]\n").unwrap();
+        assert_eq!(cfg.model.depth, 1);
+        assert_eq!(cfg.model.width, Config::tiny().model.width);
+        assert_eq!(cfg.model.modalities, vec![Modality::Dino]);
+    }
+
+    fn err(text: &str) -> String {
+        Config::from_toml_str(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn bad_configs_say_what_is_wrong() {
+        assert!(
+            err("[model]\nmodalities = [\"lidar\"]").contains("lidar"),
+            "{}",
+            err("[model]\nmodalities = [\"lidar\"]")
+        );
+        assert!(err("[model]\nheads = 5").contains("not divisible by heads 5"));
+        assert!(err("[sampling]\nsteps_per_stream = 0").contains("sampling.steps_per_stream"));
+        assert!(err("[model]\nimage_height = 100").contains("not a multiple of the patch size"));
+        assert!(err("[model]\nmodalities = [\"rgb\", \"rgb\"]").contains("listed twice"));
+        assert!(err("[model]\nwidht = 3").contains("widht"));
+        assert!(err("preset = \"huge\"").contains("unknown preset `huge`"));
+        assert!(err("[objective.tau.dino]\nmu = 0.0\nsigma = -1.0").contains("objective.tau.dino"));
+        assert!(err("[model.experts.tracks]\nblocks = 1\nwidth = 100").contains("model.experts.tracks.width"));
+        assert!(err("[objective]\nformulation = \"magic\"").contains("magic"));
+    }
+
+    #[test]
+    fn modality_list_parses_in_order_and_rejects_unknown_names() {
+        assert_eq!(Modality::parse_list("depth,tracks").unwrap(), vec![Modality::Depth, Modality::Tracks]);
+        let e = Modality::parse_list("tracks,sound").unwrap_err().to_string();
+        assert!(e.contains("unknown modality `sound`"), "{e}");
+    }
+}

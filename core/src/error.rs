@@ -1,0 +1,35 @@
+//! Typed errors of modar-core.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in modar-core.
+#[derive(Debug, thiserror::Error)]
+pub enum ModarError {
+    /// A configuration value is invalid; `field` names the offending key.
+    #[error("invalid config: {field}: {reason}")]
+    Config { field: String, reason: String },
+    /// A config file could not be read or parsed.
+    #[error("config file {path}: {reason}")]
+    ConfigFile { path: PathBuf, reason: String },
+    /// A tensor handed to the model has the wrong shape.
+    #[error("tensor `{name}` has shape {got:?}, expected {expected}")]
+    Shape { name: String, got: Vec<usize>, expected: String },
+    /// An unknown name (modality, preset, formulation, ...).
+    #[error("unknown {kind} `{name}` (expected one of: {expected})")]
+    Unknown { kind: &'static str, name: String, expected: String },
+    /// A batch is inconsistent with the model or formulation.
+    #[error("invalid batch: {0}")]
+    Batch(String),
+    /// An error from candle.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Result alias for modar-core.
+pub type Result<T, E = ModarError> = std::result::Result<T, E>;
+
+impl ModarError {
+    pub(crate) fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::Config { field: field.into(), reason: reason.into() }
+    }
+}

@@ -1,0 +1,28 @@
+//! modar-core: the ModAR world-action model in pure Rust on candle.
+//!
+//! - [`config`]: TOML configs with the `paper` and `tiny` presets.
+//! - [`stream`]: modalities and output streams.
+//! - [`tokens`]: tokenisers between modality space and token space.
+//! - [`formulation`]: ModAR, Unified, Independent-noise, Disjoint and Action-only as data.
+//! - [`model`]: the DiT trunk, per-stream experts and heads ([`model::Wam`]).
+//! - [`objective`]: training sequence, flow interpolants and the x-prediction loss.
+//! - [`synthetic`]: generated batches of the right shapes, for smoke runs and tests.
+
+pub mod config;
+pub mod error;
+pub mod formulation;
+pub mod layers;
+pub mod model;
+pub mod objective;
+pub mod params;
+pub mod rope;
+pub mod sequence;
+pub mod stream;
+pub mod synthetic;
+pub mod tokens;
+
+pub use config::Config;
+pub use error::{ModarError, Result};
+pub use formulation::Formulation;
+pub use model::{Observation, Wam};
+pub use stream::{Modality, Stream};

@@ -1,0 +1,28 @@
+//! Helpers for the end-to-end tests: locate and run the `modar` binary.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Path of the `modar` binary built in the same profile as the tests.
+pub fn modar_bin() -> PathBuf {
+    // tests run from target/<profile>/deps/; the binary sits in target/<profile>/.
+    let mut dir = std::env::current_exe().unwrap_or_default();
+    dir.pop();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    dir.join(format!("modar{}", std::env::consts::EXE_SUFFIX))
+}
+
+/// Runs `modar` with `args`; returns (success, stdout, stderr).
+pub fn run_modar(args: &[&str]) -> (bool, String, String) {
+    let out: Output = match Command::new(modar_bin()).args(args).output() {
+        Ok(o) => o,
+        Err(e) => return (false, String::new(), format!("could not start {}: {e}", modar_bin().display())),
+    };
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}

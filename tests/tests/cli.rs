@@ -1,0 +1,82 @@
+//! End-to-end tests of the `modar` binary: what a user types, what they read back.
+#![allow(clippy::unwrap_used)]
+
+use modar_tests::run_modar;
+
+fn parameters(stdout: &str) -> usize {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("parameters: "))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no `parameters: N` line in:\n{stdout}"))
+}
+
+#[test]
+fn info_reports_the_paper_parameter_count() {
+    let (ok, out, err) = run_modar(&["info", "--preset", "paper", "--modalities", "tracks,dino,depth"]);
+    assert!(ok, "{err}");
+    let n = parameters(&out) as f64;
+    assert!((n - 30.1e6).abs() / 30.1e6 < 0.05, "{n}");
+    for stream in ["tracks", "dino", "depth", "actions"] {
+        assert!(out.lines().any(|l| l.trim_start().starts_with(stream)), "no {stream} line:\n{out}");
+    }
+    assert!(!out.contains("  rgb "), "rgb is not predicted:\n{out}");
+    // tracks: 192 queries x 2 future times; actions: 16 steps x 14 dims.
+    assert!(out.contains("tracks   tokens  384 x    3"), "{out}");
+    assert!(out.contains("actions  tokens   16 x   14"), "{out}");
+}
+
+#[test]
+fn modality_subset_and_formulation_change_the_model() {
+    let (_, full, _) = run_modar(&["info", "--preset", "tiny"]);
+    let (ok, only, err) = run_modar(&["info", "--preset", "tiny", "--formulation", "action-only"]);
+    assert!(ok, "{err}");
+    assert!(parameters(&only) < parameters(&full));
+    assert!(only.contains("training sequence: 2 segments"), "{only}");
+    assert!(full.contains("training sequence: 10 segments"), "{full}");
+}
+
+#[test]
+fn a_config_file_overrides_its_preset() {
+    let dir = std::env::temp_dir().join(format!("modar-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = dir.join("good.toml");
+    std::fs::write(&good, "preset = \"tiny\"\n[model]\ndepth = 1\n").unwrap();
+    let (ok, out, err) = run_modar(&["info", "--config", good.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("trunk: 1 blocks x width 128"), "{out}");
+
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "preset = \"tiny\"\n[model]\nheads = 3\n").unwrap();
+    let (ok, _, err) = run_modar(&["info", "--config", bad.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains("bad.toml") && err.contains("not divisible by heads 3"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+
+    let (ok, _, err) = run_modar(&["info", "--config", dir.join("missing.toml").to_str().unwrap()]);
+    assert!(!ok && err.contains("missing.toml"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn unknown_modality_is_a_clear_error() {
+    let (ok, _, err) = run_modar(&["info", "--preset", "tiny", "--modalities", "tracks,lidar"]);
+    assert!(!ok);
+    assert!(err.contains("unknown modality `lidar`") && err.contains("tracks, dino, depth, rgb"), "{err}");
+}
+
+#[test]
+fn loss_pass_reports_every_stream_and_trains_down() {
+    let (ok, out, err) =
+        run_modar(&["loss", "--preset", "tiny", "--batch", "2", "--train-steps", "30", "--lr", "2e-3"]);
+    assert!(ok, "{err}");
+    let total = |line: &str| -> f32 {
+        line.split("loss ").nth(1).and_then(|s| s.split_whitespace().next()).and_then(|v| v.parse().ok()).unwrap()
+    };
+    let first = out.lines().find(|l| l.starts_with("initial:")).map(total).unwrap();
+    let last = out.lines().rfind(|l| l.starts_with("step ")).map(total).unwrap();
+    for s in ["tracks", "dino", "depth", "rgb", "actions"] {
+        assert!(out.contains(&format!("{s} ")), "{s} missing:\n{out}");
+    }
+    assert!(last < first / 2.0, "{first} -> {last}\n{out}");
+}
