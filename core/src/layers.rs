@@ -135,7 +135,7 @@ impl Block {
         let a = self.attention(&y, rope, mask)?;
         let x = (x + self.proj.forward(&a)?.broadcast_mul(gate1)?)?;
         let y = modulate(&layer_norm(&x)?, shift2, scale2)?;
-        let mlp = self.fc2.forward(&self.fc1.forward(&y)?.gelu()?)?;
+        let mlp = self.fc2.forward(&crate::gelu::gelu(&self.fc1.forward(&y)?)?)?;
         Ok((x + mlp.broadcast_mul(gate2)?)?)
     }
 
@@ -146,13 +146,8 @@ impl Block {
         let q = rope.apply(&qkv.get(0)?.contiguous()?)?;
         let k = rope.apply(&qkv.get(1)?.contiguous()?)?;
         let v = qkv.get(2)?.contiguous()?;
-        let scores = (q.matmul(&k.t()?)? * (1.0 / (head_dim as f64).sqrt()))?;
-        let scores = match mask {
-            Some(m) => scores.broadcast_add(m)?,
-            None => scores,
-        };
-        let attn = softmax_last_dim(&scores)?;
-        Ok(attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, width))?)
+        let a = crate::attention::attention(&q, &k, &v, mask)?;
+        Ok(a.transpose(1, 2)?.reshape((b, n, width))?)
     }
 }
 

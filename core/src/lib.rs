@@ -8,9 +8,11 @@
 //! - [`objective`]: training sequence, flow interpolants and the x-prediction loss.
 //! - [`synthetic`]: generated batches of the right shapes, for smoke runs and tests.
 
+pub mod attention;
 pub mod config;
 pub mod error;
 pub mod formulation;
+pub mod gelu;
 pub mod layers;
 pub mod model;
 pub mod objective;
