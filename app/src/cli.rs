@@ -30,6 +30,24 @@ enum Command {
     /// Run the training objective on a generated batch: per-stream losses and timings;
     /// with --train-steps, AdamW steps on that fixed batch (the loss must fall).
     Loss(LossArgs),
+    /// One inference on a generated observation (random-init weights until checkpoints
+    /// exist): prints each stream's wall time and network evaluations.
+    Sample(SampleArgs),
+}
+
+#[derive(Debug, Args)]
+struct SampleArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Euler steps per stream (default: the config's, 8).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed of the initial noise (weights and observation use seed 0).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Observations sampled together.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
 }
 
 /// Which model: a preset or a TOML config, optionally overriding formulation and modalities.
@@ -71,6 +89,7 @@ pub fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Info(args) => info(&args),
         Command::Loss(args) => loss(&args),
+        Command::Sample(args) => sample(&args),
     }
 }
 
@@ -185,4 +204,56 @@ fn loss(args: &LossArgs) -> Result<()> {
 fn print_loss(label: &str, total: f32, per_stream: &std::collections::BTreeMap<Stream, f32>) {
     let parts: Vec<String> = per_stream.iter().map(|(s, v)| format!("{s} {v:.4}")).collect();
     println!("{label}: loss {total:.4} ({})", parts.join(", "));
+}
+
+/// Wall time per sampling phase (streams denoised together share their phase's time).
+struct PhaseTimer {
+    last: Instant,
+    /// phase -> (streams, seconds, steps)
+    phases: std::collections::BTreeMap<usize, (Vec<Stream>, f64, usize)>,
+}
+
+impl modar_core::sample::DenoiseObserver for PhaseTimer {
+    fn on_step(&mut self, step: &modar_core::sample::DenoiseStep) {
+        let now = Instant::now();
+        let e = self.phases.entry(step.phase).or_insert((Vec::new(), 0.0, 0));
+        if !e.0.contains(&step.stream) {
+            e.0.push(step.stream);
+        }
+        if e.0[0] == step.stream {
+            e.2 += 1;
+        }
+        e.1 += (now - self.last).as_secs_f64();
+        self.last = now;
+    }
+}
+
+fn sample(args: &SampleArgs) -> Result<()> {
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    let cfg = load_config(&args.model)?;
+    let dev = Device::Cpu;
+    let model = Wam::new(&cfg, 0, &dev)?;
+    let obs = synthetic::batch(&cfg, args.batch, 1, &dev)?.obs;
+    let mut opts = modar_core::sample::SampleOptions::from_config(&model, args.seed);
+    if let Some(steps) = args.steps {
+        opts.steps_per_stream = steps;
+    }
+    let mut timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
+    let t = Instant::now();
+    let out = modar_core::sample::sample(&model, &obs, opts, &mut timer)?;
+    let total = t.elapsed().as_secs_f64();
+    println!(
+        "{} preset, {} formulation, batch {}, {} steps per stream (no KV cache yet)",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        args.batch,
+        opts.steps_per_stream
+    );
+    for (streams, secs, steps) in timer.phases.values() {
+        let names: Vec<&str> = streams.iter().map(|s| s.name()).collect();
+        println!("  {:<36} {:>3} steps  {:>8.3} s", names.join(" + "), steps, secs);
+    }
+    println!("network evaluations: {}", out.evaluations);
+    println!("total: {total:.3} s");
+    Ok(())
 }

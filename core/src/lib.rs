@@ -6,6 +6,7 @@
 //! - [`formulation`]: ModAR, Unified, Independent-noise, Disjoint and Action-only as data.
 //! - [`model`]: the DiT trunk, per-stream experts and heads ([`model::Wam`]).
 //! - [`objective`]: training sequence, flow interpolants and the x-prediction loss.
+//! - [`sample`]: step-by-step sampling with the [`sample::DenoiseObserver`] seam.
 //! - [`synthetic`]: generated batches of the right shapes, for smoke runs and tests.
 
 pub mod attention;
@@ -18,6 +19,7 @@ pub mod model;
 pub mod objective;
 pub mod params;
 pub mod rope;
+pub mod sample;
 pub mod sequence;
 pub mod stream;
 pub mod synthetic;

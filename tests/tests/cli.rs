@@ -80,3 +80,16 @@ fn loss_pass_reports_every_stream_and_trains_down() {
     }
     assert!(last < first / 2.0, "{first} -> {last}\n{out}");
 }
+
+#[test]
+fn sample_runs_every_phase_of_the_plan() {
+    let (ok, out, err) = run_modar(&["sample", "--preset", "tiny", "--steps", "2"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("network evaluations: 10"), "{out}");
+    for s in ["tracks", "dino", "depth", "rgb", "actions"] {
+        assert!(out.lines().any(|l| l.trim_start().starts_with(s) && l.contains("2 steps")), "{s}:\n{out}");
+    }
+    let (ok, out, err) = run_modar(&["sample", "--preset", "tiny", "--steps", "2", "--formulation", "unified"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("network evaluations: 2"), "{out}");
+}
