@@ -48,6 +48,10 @@ struct SampleArgs {
     /// Observations sampled together.
     #[arg(long, default_value_t = 1)]
     batch: usize,
+    /// Recompute the observation and finished streams at every step instead of caching
+    /// their keys and values (same result, slower; for checking and benchmarking).
+    #[arg(long)]
+    no_kv_cache: bool,
 }
 
 /// Which model: a preset or a TOML config, optionally overriding formulation and modalities.
@@ -238,16 +242,18 @@ fn sample(args: &SampleArgs) -> Result<()> {
     if let Some(steps) = args.steps {
         opts.steps_per_stream = steps;
     }
+    opts.kv_cache = !args.no_kv_cache;
     let mut timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
     let t = Instant::now();
     let out = modar_core::sample::sample(&model, &obs, opts, &mut timer)?;
     let total = t.elapsed().as_secs_f64();
     println!(
-        "{} preset, {} formulation, batch {}, {} steps per stream (no KV cache yet)",
+        "{} preset, {} formulation, batch {}, {} steps per stream, KV cache {}",
         cfg.preset,
         cfg.objective.formulation.name(),
         args.batch,
-        opts.steps_per_stream
+        opts.steps_per_stream,
+        if opts.kv_cache { "on" } else { "off" }
     );
     for (streams, secs, steps) in timer.phases.values() {
         let names: Vec<&str> = streams.iter().map(|s| s.name()).collect();

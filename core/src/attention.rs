@@ -20,6 +20,15 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> R
     Ok(q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)?)
 }
 
+/// The attention probabilities `[B, heads, Nq, Nk]` (for inspection; not differentiable).
+pub fn probabilities(q: &Tensor, k: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let (b, h, nq, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned() };
+    let p = op.probs(&q.detach().reshape((b * h, nq, d))?, &k.detach().reshape((b * h, nk, d))?)?;
+    Ok(p.reshape((b, h, nq, nk))?)
+}
+
 struct Attention {
     scale: f64,
     mask: Option<Tensor>,
@@ -39,7 +48,7 @@ impl Attention {
         (CHUNK_BYTES / (n * n * 4).max(1)).clamp(1, bh.max(1))
     }
 
-    /// Probabilities `[c, N, N]` of a chunk of q, k `[c, N, d]`.
+    /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]`.
     fn probs(&self, q: &Tensor, k: &Tensor) -> candle_core::Result<Tensor> {
         let s = (q * self.scale)?.matmul(&k.t()?)?;
         let s = match &self.mask {
@@ -73,7 +82,7 @@ impl CustomOp3 for Attention {
         let shape = q.shape().clone();
         let (q, k, v) = (flat3(&q)?, flat3(&k)?, flat3(&v)?);
         let (bh, n, _) = q.dims3()?;
-        let c = self.chunk(bh, n);
+        let c = self.chunk(bh, n.max(k.dim(1)?));
         let mut outs = Vec::with_capacity(bh.div_ceil(c));
         for start in (0..bh).step_by(c) {
             let len = c.min(bh - start);
@@ -96,7 +105,7 @@ impl CustomOp3 for Attention {
         let (q, k, v) = (flat3(&q.detach())?, flat3(&k.detach())?, flat3(&v.detach())?);
         let (o, go) = (flat3(&out.detach())?, flat3(&grad_out.detach().contiguous()?)?);
         let (bh, n, _) = q.dims3()?;
-        let c = self.chunk(bh, n);
+        let c = self.chunk(bh, n.max(k.dim(1)?));
         let (mut dq, mut dk, mut dv) = (Vec::new(), Vec::new(), Vec::new());
         for start in (0..bh).step_by(c) {
             let len = c.min(bh - start);

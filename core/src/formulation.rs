@@ -139,13 +139,15 @@ impl std::str::FromStr for Formulation {
     }
 }
 
-/// Expands a segment mask to tokens: `[N, N]` row-major, `true` = may attend.
-pub fn token_mask(segment_mask: &[Vec<bool>], lens: &[usize]) -> Vec<bool> {
-    let n: usize = lens.iter().sum();
-    let mut out = Vec::with_capacity(n * n);
-    for (qi, &ql) in lens.iter().enumerate() {
-        let mut row = Vec::with_capacity(n);
-        for (ki, &kl) in lens.iter().enumerate() {
+/// Expands a segment mask (`[query segment][key segment]`) to tokens: `[Nq, Nk]`
+/// row-major, `true` = may attend.
+pub fn token_mask(segment_mask: &[Vec<bool>], query_lens: &[usize], key_lens: &[usize]) -> Vec<bool> {
+    let nk: usize = key_lens.iter().sum();
+    let nq: usize = query_lens.iter().sum();
+    let mut out = Vec::with_capacity(nq * nk);
+    for (qi, &ql) in query_lens.iter().enumerate() {
+        let mut row = Vec::with_capacity(nk);
+        for (ki, &kl) in key_lens.iter().enumerate() {
             row.extend(std::iter::repeat_n(segment_mask[qi][ki], kl));
         }
         for _ in 0..ql {
@@ -220,7 +222,7 @@ mod tests {
 
     #[test]
     fn token_mask_expands_segments() {
-        let m = token_mask(&[vec![true, false], vec![true, true]], &[1, 2]);
+        let m = token_mask(&[vec![true, false], vec![true, true]], &[1, 2], &[1, 2]);
         assert_eq!(m, vec![true, false, false, true, true, true, true, true, true]);
     }
 

@@ -16,14 +16,30 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1(Gelu)?)
 }
 
+// 0.5 (1 + tanh(z)) = sigmoid(2 z): one exp per element instead of a tanh (and expm1).
 fn gelu_scalar(x: f32) -> f32 {
-    0.5 * x * (1.0 + (SQRT_2_OVER_PI * (x + COEFF * x * x * x)).tanh())
+    let z2 = 2.0 * SQRT_2_OVER_PI * (x + COEFF * x * x * x);
+    x / (1.0 + (-z2).exp())
 }
 
 fn gelu_derivative(x: f32) -> f32 {
     let x2 = x * x;
-    let t = (SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)).tanh();
-    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * COEFF * x2)
+    let s = 1.0 / (1.0 + (-2.0 * SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)).exp());
+    s + x * s * (1.0 - s) * 2.0 * SQRT_2_OVER_PI * (1.0 + 3.0 * COEFF * x2)
+}
+
+/// Elements per parallel chunk: large enough to amortise a task, small enough to balance.
+const PAR_CHUNK: usize = 1 << 14;
+
+fn par_map(x: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).enumerate().for_each(|(c, (o, xs))| {
+        for (i, (o, &v)) in o.iter_mut().zip(xs).enumerate() {
+            *o = f(c * PAR_CHUNK + i, v);
+        }
+    });
+    out
 }
 
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
@@ -42,7 +58,7 @@ impl CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l)?;
-        Ok((CpuStorage::F32(x.iter().map(|&v| gelu_scalar(v)).collect()), l.shape().clone()))
+        Ok((CpuStorage::F32(par_map(x, |_, v| gelu_scalar(v))), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
@@ -69,7 +85,7 @@ impl CustomOp2 for GeluGrad {
         if x.len() != g.len() {
             candle_core::bail!("gelu backward: {} values vs {} gradients", x.len(), g.len());
         }
-        let out = x.iter().zip(g).map(|(&x, &g)| g * gelu_derivative(x)).collect();
+        let out = par_map(x, |i, x| g[i] * gelu_derivative(x));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }

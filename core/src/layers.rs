@@ -129,25 +129,56 @@ impl Block {
 
     /// x `[B, N, width]`; `mask` additive `[N, N]` (0 or -inf-like) or None for full attention.
     pub fn forward(&self, x: &Tensor, cond: &SegmentCond, rope: &RopeTables, mask: Option<&Tensor>) -> Result<Tensor> {
+        Ok(self.forward_with_prefix(x, cond, rope, mask, None, None)?.0)
+    }
+
+    /// As [`Block::forward`], with the keys and values of earlier tokens prepended
+    /// (`prefix`: post-RoPE k, v `[B, heads, P, head_dim]`), so only x's tokens are
+    /// computed. `mask` is then `[N, P + N]`. Returns the output and x's own post-RoPE
+    /// k, v (to extend a cache). With `weights`, pushes the head-averaged attention
+    /// probabilities `[B, N, P + N]`.
+    pub fn forward_with_prefix(
+        &self,
+        x: &Tensor,
+        cond: &SegmentCond,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        prefix: Option<(&Tensor, &Tensor)>,
+        weights: Option<&mut Vec<Tensor>>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let m = cond.per_token(&self.ada)?.chunk(6, D::Minus1)?;
         let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
         let y = modulate(&layer_norm(x)?, shift1, scale1)?;
-        let a = self.attention(&y, rope, mask)?;
+        let (a, k, v) = self.attention(&y, rope, mask, prefix, weights)?;
         let x = (x + self.proj.forward(&a)?.broadcast_mul(gate1)?)?;
         let y = modulate(&layer_norm(&x)?, shift2, scale2)?;
         let mlp = self.fc2.forward(&crate::gelu::gelu(&self.fc1.forward(&y)?)?)?;
-        Ok((x + mlp.broadcast_mul(gate2)?)?)
+        Ok(((x + mlp.broadcast_mul(gate2)?)?, k, v))
     }
 
-    fn attention(&self, y: &Tensor, rope: &RopeTables, mask: Option<&Tensor>) -> Result<Tensor> {
+    fn attention(
+        &self,
+        y: &Tensor,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        prefix: Option<(&Tensor, &Tensor)>,
+        weights: Option<&mut Vec<Tensor>>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, n, width) = y.dims3()?;
         let head_dim = width / self.heads;
         let qkv = self.qkv.forward(y)?.reshape((b, n, 3, self.heads, head_dim))?.permute((2, 0, 3, 1, 4))?;
         let q = rope.apply(&qkv.get(0)?.contiguous()?)?;
         let k = rope.apply(&qkv.get(1)?.contiguous()?)?;
         let v = qkv.get(2)?.contiguous()?;
-        let a = crate::attention::attention(&q, &k, &v, mask)?;
-        Ok(a.transpose(1, 2)?.reshape((b, n, width))?)
+        let (k_all, v_all) = match prefix {
+            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+            None => (k.clone(), v.clone()),
+        };
+        if let Some(w) = weights {
+            w.push(crate::attention::probabilities(&q, &k_all, mask)?.mean(1)?);
+        }
+        let a = crate::attention::attention(&q, &k_all, &v_all, mask)?;
+        Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))
     }
 }
 

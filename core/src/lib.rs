@@ -10,6 +10,7 @@
 //! - [`synthetic`]: generated batches of the right shapes, for smoke runs and tests.
 
 pub mod attention;
+pub mod cache;
 pub mod config;
 pub mod error;
 pub mod formulation;

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::Init;
 
+use crate::cache::KvCache;
 use crate::config::{Config, ModelConfig};
 use crate::error::{ModarError, Result};
 use crate::layers::{Block, FinalLayer, Linear, SegmentCond, TimestepEmbedder, linear};
@@ -272,6 +273,30 @@ impl Wam {
             h = block.forward(&h, cond, rope, mask)?;
         }
         Ok(h)
+    }
+
+    /// Runs the trunk over new tokens `x` `[B, N, D]` that attend to the cached prefix
+    /// as well as to themselves (`mask` is `[N, cache.len() + N]`). Returns the trunk
+    /// output and each layer's post-RoPE keys/values of `x` (to extend the cache with).
+    /// With `weights`, pushes each layer's head-averaged attention probabilities.
+    pub fn run_trunk_cached(
+        &self,
+        x: &Tensor,
+        cond: &SegmentCond,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        cache: &KvCache,
+        mut weights: Option<&mut Vec<Tensor>>,
+    ) -> Result<(Tensor, Vec<(Tensor, Tensor)>)> {
+        let mut h = x.clone();
+        let mut kv = Vec::with_capacity(self.trunk.len());
+        for (i, block) in self.trunk.iter().enumerate() {
+            let prefix = cache.layer(i);
+            let (out, k, v) = block.forward_with_prefix(&h, cond, rope, mask, prefix, weights.as_deref_mut())?;
+            h = out;
+            kv.push((k, v));
+        }
+        Ok((h, kv))
     }
 
     /// Runs `stream`'s expert stack and head on its trunk output `h` `[B, L, D]`;

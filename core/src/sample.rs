@@ -1,8 +1,9 @@
 //! Step-by-step sampling: each formulation's plan of phases, Euler integration of the
 //! flow from tau = 0 to 1 with v = (x_hat - x_tau) / (1 - tau), and the observer seam.
 //!
-//! This sampler recomputes the prefix (observation and finished context blocks) at every
-//! step; the KV-cached sampler is the next step of the sampling issue.
+//! With the KV cache (the default) the observation and every finished stream run through
+//! the trunk once and each step computes only the phase's own tokens; without it the
+//! whole prefix is recomputed at every step (the reference the cache is tested against).
 
 use std::collections::BTreeMap;
 
@@ -11,10 +12,12 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::cache::KvCache;
 use crate::error::{ModarError, Result};
 use crate::formulation::Role;
 use crate::model::{Observation, Wam};
-use crate::sequence::{Segment, Sequence};
+use crate::rope::RopeTables;
+use crate::sequence::{Segment, Sequence, attention_mask};
 use crate::stream::Stream;
 use crate::tokens;
 
@@ -40,15 +43,44 @@ pub struct DenoiseStep<'a> {
 
 /// Receives sampling events; views implement it, the model never knows which view listens.
 pub trait DenoiseObserver {
+    /// False for an observer that ignores every event: the sampler then builds none
+    /// (no un-tokenising, no copies), so observing costs nothing when nobody listens.
+    fn enabled(&self) -> bool {
+        true
+    }
+    /// True to receive attention weights (an extra pass over the probabilities per layer).
+    fn wants_attention(&self) -> bool {
+        false
+    }
     fn on_step(&mut self, _step: &DenoiseStep) {}
     /// A stream finished; `clean` is its final sample in modality space.
     fn on_stream_done(&mut self, _stream: Stream, _clean: &Tensor) {}
+    /// Trunk layer `layer`'s head-averaged attention probabilities while denoising phase
+    /// `phase` at `global_step`: `[B, phase tokens, keys]`, keys = the prefix (observation
+    /// and finished context blocks, see `keys`) followed by the phase's own tokens.
+    fn on_attention(&mut self, _attention: &AttentionEvent) {}
+}
+
+/// Attention weights of one trunk layer at one denoising step.
+#[derive(Debug)]
+pub struct AttentionEvent<'a> {
+    pub phase: usize,
+    pub global_step: usize,
+    pub layer: usize,
+    /// The key segments (role, tokens) in order; the query segments are the phase's.
+    pub keys: &'a [(Role, usize)],
+    /// `[B, phase tokens, key tokens]`
+    pub weights: &'a Tensor,
 }
 
 /// An observer that ignores everything.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct NoObserver;
-impl DenoiseObserver for NoObserver {}
+impl DenoiseObserver for NoObserver {
+    fn enabled(&self) -> bool {
+        false
+    }
+}
 
 /// Sampling settings.
 #[derive(Debug, Clone, Copy)]
@@ -58,13 +90,16 @@ pub struct SampleOptions {
     pub seed: u64,
     /// Flow time a finished stream is re-embedded at as context (1 = clean).
     pub context_tau: f64,
+    /// Cache the trunk's keys and values of the observation and finished streams
+    /// (false recomputes the whole prefix at every step; same result, slower).
+    pub kv_cache: bool,
 }
 
 impl SampleOptions {
-    /// The model config's sampling defaults with `seed`.
+    /// The model config's sampling defaults with `seed`, KV cache on.
     pub fn from_config(model: &Wam, seed: u64) -> Self {
         let s = &model.config().sampling;
-        Self { steps_per_stream: s.steps_per_stream, seed, context_tau: s.context_tau }
+        Self { steps_per_stream: s.steps_per_stream, seed, context_tau: s.context_tau, kv_cache: true }
     }
 }
 
@@ -82,6 +117,56 @@ pub fn untokenize(model: &Wam, stream: Stream, x: &Tensor) -> Result<Tensor> {
     match stream {
         Stream::Modality(m) => tokens::from_tokens(&model.config().model, m, x),
         Stream::Actions => Ok(x.clone()),
+    }
+}
+
+/// A segment kept before the phase being denoised.
+struct PrefixSegment {
+    role: Role,
+    tokens: Tensor,
+    tau: Tensor,
+    stream: Option<Stream>,
+}
+
+/// What earlier tokens the phase attends to: cached keys/values, or segments recomputed
+/// at every step.
+struct Prefix {
+    cache: Option<KvCache>,
+    segments: Vec<PrefixSegment>,
+}
+
+fn rope_of<'a>(model: &'a Wam, stream: Option<Stream>) -> Result<&'a RopeTables> {
+    match stream {
+        Some(s) => model.rope_stream(s),
+        None => Ok(model.rope_observation()),
+    }
+}
+
+impl Prefix {
+    fn new(kv_cache: bool) -> Self {
+        Self { cache: kv_cache.then(KvCache::new), segments: Vec::new() }
+    }
+
+    /// Adds a finished segment: cached models run it through the trunk once now.
+    fn push(&mut self, model: &Wam, base: &Tensor, seg: PrefixSegment) -> Result<()> {
+        if let Some(cache) = &mut self.cache {
+            let cfg = model.config();
+            let (f, order) = (cfg.objective.formulation, cfg.modalities());
+            let rope = rope_of(model, seg.stream)?;
+            let one = [Segment { role: seg.role, tokens: seg.tokens.clone(), tau: seg.tau.clone(), rope }];
+            let seq = Sequence::assemble(model, base, &one, f, &order)?;
+            let q = [(seg.role, seg.tokens.dim(1)?)];
+            let keys: Vec<(Role, usize)> = cache.segments().iter().copied().chain(q).collect();
+            let mask = attention_mask(model, f, &order, &q, &keys)?;
+            let (_, kv) = model.run_trunk_cached(&seq.x, &seq.cond, &seq.rope, mask.as_ref(), cache, None)?;
+            cache.append(seg.role, kv.into_iter().map(|(k, v)| (k.detach(), v.detach())).collect())?;
+        }
+        self.segments.push(seg);
+        Ok(())
+    }
+
+    fn key_segments(&self) -> Result<Vec<(Role, usize)>> {
+        self.segments.iter().map(|s| Ok((s.role, s.tokens.dim(1)?))).collect()
     }
 }
 
@@ -103,10 +188,16 @@ pub fn sample(
     let device = model.device();
     let base = model.base_condition(obs)?;
     let n = opts.steps_per_stream;
+    let (events, attention) = (observer.enabled(), observer.enabled() && observer.wants_attention());
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let full = |v: f64| Tensor::full(v as f32, b, device);
-    let mut prefix: Vec<(Role, Tensor, Tensor, Stream)> = Vec::new();
-    let obs_tokens = model.embed_observation(obs)?;
+    let mut prefix = Prefix::new(opts.kv_cache);
+    let obs_tokens = model.embed_observation(obs)?.detach();
+    prefix.push(
+        model,
+        &base,
+        PrefixSegment { role: Role::Observation, tokens: obs_tokens, tau: full(1.0)?, stream: None },
+    )?;
     let mut streams = BTreeMap::new();
     let mut evaluations = 0;
     let mut global_step = 0;
@@ -119,20 +210,14 @@ pub fn sample(
         }
         for i in 0..n {
             let tau = i as f64 / n as f64;
-            let mut segments = vec![Segment {
-                role: Role::Observation,
-                tokens: obs_tokens.clone(),
-                tau: full(1.0)?,
-                rope: model.rope_observation(),
-            }];
-            for (role, tokens, tau_c, s) in &prefix {
-                segments.push(Segment {
-                    role: *role,
-                    tokens: tokens.clone(),
-                    tau: tau_c.clone(),
-                    rope: model.rope_stream(*s)?,
-                });
+            let mut segments = Vec::new();
+            if prefix.cache.is_none() {
+                for p in &prefix.segments {
+                    let rope = rope_of(model, p.stream)?;
+                    segments.push(Segment { role: p.role, tokens: p.tokens.clone(), tau: p.tau.clone(), rope });
+                }
             }
+            let first_member = segments.len();
             for &s in &members {
                 segments.push(Segment {
                     role: Role::Prediction(s),
@@ -142,36 +227,80 @@ pub fn sample(
                 });
             }
             let seq = Sequence::assemble(model, &base, &segments, formulation, &order)?;
-            let h = model.run_trunk(&seq.x, &seq.cond, &seq.rope, seq.mask.as_ref())?;
+            let mut weights = attention.then(Vec::new);
+            let h = match &prefix.cache {
+                Some(cache) => {
+                    let queries: Vec<(Role, usize)> = seq.spans.iter().map(|s| (s.0, s.2)).collect();
+                    let keys: Vec<(Role, usize)> =
+                        cache.segments().iter().copied().chain(queries.iter().copied()).collect();
+                    let mask = attention_mask(model, formulation, &order, &queries, &keys)?;
+                    model.run_trunk_cached(&seq.x, &seq.cond, &seq.rope, mask.as_ref(), cache, weights.as_mut())?.0
+                }
+                None => {
+                    model
+                        .run_trunk_cached(
+                            &seq.x,
+                            &seq.cond,
+                            &seq.rope,
+                            seq.mask.as_ref(),
+                            &KvCache::new(),
+                            weights.as_mut(),
+                        )?
+                        .0
+                }
+            };
             evaluations += 1;
-            for &s in &members {
-                let idx =
-                    seq.segment(Role::Prediction(s)).ok_or_else(|| ModarError::Batch(format!("no {s} segment")))?;
-                let (_, start, len) = seq.spans[idx];
+            if let Some(weights) = weights {
+                let phase_start = seq.spans[first_member].1;
+                let keys: Vec<(Role, usize)> = prefix
+                    .key_segments()?
+                    .into_iter()
+                    .chain(seq.spans[first_member..].iter().map(|s| (s.0, s.2)))
+                    .collect();
+                for (layer, w) in weights.iter().enumerate() {
+                    let rows = w.dim(1)? - phase_start;
+                    let w = if prefix.cache.is_none() { w.narrow(1, phase_start, rows)? } else { w.clone() };
+                    observer.on_attention(&AttentionEvent { phase, global_step, layer, keys: &keys, weights: &w });
+                }
+            }
+            for (idx, &(role, start, len)) in seq.spans.iter().enumerate().skip(first_member) {
+                let Role::Prediction(s) = role else { continue };
                 let x_hat = model.run_expert(s, &h.narrow(1, start, len)?, &seq.cond.silu_c.narrow(1, idx, 1)?)?;
                 let x_tau = &x[&s];
-                observer.on_step(&DenoiseStep {
-                    stream: s,
-                    phase,
-                    step: i,
-                    steps: n,
-                    global_step,
-                    tau,
-                    x_tau: &untokenize(model, s, x_tau)?,
-                    x_hat: &untokenize(model, s, &x_hat)?,
-                });
+                if events {
+                    observer.on_step(&DenoiseStep {
+                        stream: s,
+                        phase,
+                        step: i,
+                        steps: n,
+                        global_step,
+                        tau,
+                        x_tau: &untokenize(model, s, x_tau)?,
+                        x_hat: &untokenize(model, s, &x_hat)?,
+                    });
+                }
                 let v = ((&x_hat - x_tau)? / (1.0 - tau))?;
-                let next = (x_tau + (v / n as f64)?)?;
+                // Detached: otherwise every step's state keeps the autograd graph of all
+                // earlier steps alive (11.5 GB for one paper-preset inference).
+                let next = (x_tau + (v / n as f64)?)?.detach();
                 x.insert(s, next);
             }
             global_step += 1;
         }
         for &s in &members {
             let clean = untokenize(model, s, &x[&s])?;
-            observer.on_stream_done(s, &clean);
+            if events {
+                observer.on_stream_done(s, &clean);
+            }
             streams.insert(s, clean);
             if let Stream::Modality(modality) = s {
-                prefix.push((Role::Context(modality), model.embed(s, &x[&s])?, full(opts.context_tau)?, s));
+                let seg = PrefixSegment {
+                    role: Role::Context(modality),
+                    tokens: model.embed(s, &x[&s])?.detach(),
+                    tau: full(opts.context_tau)?,
+                    stream: Some(s),
+                };
+                prefix.push(model, &base, seg)?;
             }
         }
     }

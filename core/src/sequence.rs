@@ -62,15 +62,8 @@ impl Sequence {
         let ropes: Vec<&RopeTables> = segments.iter().map(|s| s.rope).collect();
         let rope = RopeTables::cat(&ropes)?;
         let roles: Vec<Role> = segments.iter().map(|s| s.role).collect();
-        let seg_mask = formulation.segment_mask(&roles, order);
-        let mask = if seg_mask.iter().flatten().all(|&v| v) {
-            None
-        } else {
-            let n: usize = lens.iter().sum();
-            let values: Vec<f32> =
-                token_mask(&seg_mask, &lens).into_iter().map(|v| if v { 0.0 } else { MASKED }).collect();
-            Some(Tensor::from_vec(values, (n, n), device)?.to_dtype(DType::F32)?)
-        };
+        let keyed: Vec<(Role, usize)> = roles.iter().copied().zip(lens.iter().copied()).collect();
+        let mask = attention_mask(model, formulation, order, &keyed, &keyed)?;
         let mut spans = Vec::with_capacity(segments.len());
         let mut start = 0;
         for (role, len) in roles.into_iter().zip(lens) {
@@ -84,4 +77,26 @@ impl Sequence {
     pub fn segment(&self, role: Role) -> Option<usize> {
         self.spans.iter().position(|s| s.0 == role)
     }
+}
+
+/// The additive mask `[Nq, Nk]` for query segments attending to key segments
+/// (each given as (role, tokens)), or None when nothing is masked.
+pub fn attention_mask(
+    model: &Wam,
+    formulation: Formulation,
+    order: &[Modality],
+    queries: &[(Role, usize)],
+    keys: &[(Role, usize)],
+) -> Result<Option<Tensor>> {
+    let seg_mask: Vec<Vec<bool>> =
+        queries.iter().map(|q| keys.iter().map(|k| formulation.visible(q.0, k.0, order)).collect()).collect();
+    if seg_mask.iter().flatten().all(|&v| v) {
+        return Ok(None);
+    }
+    let q_lens: Vec<usize> = queries.iter().map(|q| q.1).collect();
+    let k_lens: Vec<usize> = keys.iter().map(|k| k.1).collect();
+    let (nq, nk) = (q_lens.iter().sum::<usize>(), k_lens.iter().sum::<usize>());
+    let values: Vec<f32> =
+        token_mask(&seg_mask, &q_lens, &k_lens).into_iter().map(|v| if v { 0.0 } else { MASKED }).collect();
+    Ok(Some(Tensor::from_vec(values, (nq, nk), model.device())?.to_dtype(DType::F32)?))
 }

@@ -104,3 +104,65 @@ fn zero_steps_is_an_error() {
     let e = sample(&m, &obs, opts, &mut NoObserver).unwrap_err().to_string();
     assert!(e.contains("steps_per_stream"), "{e}");
 }
+
+#[test]
+fn cached_and_uncached_sampling_agree_for_every_formulation() {
+    fast_alloc();
+    for f in Formulation::ALL {
+        let m = model(f);
+        let obs = synthetic::batch(m.config(), 2, 2, &Device::Cpu).unwrap().obs;
+        let cached = SampleOptions::from_config(&m, 9);
+        let uncached = SampleOptions { kv_cache: false, ..cached };
+        let a = sample(&m, &obs, cached, &mut NoObserver).unwrap();
+        let b = sample(&m, &obs, uncached, &mut NoObserver).unwrap();
+        assert_eq!(a.evaluations, b.evaluations);
+        for s in m.config().streams() {
+            let d = max_abs_diff(&a.streams[&s], &b.streams[&s]);
+            assert!(d < 1e-4, "{f:?} {s}: cached and uncached differ by {d}");
+        }
+    }
+}
+
+#[derive(Default)]
+struct AttentionRecorder {
+    events: Vec<(usize, usize, Vec<usize>, Vec<(modar_core::formulation::Role, usize)>, candle_core::Tensor)>,
+}
+
+impl DenoiseObserver for AttentionRecorder {
+    fn wants_attention(&self) -> bool {
+        true
+    }
+    fn on_attention(&mut self, a: &modar_core::sample::AttentionEvent) {
+        self.events.push((a.phase, a.layer, a.weights.dims().to_vec(), a.keys.to_vec(), a.weights.clone()));
+    }
+}
+
+#[test]
+fn attention_weights_are_distributions_over_visible_keys_only() {
+    fast_alloc();
+    use modar_core::formulation::Role;
+    for kv_cache in [true, false] {
+        let m = model(Formulation::Disjoint);
+        let cfg = m.config().clone();
+        let obs = synthetic::batch(&cfg, 1, 2, &Device::Cpu).unwrap().obs;
+        let mut rec = AttentionRecorder::default();
+        let opts = SampleOptions { steps_per_stream: 2, kv_cache, ..SampleOptions::from_config(&m, 1) };
+        sample(&m, &obs, opts, &mut rec).unwrap();
+        assert_eq!(rec.events.len(), 2 * cfg.model.depth, "one event per layer per step");
+        let (_, _, dims, keys, w) = &rec.events[0];
+        let phase_tokens: usize = cfg.streams().iter().map(|s| cfg.model.stream_tokens(*s)).sum();
+        let key_tokens: usize = keys.iter().map(|k| k.1).sum();
+        assert_eq!(dims, &vec![1, phase_tokens, key_tokens]);
+        let row_sums = w.sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(row_sums.iter().all(|s| (s - 1.0).abs() < 1e-4));
+        // Disjoint: the first phase token (tracks) gives no weight to the dino tokens.
+        let mut off = 0;
+        for (role, len) in keys {
+            if *role == Role::Prediction(Stream::Modality(modar_core::Modality::Dino)) {
+                let v = w.get(0).unwrap().get(0).unwrap().narrow(0, off, *len).unwrap();
+                assert!(v.sum_all().unwrap().to_scalar::<f32>().unwrap() < 1e-6, "kv_cache={kv_cache}");
+            }
+            off += len;
+        }
+    }
+}
