@@ -61,7 +61,14 @@ pub fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Line
 }
 
 /// Layer norm over the last dim without affine parameters (adaLN supplies them).
+/// Outside autograd it uses candle's fused kernel, which has no backward pass.
 pub fn layer_norm(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() && x.is_contiguous() {
+        let d = x.dim(D::Minus1)?;
+        let ones = Tensor::ones(d, x.dtype(), x.device())?;
+        let zeros = Tensor::zeros(d, x.dtype(), x.device())?;
+        return Ok(candle_nn::ops::layer_norm(x, &ones, &zeros, LN_EPS as f32)?);
+    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let centred = x.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;

@@ -77,8 +77,17 @@ fn grid_positions(cfg: &ModelConfig, time: f32) -> Vec<Position> {
 impl Wam {
     /// Builds the network for `cfg` with weights drawn deterministically from `seed`.
     pub fn new(cfg: &Config, seed: u64, device: &Device) -> Result<Self> {
+        Self::build(cfg, Params::new(seed), device)
+    }
+
+    /// The same network over detached weights, for sampling: no autograd graph is
+    /// recorded and layers use candle's fused (forward-only) kernels.
+    pub fn inference(&self) -> Result<Self> {
+        Self::build(&self.cfg, self.params.frozen(), &self.device)
+    }
+
+    fn build(cfg: &Config, params: Params, device: &Device) -> Result<Self> {
         cfg.validate()?;
-        let params = Params::new(seed);
         let vb = params.var_builder(device);
         let m = &cfg.model;
         let width = m.width;

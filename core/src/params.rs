@@ -21,11 +21,20 @@ use rand_distr::{Distribution, Normal, Uniform};
 pub struct Params {
     vars: Arc<Mutex<BTreeMap<String, Var>>>,
     seed: u64,
+    /// Hand out detached tensors (no autograd) and create no new variables.
+    frozen: bool,
 }
 
 impl Params {
     pub fn new(seed: u64) -> Self {
-        Self { vars: Arc::new(Mutex::new(BTreeMap::new())), seed }
+        Self { vars: Arc::new(Mutex::new(BTreeMap::new())), seed, frozen: false }
+    }
+
+    /// A view of the same variables that hands out detached tensors: a model built from it
+    /// records no autograd graph and may use fused kernels without a backward pass. The
+    /// tensors share storage with the variables, so later weight updates show through.
+    pub fn frozen(&self) -> Self {
+        Self { vars: self.vars.clone(), seed: self.seed, frozen: true }
     }
 
     fn lock(&self) -> MutexGuard<'_, BTreeMap<String, Var>> {
@@ -101,7 +110,11 @@ impl candle_nn::var_builder::SimpleBackend for Params {
             if v.shape() != &s {
                 candle_core::bail!("parameter `{name}` exists with shape {:?}, requested {:?}", v.shape(), s);
             }
-            return v.as_tensor().to_dtype(dtype);
+            let t = if self.frozen { v.as_tensor().detach() } else { v.as_tensor().clone() };
+            return t.to_dtype(dtype);
+        }
+        if self.frozen {
+            candle_core::bail!("frozen parameters have no `{name}`");
         }
         let values = self.init_values(&s, name, h);
         let var = Var::from_tensor(&Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?)?;

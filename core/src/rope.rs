@@ -45,8 +45,12 @@ impl RopeTables {
         Ok(Self { cos: Tensor::cat(&cos, 0)?, sin: Tensor::cat(&sin, 0)? })
     }
 
-    /// Rotates `x` `[B, heads, N, head_dim]` (differentiable composition of basic ops).
+    /// Rotates `x` `[B, heads, N, head_dim]`: a differentiable composition of basic ops
+    /// under autograd, candle's fused interleaved kernel (no backward) outside it.
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        if !x.track_op() && x.is_contiguous() {
+            return Ok(candle_nn::rotary_emb::rope_i(x, &self.cos, &self.sin)?);
+        }
         let (b, h, n, d) = x.dims4()?;
         let pairs = x.reshape((b, h, n, d / 2, 2))?;
         let x0 = pairs.narrow(4, 0, 1)?.squeeze(4)?;

@@ -180,6 +180,7 @@ pub fn sample(
     if opts.steps_per_stream == 0 {
         return Err(ModarError::config("sampling.steps_per_stream", "must be at least 1"));
     }
+    let model = &model.inference()?;
     let cfg = model.config();
     let m = &cfg.model;
     let formulation = cfg.objective.formulation;

@@ -169,3 +169,30 @@ fn overfitting_one_fixed_batch_drops_the_loss_tenfold() {
     }
     assert!(last.is_finite() && last * 10.0 < first, "loss {first} -> {last}");
 }
+
+#[test]
+fn the_inference_model_computes_the_same_function_with_fused_kernels() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let cfg = tiny(Formulation::ModAr);
+    let model = Wam::new(&cfg, 5, &dev).unwrap();
+    randomize(&model, 0.05, 11);
+    let frozen = model.inference().unwrap();
+    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
+    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    let a = training_forward(&model, &batch, &noise).unwrap();
+    let b = training_forward(&frozen, &batch, &noise).unwrap();
+    for (s, x) in &a.x_hat {
+        assert!(x.track_op() && !b.x_hat[s].track_op(), "{s}: only the trainable model records a graph");
+        let d = max_abs_diff(x, &b.x_hat[s]);
+        assert!(d < 1e-4, "{s}: fused and differentiable paths differ by {d}");
+    }
+    // Weight updates show through the frozen view (sample 1 has no proprio, so its
+    // actions depend on the null embedding).
+    let vars = model.params().vars();
+    let (_, null) = vars.iter().find(|(n, _)| n == "cond.null_proprio").unwrap();
+    null.set(&null.as_tensor().zeros_like().unwrap()).unwrap();
+    let c = training_forward(&frozen, &batch, &noise).unwrap();
+    let s = Stream::Actions;
+    assert!(max_abs_diff(&b.x_hat[&s], &c.x_hat[&s]) > 1e-6);
+}
