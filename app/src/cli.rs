@@ -33,6 +33,21 @@ enum Command {
     /// One inference on a generated observation (random-init weights until checkpoints
     /// exist): prints each stream's wall time and network evaluations.
     Sample(SampleArgs),
+    /// Inference latency: median over repetitions (after one warm-up) with and without
+    /// the KV cache, on a generated observation at batch 1.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Timed repetitions per setting.
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+    /// Time only the cached sampler.
+    #[arg(long)]
+    cached_only: bool,
 }
 
 #[derive(Debug, Args)]
@@ -94,6 +109,7 @@ pub fn run() -> Result<()> {
         Command::Info(args) => info(&args),
         Command::Loss(args) => loss(&args),
         Command::Sample(args) => sample(&args),
+        Command::Bench(args) => bench(&args),
     }
 }
 
@@ -261,5 +277,46 @@ fn sample(args: &SampleArgs) -> Result<()> {
     }
     println!("network evaluations: {}", out.evaluations);
     println!("total: {total:.3} s");
+    Ok(())
+}
+
+fn bench(args: &BenchArgs) -> Result<()> {
+    anyhow::ensure!(args.reps > 0, "--reps must be at least 1");
+    let cfg = load_config(&args.model)?;
+    let dev = Device::Cpu;
+    let model = Wam::new(&cfg, 0, &dev)?;
+    let obs = synthetic::batch(&cfg, 1, 1, &dev)?.obs;
+    println!(
+        "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, {} threads, mkl {}",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        cfg.streams().iter().map(|s| s.name()).collect::<Vec<_>>().join(","),
+        cfg.sampling.steps_per_stream,
+        candle_core::utils::get_num_threads(),
+        if candle_core::utils::has_mkl() { "on" } else { "off" },
+    );
+    let settings: &[bool] = if args.cached_only { &[true] } else { &[true, false] };
+    for &kv_cache in settings {
+        let mut opts = modar_core::sample::SampleOptions::from_config(&model, 0);
+        opts.kv_cache = kv_cache;
+        let mut secs = Vec::with_capacity(args.reps);
+        for rep in 0..=args.reps {
+            let t = Instant::now();
+            let out = modar_core::sample::sample(&model, &obs, opts, &mut modar_core::sample::NoObserver)?;
+            if rep > 0 {
+                secs.push(t.elapsed().as_secs_f64());
+            }
+            anyhow::ensure!(out.streams.contains_key(&Stream::Actions), "no action chunk sampled");
+        }
+        secs.sort_by(f64::total_cmp);
+        println!(
+            "kv cache {:<3}  median {:>8.3} s  min {:>8.3} s  max {:>8.3} s  ({} reps)",
+            if kv_cache { "on" } else { "off" },
+            secs[secs.len() / 2],
+            secs[0],
+            secs[secs.len() - 1],
+            secs.len()
+        );
+    }
     Ok(())
 }

@@ -2,6 +2,10 @@
 
 mod cli;
 
+// Links Intel MKL's static libraries when built with `--features mkl`.
+#[cfg(feature = "mkl")]
+extern crate intel_mkl_src;
+
 // candle allocates a fresh buffer per op; glibc hands large ones back to the kernel and
 // every reuse page-faults (measured: a third of a tiny-preset training step in
 // clear_page). mimalloc keeps them.

@@ -19,12 +19,12 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 // 0.5 (1 + tanh(z)) = sigmoid(2 z): one exp per element instead of a tanh (and expm1).
 fn gelu_scalar(x: f32) -> f32 {
     let z2 = 2.0 * SQRT_2_OVER_PI * (x + COEFF * x * x * x);
-    x / (1.0 + (-z2).exp())
+    x / (1.0 + crate::fastmath::exp(-z2))
 }
 
 fn gelu_derivative(x: f32) -> f32 {
     let x2 = x * x;
-    let s = 1.0 / (1.0 + (-2.0 * SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)).exp());
+    let s = 1.0 / (1.0 + crate::fastmath::exp(-2.0 * SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)));
     s + x * s * (1.0 - s) * 2.0 * SQRT_2_OVER_PI * (1.0 + 3.0 * COEFF * x2)
 }
 

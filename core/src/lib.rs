@@ -13,6 +13,7 @@ pub mod attention;
 pub mod cache;
 pub mod config;
 pub mod error;
+pub mod fastmath;
 pub mod formulation;
 pub mod gelu;
 pub mod layers;

@@ -135,7 +135,7 @@ struct Prefix {
     segments: Vec<PrefixSegment>,
 }
 
-fn rope_of<'a>(model: &'a Wam, stream: Option<Stream>) -> Result<&'a RopeTables> {
+fn rope_of(model: &Wam, stream: Option<Stream>) -> Result<&RopeTables> {
     match stream {
         Some(s) => model.rope_stream(s),
         None => Ok(model.rope_observation()),

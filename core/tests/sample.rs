@@ -123,9 +123,12 @@ fn cached_and_uncached_sampling_agree_for_every_formulation() {
     }
 }
 
+/// (phase, layer, weight dims, key segments, weights) of one attention event.
+type AttentionSeen = (usize, usize, Vec<usize>, Vec<(modar_core::formulation::Role, usize)>, candle_core::Tensor);
+
 #[derive(Default)]
 struct AttentionRecorder {
-    events: Vec<(usize, usize, Vec<usize>, Vec<(modar_core::formulation::Role, usize)>, candle_core::Tensor)>,
+    events: Vec<AttentionSeen>,
 }
 
 impl DenoiseObserver for AttentionRecorder {
