@@ -23,7 +23,22 @@ fn keep_freed_pages() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
+/// Thread-pool settings for a 2-core machine, unless the user set them: candle's barrier
+/// pool and Intel OpenMP otherwise spin-wait for work and steal the core the other pool
+/// needs (paper-preset inference with MKL: 10.2 s -> 8.9 s).
+#[allow(unsafe_code)]
+fn tune_thread_pools() {
+    for (key, value) in [("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0"), ("KMP_BLOCKTIME", "0")] {
+        if std::env::var_os(key).is_none() {
+            // SAFETY: called first thing in main, before any thread exists, so nothing
+            // reads the environment concurrently.
+            unsafe { std::env::set_var(key, value) }
+        }
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    tune_thread_pools();
     keep_freed_pages();
     match cli::run() {
         Ok(()) => std::process::ExitCode::SUCCESS,
