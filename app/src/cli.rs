@@ -36,6 +36,19 @@ enum Command {
     /// Inference latency: median over repetitions (after one warm-up) with and without
     /// the KV cache, on a generated observation at batch 1.
     Bench(BenchArgs),
+    /// Demonstration episodes (MCAP files, see docs/data-format.md).
+    #[command(subcommand)]
+    Data(DataCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum DataCommand {
+    /// Summarise an episode file or a folder of them: tasks, episodes, frames, channels,
+    /// labeled vs actionless. Every file is fully read and validated.
+    Inspect {
+        /// An `.mcap` episode or a folder holding them.
+        path: PathBuf,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -110,6 +123,7 @@ pub fn run() -> Result<()> {
         Command::Loss(args) => loss(&args),
         Command::Sample(args) => sample(&args),
         Command::Bench(args) => bench(&args),
+        Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
     }
 }
 
@@ -318,5 +332,58 @@ fn bench(args: &BenchArgs) -> Result<()> {
             secs.len()
         );
     }
+    Ok(())
+}
+
+/// `.mcap` files under `path` (or `path` itself), sorted.
+fn episode_files(path: &std::path::Path) -> Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let entries =
+        std::fs::read_dir(path).with_context(|| format!("{}: not a file or readable folder", path.display()))?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let p = entry.with_context(|| format!("reading {}", path.display()))?.path();
+        if p.extension().is_some_and(|e| e == "mcap") {
+            files.push(p);
+        }
+    }
+    files.sort();
+    anyhow::ensure!(!files.is_empty(), "{}: no .mcap episode files", path.display());
+    Ok(files)
+}
+
+fn data_inspect(path: &std::path::Path) -> Result<()> {
+    let files = episode_files(path)?;
+    let mut tasks: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
+    let (mut labeled, mut actionless, mut frames) = (0, 0, 0);
+    for file in &files {
+        let ep = modar_core::episode::read_episode(file)?;
+        let m = &ep.meta;
+        let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        println!(
+            "{name}: task {}, {}, {} frames at {} Hz, channels: {}",
+            m.task,
+            if m.labeled { "labeled" } else { "actionless" },
+            ep.frames.len(),
+            m.control_rate_hz,
+            m.topics().join(" ")
+        );
+        let t = tasks.entry(m.task.clone()).or_default();
+        t.0 += 1;
+        t.1 += ep.frames.len();
+        frames += ep.frames.len();
+        if m.labeled {
+            labeled += 1;
+        } else {
+            actionless += 1;
+        }
+    }
+    println!("tasks:");
+    for (task, (episodes, n)) in &tasks {
+        println!("  {task:<24} {episodes:>5} episodes {n:>8} frames");
+    }
+    println!("episodes: {} ({labeled} labeled, {actionless} actionless), frames: {frames}", files.len());
     Ok(())
 }

@@ -20,6 +20,9 @@ pub enum ModarError {
     /// A batch is inconsistent with the model or formulation.
     #[error("invalid batch: {0}")]
     Batch(String),
+    /// An episode file is unreadable or inconsistent.
+    #[error("{path}: {location}{reason}")]
+    Episode { path: PathBuf, location: crate::episode::Location, reason: String },
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

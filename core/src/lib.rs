@@ -1,6 +1,7 @@
 //! modar-core: the ModAR world-action model in pure Rust on candle.
 //!
 //! - [`config`]: TOML configs with the `paper` and `tiny` presets.
+//! - [`episode`]: demonstration episodes as MCAP files (writer and reader).
 //! - [`stream`]: modalities and output streams.
 //! - [`tokens`]: tokenisers between modality space and token space.
 //! - [`formulation`]: ModAR, Unified, Independent-noise, Disjoint and Action-only as data.
@@ -12,6 +13,7 @@
 pub mod attention;
 pub mod cache;
 pub mod config;
+pub mod episode;
 pub mod error;
 pub mod fastmath;
 pub mod formulation;

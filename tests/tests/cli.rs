@@ -93,3 +93,42 @@ fn sample_runs_every_phase_of_the_plan() {
     assert!(ok, "{err}");
     assert!(out.contains("network evaluations: 2"), "{out}");
 }
+
+#[test]
+fn data_inspect_summarises_episodes_and_names_bad_files() {
+    use modar_core::episode::{EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
+    let dir = std::env::temp_dir().join(format!("modar-data-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (i, labeled) in [true, false, true].into_iter().enumerate() {
+        let meta = EpisodeMeta {
+            format_version: FORMAT_VERSION,
+            task: if i == 1 { "stack".into() } else { "lift".into() },
+            labeled,
+            joint_names: (0..14).map(|j| format!("j{j}")).collect(),
+            control_rate_hz: 10.0,
+            camera: None,
+            has_rgb: false,
+            has_depth: false,
+            has_proprio: labeled,
+            dino_shape: Some([2, 1, 1]),
+            track_grids: vec![],
+            track_offsets: vec![8, 16],
+            units: Default::default(),
+        };
+        let mut w = EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &meta).unwrap();
+        for _ in 0..(5 + i) {
+            let v = labeled.then(|| vec![0.5f32; 14]);
+            let dino = Some(vec![0.25f32, -1.0]);
+            w.write_frame(&Frame { proprio: v.clone(), action: v, dino, ..Default::default() }).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let (ok, out, err) = run_modar(&["data", "inspect", dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("episodes: 3 (2 labeled, 1 actionless), frames: 18"), "{out}");
+    assert!(out.lines().any(|l| l.contains("lift") && l.contains("2 episodes")), "{out}");
+    std::fs::write(dir.join("zz-broken.mcap"), b"not an mcap").unwrap();
+    let (ok, _, err) = run_modar(&["data", "inspect", dir.to_str().unwrap()]);
+    assert!(!ok && err.contains("zz-broken.mcap") && !err.contains("panicked"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
