@@ -28,6 +28,7 @@ pub mod sequence;
 pub mod stream;
 pub mod synthetic;
 pub mod tokens;
+pub mod window;
 
 pub use config::Config;
 pub use error::{ModarError, Result};

@@ -1,0 +1,144 @@
+//! Dataset windows: targets at t+8 and t+16, the action chunk t..t+15, end padding.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+
+use candle_core::Device;
+use common::fast_alloc;
+use modar_core::episode::{CameraInfo, Episode, EpisodeMeta, FORMAT_VERSION, Frame};
+use modar_core::objective::{TrainingNoise, training_loss};
+use modar_core::window::{collate, window};
+use modar_core::{Config, Modality, Wam};
+use rand::SeedableRng;
+
+/// An episode whose every value encodes its frame index, at the tiny model's exact size.
+fn episode(n: usize, labeled: bool, cfg: &modar_core::config::ModelConfig) -> Episode {
+    let (h, w) = (cfg.image_height, cfg.image_width);
+    let q = cfg.patches();
+    let meta = EpisodeMeta {
+        format_version: FORMAT_VERSION,
+        task: "lift".into(),
+        labeled,
+        joint_names: (0..14).map(|i| format!("j{i}")).collect(),
+        control_rate_hz: 10.0,
+        camera: Some(CameraInfo {
+            width: w,
+            height: h,
+            fx: 50.0,
+            fy: 50.0,
+            cx: w as f64 / 2.0,
+            cy: h as f64 / 2.0,
+            world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
+        }),
+        has_rgb: true,
+        has_depth: true,
+        has_proprio: labeled,
+        dino_shape: Some([cfg.dino_dim, cfg.grid_rows(), cfg.grid_cols()]),
+        track_grids: vec![[cfg.grid_rows(), cfg.grid_cols()]],
+        track_offsets: cfg.future_times.clone(),
+        units: Default::default(),
+    };
+    let frames = (0..n)
+        .map(|i| Frame {
+            rgb: Some(vec![(i % 256) as u8; h * w * 3]),
+            depth: Some(vec![i as f32; h * w]),
+            proprio: labeled.then(|| vec![i as f32; 14]),
+            action: labeled.then(|| vec![100.0 + i as f32; 14]),
+            dino: Some(vec![-(i as f32); cfg.dino_dim * q]),
+            tracks: vec![(0..2 * q).flat_map(|k| [i as f32, k as f32, 1.0]).collect()],
+        })
+        .collect();
+    Episode { meta, frames }
+}
+
+#[test]
+fn targets_are_the_frames_at_each_future_time_and_actions_the_next_sixteen() {
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    let ep = episode(40, true, &cfg);
+    let w = window(&ep, Path::new("ep.mcap"), 5, &cfg, 2).unwrap();
+    let plane = cfg.image_height * cfg.image_width;
+    assert_eq!(w.obs[&Modality::Depth][0], 5.0);
+    let depth = &w.targets[&Modality::Depth];
+    assert_eq!((depth[0], depth[plane]), (13.0, 21.0), "t+8 and t+16");
+    let dino = &w.targets[&Modality::Dino];
+    assert_eq!((dino[0], dino[dino.len() - 1]), (-13.0, -21.0));
+    assert_eq!(
+        w.actions.chunks(14).map(|a| a[0]).collect::<Vec<_>>(),
+        (5..21).map(|i| 100.0 + i as f32).collect::<Vec<_>>()
+    );
+    assert!(w.action_valid.iter().all(|&v| v == 1.0));
+    assert_eq!(w.proprio.as_ref().unwrap()[0], 5.0);
+    assert_eq!(w.targets[&Modality::Tracks][0], 5.0, "tracks are those recorded at frame t");
+    assert_eq!(w.task, 2);
+}
+
+#[test]
+fn episode_end_repeats_the_last_frame_and_masks_padded_actions() {
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    let ep = episode(30, true, &cfg);
+    let w = window(&ep, Path::new("ep.mcap"), 20, &cfg, 0).unwrap();
+    let plane = cfg.image_height * cfg.image_width;
+    let depth = &w.targets[&Modality::Depth];
+    assert_eq!((depth[0], depth[plane]), (28.0, 29.0), "t+16 clamps to the last frame");
+    let firsts: Vec<f32> = w.actions.chunks(14).map(|a| a[0]).collect();
+    assert_eq!(&firsts[..10], &(20..30).map(|i| 100.0 + i as f32).collect::<Vec<_>>()[..]);
+    assert!(firsts[10..].iter().all(|&a| a == 129.0), "padding repeats the last action");
+    assert_eq!(w.action_valid, [vec![1.0; 10], vec![0.0; 6]].concat());
+    let e = window(&ep, Path::new("ep.mcap"), 30, &cfg, 0).unwrap_err().to_string();
+    assert!(e.contains("ep.mcap") && e.contains("frame 30"), "{e}");
+}
+
+#[test]
+fn actionless_windows_have_no_valid_actions_and_batches_train() {
+    fast_alloc();
+    let cfg = Config::tiny();
+    let labeled = episode(24, true, &cfg.model);
+    let human = episode(24, false, &cfg.model);
+    let w = window(&human, Path::new("human.mcap"), 3, &cfg.model, 1).unwrap();
+    assert!(!w.labeled && w.proprio.is_none() && w.action_valid.iter().all(|&v| v == 0.0));
+    let windows = vec![window(&labeled, Path::new("robot.mcap"), 0, &cfg.model, 0).unwrap(), w];
+    let batch = collate(&windows, &cfg.model, &Device::Cpu).unwrap();
+    assert_eq!(batch.obs.has_proprio.to_vec1::<f32>().unwrap(), vec![1.0, 0.0]);
+    assert_eq!(batch.targets[&Modality::Rgb].dims(), &[2, 2, 3, cfg.model.image_height, cfg.model.image_width]);
+    let model = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let noise = TrainingNoise::sample(&cfg, 2, &mut rng, &Device::Cpu).unwrap();
+    let loss = training_loss(&model, &batch, &noise).unwrap();
+    assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
+}
+
+#[test]
+fn missing_track_grid_is_an_error_naming_the_file() {
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    let mut ep = episode(20, true, &cfg);
+    ep.meta.track_grids = vec![[12, 16]];
+    let e = window(&ep, Path::new("paper-grid.mcap"), 0, &cfg, 0).unwrap_err().to_string();
+    assert!(e.contains("paper-grid.mcap") && e.contains("4x4"), "{e}");
+}
+
+#[test]
+fn larger_recordings_are_resized_to_the_model_and_track_pixels_rescaled() {
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    let mut big = cfg.clone();
+    (big.image_height, big.image_width) = (2 * cfg.image_height, 4 * cfg.image_width);
+    let mut ep = episode(20, true, &big);
+    ep.meta.track_grids = vec![[cfg.grid_rows(), cfg.grid_cols()]];
+    let q = cfg.patches();
+    for f in &mut ep.frames {
+        f.dino = Some(vec![0.5; cfg.dino_dim * big.patches()]);
+        f.tracks = vec![(0..2 * q).flat_map(|_| [8.0, 8.0, 1.0]).collect()];
+    }
+    let w = window(&ep, Path::new("big.mcap"), 2, &cfg, 0).unwrap();
+    assert_eq!(w.obs[&Modality::Rgb].len(), 3 * cfg.image_height * cfg.image_width);
+    assert!(w.obs[&Modality::Depth].iter().all(|&d| (d - 2.0).abs() < 1e-5), "constant depth stays constant");
+    assert!(w.obs[&Modality::Dino].iter().all(|&d| (d - 0.5).abs() < 1e-5));
+    assert_eq!(w.obs[&Modality::Dino].len(), cfg.dino_dim * q);
+    let t = &w.targets[&Modality::Tracks];
+    assert_eq!((t[0], t[1], t[2]), (2.0, 4.0, 1.0), "dx / 4 and dy / 2 into the model's pixels");
+}
