@@ -49,6 +49,15 @@ enum DataCommand {
         /// An `.mcap` episode or a folder holding them.
         path: PathBuf,
     },
+    /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
+    /// episodes and write them as JSON.
+    Stats {
+        /// A folder of `.mcap` episodes (or one file).
+        path: PathBuf,
+        /// Output file (default: PATH/stats.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -124,6 +133,7 @@ pub fn run() -> Result<()> {
         Command::Sample(args) => sample(&args),
         Command::Bench(args) => bench(&args),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
+        Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
     }
 }
 
@@ -385,5 +395,27 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
         println!("  {task:<24} {episodes:>5} episodes {n:>8} frames");
     }
     println!("episodes: {} ({labeled} labeled, {actionless} actionless), frames: {frames}", files.len());
+    Ok(())
+}
+
+fn data_stats(path: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
+    let files = episode_files(path)?;
+    let stats = modar_core::stats::NormStats::compute(&files)?;
+    let out =
+        out.unwrap_or_else(|| if path.is_dir() { path.join("stats.json") } else { path.with_extension("stats.json") });
+    stats.save(&out)?;
+    let dims = |m: &Option<modar_core::stats::Moments>| {
+        m.as_ref().map_or("absent".to_string(), |m| format!("{} dims", m.mean.len()))
+    };
+    println!(
+        "{} episodes, {} frames: actions {}, proprio {}, depth {}, dino {}",
+        stats.episodes,
+        stats.frames,
+        dims(&stats.actions),
+        dims(&stats.proprio),
+        dims(&stats.depth),
+        dims(&stats.dino)
+    );
+    println!("wrote {}", out.display());
     Ok(())
 }

@@ -25,6 +25,7 @@ pub mod params;
 pub mod rope;
 pub mod sample;
 pub mod sequence;
+pub mod stats;
 pub mod stream;
 pub mod synthetic;
 pub mod tokens;

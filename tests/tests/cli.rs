@@ -127,6 +127,17 @@ fn data_inspect_summarises_episodes_and_names_bad_files() {
     assert!(ok, "{err}");
     assert!(out.contains("episodes: 3 (2 labeled, 1 actionless), frames: 18"), "{out}");
     assert!(out.lines().any(|l| l.contains("lift") && l.contains("2 episodes")), "{out}");
+    let (ok, out, err) = run_modar(&["data", "stats", dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("3 episodes, 18 frames: actions 14 dims, proprio 14 dims, depth absent, dino 2 dims"),
+        "{out}"
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["dino"]["mean"][0].as_f64(), Some(0.25));
+    assert_eq!(stats["dino"]["std"][1].as_f64(), Some(0.0));
+    assert_eq!(stats["actions"]["count"].as_u64(), Some(12), "only labeled frames have actions");
     std::fs::write(dir.join("zz-broken.mcap"), b"not an mcap").unwrap();
     let (ok, _, err) = run_modar(&["data", "inspect", dir.to_str().unwrap()]);
     assert!(!ok && err.contains("zz-broken.mcap") && !err.contains("panicked"), "{err}");
