@@ -13,6 +13,7 @@
 pub mod attention;
 pub mod cache;
 pub mod config;
+pub mod dataset;
 pub mod episode;
 pub mod error;
 pub mod fastmath;

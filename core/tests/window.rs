@@ -6,52 +6,11 @@ mod common;
 use std::path::Path;
 
 use candle_core::Device;
-use common::fast_alloc;
-use modar_core::episode::{CameraInfo, Episode, EpisodeMeta, FORMAT_VERSION, Frame};
+use common::{episode, fast_alloc};
 use modar_core::objective::{TrainingNoise, training_loss};
 use modar_core::window::{collate, window};
 use modar_core::{Config, Modality, Wam};
 use rand::SeedableRng;
-
-/// An episode whose every value encodes its frame index, at the tiny model's exact size.
-fn episode(n: usize, labeled: bool, cfg: &modar_core::config::ModelConfig) -> Episode {
-    let (h, w) = (cfg.image_height, cfg.image_width);
-    let q = cfg.patches();
-    let meta = EpisodeMeta {
-        format_version: FORMAT_VERSION,
-        task: "lift".into(),
-        labeled,
-        joint_names: (0..14).map(|i| format!("j{i}")).collect(),
-        control_rate_hz: 10.0,
-        camera: Some(CameraInfo {
-            width: w,
-            height: h,
-            fx: 50.0,
-            fy: 50.0,
-            cx: w as f64 / 2.0,
-            cy: h as f64 / 2.0,
-            world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
-        }),
-        has_rgb: true,
-        has_depth: true,
-        has_proprio: labeled,
-        dino_shape: Some([cfg.dino_dim, cfg.grid_rows(), cfg.grid_cols()]),
-        track_grids: vec![[cfg.grid_rows(), cfg.grid_cols()]],
-        track_offsets: cfg.future_times.clone(),
-        units: Default::default(),
-    };
-    let frames = (0..n)
-        .map(|i| Frame {
-            rgb: Some(vec![(i % 256) as u8; h * w * 3]),
-            depth: Some(vec![i as f32; h * w]),
-            proprio: labeled.then(|| vec![i as f32; 14]),
-            action: labeled.then(|| vec![100.0 + i as f32; 14]),
-            dino: Some(vec![-(i as f32); cfg.dino_dim * q]),
-            tracks: vec![(0..2 * q).flat_map(|k| [i as f32, k as f32, 1.0]).collect()],
-        })
-        .collect();
-    Episode { meta, frames }
-}
 
 #[test]
 fn targets_are_the_frames_at_each_future_time_and_actions_the_next_sixteen() {
