@@ -49,6 +49,33 @@ enum DataCommand {
         /// An `.mcap` episode or a folder holding them.
         path: PathBuf,
     },
+    /// Write generated episodes (noise images, smooth joint trajectories) in the episode
+    /// format: for exercising pipelines and benchmarks before real recordings exist.
+    Synth {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        /// Image size and grids follow this preset's model (tracks for its grid).
+        #[arg(long, default_value = "paper")]
+        preset: String,
+        /// Every other episode actionless (no proprio, no actions).
+        #[arg(long)]
+        mixed: bool,
+    },
+    /// Data-loading throughput: windows/s through the prefetching dataset.
+    Bench {
+        path: PathBuf,
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: u64,
+    },
     /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
     /// episodes and write them as JSON.
     Stats {
@@ -134,6 +161,10 @@ pub fn run() -> Result<()> {
         Command::Bench(args) => bench(&args),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
         Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
+        Command::Data(DataCommand::Synth { out, episodes, frames, preset, mixed }) => {
+            data_synth(&out, episodes, frames, &preset, mixed)
+        }
+        Command::Data(DataCommand::Bench { path, preset, batch, steps }) => data_bench(&path, &preset, batch, steps),
     }
 }
 
@@ -417,5 +448,80 @@ fn data_stats(path: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
         dims(&stats.dino)
     );
     println!("wrote {}", out.display());
+    Ok(())
+}
+
+fn data_synth(out: &std::path::Path, episodes: usize, frames: usize, preset: &str, mixed: bool) -> Result<()> {
+    use modar_core::episode::{CameraInfo, EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
+    let cfg = Config::preset(preset)?.model;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (h, w) = (cfg.image_height, cfg.image_width);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    use rand::Rng;
+    for e in 0..episodes {
+        let labeled = !(mixed && e % 2 == 1);
+        let meta = EpisodeMeta {
+            format_version: FORMAT_VERSION,
+            task: format!("synthetic_{}", e % 3),
+            labeled,
+            joint_names: (0..cfg.action_dim).map(|j| format!("joint_{j}")).collect(),
+            control_rate_hz: 20.0,
+            camera: Some(CameraInfo {
+                width: w,
+                height: h,
+                fx: w as f64,
+                fy: w as f64,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
+            }),
+            has_rgb: true,
+            has_depth: true,
+            has_proprio: labeled,
+            dino_shape: Some([cfg.dino_dim, cfg.grid_rows(), cfg.grid_cols()]),
+            track_grids: vec![[cfg.grid_rows(), cfg.grid_cols()]],
+            track_offsets: cfg.future_times.clone(),
+            units: [("/camera/depth", "m"), ("/robot/joint_positions", "rad"), ("/robot/action", "rad")]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect(),
+        };
+        let path = out.join(format!("episode_{e:04}.mcap"));
+        let mut writer = EpisodeWriter::create(&path, &meta)?;
+        for t in 0..frames {
+            let q: Vec<f32> = (0..cfg.action_dim).map(|j| ((t as f32) * 0.05 + j as f32).sin()).collect();
+            writer.write_frame(&Frame {
+                rgb: Some((0..h * w * 3).map(|_| rng.random::<u8>()).collect()),
+                depth: Some((0..h * w).map(|_| rng.random_range(0.3f32..2.0)).collect()),
+                proprio: labeled.then(|| q.clone()),
+                action: labeled.then_some(q),
+                dino: Some((0..cfg.dino_dim * cfg.patches()).map(|_| rng.random_range(-1f32..1.0)).collect()),
+                tracks: vec![(0..cfg.future_times.len() * cfg.patches()).flat_map(|_| [1.0, -1.0, 1.0]).collect()],
+            })?;
+        }
+        writer.finish()?;
+    }
+    println!("wrote {episodes} episodes of {frames} frames ({h}x{w}) to {}", out.display());
+    Ok(())
+}
+
+fn data_bench(path: &std::path::Path, preset: &str, batch: usize, steps: u64) -> Result<()> {
+    anyhow::ensure!(batch > 0 && steps > 0, "--batch and --steps must be at least 1");
+    let cfg = Config::preset(preset)?.model;
+    let t0 = Instant::now();
+    let ds = std::sync::Arc::new(modar_core::dataset::Dataset::open(path, &cfg)?);
+    let open_secs = t0.elapsed().as_secs_f64();
+    let (lab, act) = ds.pool_sizes();
+    let pre = modar_core::dataset::Prefetcher::spawn(ds.clone(), batch, 0, 0, 2);
+    let t = Instant::now();
+    for _ in 0..steps {
+        pre.next_batch()?;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "{} episodes indexed in {open_secs:.3} s ({lab} labeled + {act} actionless windows); {steps} batches of {batch}: {:.1} windows/s",
+        ds.episodes().len(),
+        (steps as f64 * batch as f64) / secs
+    );
     Ok(())
 }

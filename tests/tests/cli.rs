@@ -143,3 +143,22 @@ fn data_inspect_summarises_episodes_and_names_bad_files() {
     assert!(!ok && err.contains("zz-broken.mcap") && !err.contains("panicked"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn synthetic_episodes_feed_the_dataset_benchmark() {
+    let dir = std::env::temp_dir().join(format!("modar-synth-{}", std::process::id()));
+    let d = dir.to_str().unwrap();
+    let (ok, out, err) =
+        run_modar(&["data", "synth", "--out", d, "--episodes", "2", "--frames", "20", "--preset", "tiny", "--mixed"]);
+    assert!(ok && out.contains("wrote 2 episodes of 20 frames (56x56)"), "{out}{err}");
+    let (ok, out, err) = run_modar(&["data", "bench", d, "--preset", "tiny", "--batch", "4", "--steps", "3"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("(20 labeled + 20 actionless windows)") && out.contains("windows/s"), "{out}");
+    // Paper-grid tracks cannot feed a tiny model: the error names the file and the grid.
+    let (ok, out, _) =
+        run_modar(&["data", "synth", "--out", d, "--episodes", "1", "--frames", "20", "--preset", "paper"]);
+    assert!(ok, "{out}");
+    let (ok, _, err) = run_modar(&["data", "bench", d, "--preset", "tiny", "--batch", "2", "--steps", "2"]);
+    assert!(!ok && err.contains("episode_0000.mcap") && err.contains("4x4 grid"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
