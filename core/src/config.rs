@@ -236,7 +236,8 @@ impl Config {
     }
 
     /// The paper's structure (all streams, experts, masks) at a size that trains on a
-    /// 2-core CPU: 56x56 observation (4x4 patch grid), a 3x128 trunk, single-block experts.
+    /// 2-core CPU: 56x56 observation (4x4 patch grid), a 3x128 trunk, one-block experts
+    /// (two for actions) at widths 128 (dino, depth, rgb) and 64 (tracks, actions).
     pub fn tiny() -> Self {
         let mut cfg = Self::paper();
         cfg.preset = "tiny".into();

@@ -9,7 +9,7 @@ use candle_core::Tensor;
 
 use crate::config::ModelConfig;
 use crate::error::{ModarError, Result};
-use crate::stream::{Modality, Stream};
+use crate::stream::Modality;
 
 /// Shape of one future copy of `modality` in modality space, without batch and time:
 /// rgb [3,H,W], depth [1,H,W], dino [C,rows,cols], tracks [Q,3].
@@ -99,11 +99,6 @@ pub fn check_actions(cfg: &ModelConfig, name: &str, x: &Tensor) -> Result<usize>
         });
     }
     Ok(dims[0])
-}
-
-/// Token count of one stream copy (all future times).
-pub fn stream_tokens(cfg: &ModelConfig, stream: Stream) -> usize {
-    cfg.stream_tokens(stream)
 }
 
 /// Track query points: the patch centres, normalised to [-1, 1] as (x, y). `[Q, 2]`.

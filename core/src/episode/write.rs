@@ -71,7 +71,7 @@ impl EpisodeWriter {
             .profile("modar")
             .library(concat!("modar-core ", env!("CARGO_PKG_VERSION")));
         let mut mcap = opts.create(BufWriter::new(file)).map_err(|e| err(&tmp, None, None, e))?;
-        let json = serde_json_string(meta).map_err(|e| err(path, None, None, e))?;
+        let json = serde_json::to_string_pretty(meta).map_err(|e| err(path, None, None, e))?;
         let record = mcap::records::Metadata {
             name: METADATA_NAME.into(),
             metadata: BTreeMap::from([("episode".to_string(), json)]),
@@ -239,8 +239,4 @@ impl EpisodeWriter {
         self.finished = true;
         Ok(self.path.clone())
     }
-}
-
-fn serde_json_string(meta: &EpisodeMeta) -> std::result::Result<String, serde_json::Error> {
-    serde_json::to_string_pretty(meta)
 }
