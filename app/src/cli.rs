@@ -452,7 +452,7 @@ fn data_stats(path: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
 }
 
 fn data_synth(out: &std::path::Path, episodes: usize, frames: usize, preset: &str, mixed: bool) -> Result<()> {
-    use modar_core::episode::{CameraInfo, EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
+    use modar_core::episode::{CameraInfo, EpisodeMeta, EpisodeWriter, Frame};
     let cfg = Config::preset(preset)?.model;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (h, w) = (cfg.image_height, cfg.image_width);
@@ -460,32 +460,8 @@ fn data_synth(out: &std::path::Path, episodes: usize, frames: usize, preset: &st
     use rand::Rng;
     for e in 0..episodes {
         let labeled = !(mixed && e % 2 == 1);
-        let meta = EpisodeMeta {
-            format_version: FORMAT_VERSION,
-            task: format!("synthetic_{}", e % 3),
-            labeled,
-            joint_names: (0..cfg.action_dim).map(|j| format!("joint_{j}")).collect(),
-            control_rate_hz: 20.0,
-            camera: Some(CameraInfo {
-                width: w,
-                height: h,
-                fx: w as f64,
-                fy: w as f64,
-                cx: w as f64 / 2.0,
-                cy: h as f64 / 2.0,
-                world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
-            }),
-            has_rgb: true,
-            has_depth: true,
-            has_proprio: labeled,
-            dino_shape: Some([cfg.dino_dim, cfg.grid_rows(), cfg.grid_cols()]),
-            track_grids: vec![[cfg.grid_rows(), cfg.grid_cols()]],
-            track_offsets: cfg.future_times.clone(),
-            units: [("/camera/depth", "m"), ("/robot/joint_positions", "rad"), ("/robot/action", "rad")]
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect(),
-        };
+        let camera = CameraInfo::centred(w, h, w as f64);
+        let meta = EpisodeMeta::for_model(&format!("synthetic_{}", e % 3), labeled, &cfg, camera);
         let path = out.join(format!("episode_{e:04}.mcap"));
         let mut writer = EpisodeWriter::create(&path, &meta)?;
         for t in 0..frames {

@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};
-use modar_core::episode::{CameraInfo, Episode, EpisodeMeta, FORMAT_VERSION, Frame};
+use modar_core::episode::{CameraInfo, Episode, EpisodeMeta, Frame};
 
 // Same allocator setup as the `modar` binary (see app/src/main.rs): without it candle's
 // per-op buffers page-fault and the CPU tests run several times slower.
@@ -49,29 +49,8 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 pub fn episode(n: usize, labeled: bool, cfg: &modar_core::config::ModelConfig) -> Episode {
     let (h, w) = (cfg.image_height, cfg.image_width);
     let q = cfg.patches();
-    let meta = EpisodeMeta {
-        format_version: FORMAT_VERSION,
-        task: "lift".into(),
-        labeled,
-        joint_names: (0..14).map(|i| format!("j{i}")).collect(),
-        control_rate_hz: 10.0,
-        camera: Some(CameraInfo {
-            width: w,
-            height: h,
-            fx: 50.0,
-            fy: 50.0,
-            cx: w as f64 / 2.0,
-            cy: h as f64 / 2.0,
-            world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
-        }),
-        has_rgb: true,
-        has_depth: true,
-        has_proprio: labeled,
-        dino_shape: Some([cfg.dino_dim, cfg.grid_rows(), cfg.grid_cols()]),
-        track_grids: vec![[cfg.grid_rows(), cfg.grid_cols()]],
-        track_offsets: cfg.future_times.clone(),
-        units: Default::default(),
-    };
+    let mut meta = EpisodeMeta::for_model("lift", labeled, cfg, CameraInfo::centred(w, h, 50.0));
+    meta.control_rate_hz = 10.0;
     let frames = (0..n)
         .map(|i| Frame {
             rgb: Some(vec![(i % 256) as u8; h * w * 3]),

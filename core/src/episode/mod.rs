@@ -45,6 +45,22 @@ pub struct CameraInfo {
     pub world_from_camera: [f64; 16],
 }
 
+impl CameraInfo {
+    /// A camera at the world origin (identity pose) with focal length `focal_px` and the
+    /// principal point at the image centre.
+    pub fn centred(width: usize, height: usize, focal_px: f64) -> Self {
+        Self {
+            width,
+            height,
+            fx: focal_px,
+            fy: focal_px,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+            world_from_camera: [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.],
+        }
+    }
+}
+
 /// Everything about an episode that is not per frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -98,6 +114,30 @@ pub struct Episode {
 }
 
 impl EpisodeMeta {
+    /// Metadata for an episode carrying every input and target `model` uses, recorded at the
+    /// model's image size, DINO grid and track grid (proprio and actions when `labeled`).
+    pub fn for_model(task: &str, labeled: bool, model: &crate::config::ModelConfig, camera: CameraInfo) -> Self {
+        let grid = [model.grid_rows(), model.grid_cols()];
+        Self {
+            format_version: FORMAT_VERSION,
+            task: task.into(),
+            labeled,
+            joint_names: (0..model.action_dim).map(|j| format!("joint_{j}")).collect(),
+            control_rate_hz: 20.0,
+            camera: Some(camera),
+            has_rgb: true,
+            has_depth: true,
+            has_proprio: labeled,
+            dino_shape: Some([model.dino_dim, grid[0], grid[1]]),
+            track_grids: vec![grid],
+            track_offsets: model.future_times.clone(),
+            units: [(TOPIC_DEPTH, "m"), (TOPIC_PROPRIO, "rad"), (TOPIC_ACTION, "rad")]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect(),
+        }
+    }
+
     /// Topics this metadata says every frame carries.
     pub fn topics(&self) -> Vec<String> {
         let mut t = Vec::new();

@@ -133,6 +133,21 @@ impl EpisodeWriter {
         Timestamp { seconds: ns / 1_000_000_000, nanos: (ns % 1_000_000_000) as i32 }
     }
 
+    /// An encoded `foxglove.RawImage` of the camera's size for the current frame.
+    fn image(&self, encoding: &str, bytes_per_pixel: usize, data: Vec<u8>) -> Vec<u8> {
+        let (h, w) = self.meta.image_size().unwrap_or((0, 0));
+        RawImage {
+            timestamp: Some(self.timestamp()),
+            frame_id: "camera".into(),
+            width: w as u32,
+            height: h as u32,
+            encoding: encoding.into(),
+            step: (w * bytes_per_pixel) as u32,
+            data,
+        }
+        .encode_to_vec()
+    }
+
     fn tensor(shape: &[usize], values: &[f32]) -> Vec<u8> {
         TensorMsg { dtype: "f32".into(), shape: shape.iter().map(|&d| d as u32).collect(), data: f32_bytes(values) }
             .encode_to_vec()
@@ -149,16 +164,8 @@ impl EpisodeWriter {
         match (&frame.rgb, self.meta.has_rgb) {
             (Some(rgb), true) => {
                 self.check_len(TOPIC_RGB, rgb.len(), h * w * 3)?;
-                let msg = RawImage {
-                    timestamp: Some(self.timestamp()),
-                    frame_id: "camera".into(),
-                    width: w as u32,
-                    height: h as u32,
-                    encoding: "rgb8".into(),
-                    step: (w * 3) as u32,
-                    data: rgb.clone(),
-                };
-                self.put(TOPIC_RGB, &msg.encode_to_vec())?;
+                let msg = self.image("rgb8", 3, rgb.clone());
+                self.put(TOPIC_RGB, &msg)?;
             }
             (None, true) => return Err(missing(TOPIC_RGB)),
             (Some(_), false) => return Err(extra(TOPIC_RGB)),
@@ -167,16 +174,8 @@ impl EpisodeWriter {
         match (&frame.depth, self.meta.has_depth) {
             (Some(depth), true) => {
                 self.check_len(TOPIC_DEPTH, depth.len(), h * w)?;
-                let msg = RawImage {
-                    timestamp: Some(self.timestamp()),
-                    frame_id: "camera".into(),
-                    width: w as u32,
-                    height: h as u32,
-                    encoding: "32FC1".into(),
-                    step: (w * 4) as u32,
-                    data: f32_bytes(depth),
-                };
-                self.put(TOPIC_DEPTH, &msg.encode_to_vec())?;
+                let msg = self.image("32FC1", 4, f32_bytes(depth));
+                self.put(TOPIC_DEPTH, &msg)?;
             }
             (None, true) => return Err(missing(TOPIC_DEPTH)),
             (Some(_), false) => return Err(extra(TOPIC_DEPTH)),
