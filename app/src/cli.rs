@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use clap::{Args, Parser, Subcommand};
+use modar_core::checkpoint::{Checkpoint, WeightSet};
 use modar_core::objective::{TrainingNoise, training_loss};
 use modar_core::{Config, Formulation, Modality, Stream, Wam, synthetic};
 use rand::SeedableRng;
@@ -30,12 +31,15 @@ enum Command {
     /// Run the training objective on a generated batch: per-stream losses and timings;
     /// with --train-steps, AdamW steps on that fixed batch (the loss must fall).
     Loss(LossArgs),
-    /// One inference on a generated observation (random-init weights until checkpoints
-    /// exist): prints each stream's wall time and network evaluations.
+    /// One inference (a checkpoint's EMA weights, or random init for a preset) on an
+    /// episode frame or a generated observation: each stream's wall time and evaluations.
     Sample(SampleArgs),
     /// Inference latency: median over repetitions (after one warm-up) with and without
     /// the KV cache, on a generated observation at batch 1.
     Bench(BenchArgs),
+    /// Train a model on a folder of episodes with the paper's recipe (the config's
+    /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
+    Train(crate::train::TrainArgs),
     /// Demonstration episodes (MCAP files, see docs/data-format.md).
     #[command(subcommand)]
     Data(DataCommand),
@@ -109,19 +113,30 @@ struct SampleArgs {
     /// Seed of the initial noise (weights and observation use seed 0).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Observations sampled together.
+    /// Observations sampled together (generated observations only).
     #[arg(long, default_value_t = 1)]
     batch: usize,
+    /// Sample for a frame of this episode (`.mcap`) instead of a generated observation,
+    /// and report each stream's error against its ground truth.
+    #[arg(long)]
+    episode: Option<PathBuf>,
+    /// Frame of --episode.
+    #[arg(long, default_value_t = 0, requires = "episode")]
+    frame: usize,
     /// Recompute the observation and finished streams at every step instead of caching
     /// their keys and values (same result, slower; for checking and benchmarking).
     #[arg(long)]
     no_kv_cache: bool,
 }
 
-/// Which model: a preset or a TOML config, optionally overriding formulation and modalities.
+/// Which model: a checkpoint, a preset or a TOML config, optionally overriding
+/// formulation and modalities.
 #[derive(Debug, Args)]
 struct ModelArgs {
-    /// Built-in preset: paper or tiny.
+    /// A checkpoint from `modar train` (its config, EMA weights and statistics).
+    #[arg(long, conflicts_with_all = ["preset", "config"])]
+    checkpoint: Option<PathBuf>,
+    /// Built-in preset (random-init weights): paper or tiny.
     #[arg(long, default_value = "paper", conflicts_with = "config")]
     preset: String,
     /// A TOML config file (keys not given take the file's `preset`, default paper).
@@ -159,6 +174,7 @@ pub fn run() -> Result<()> {
         Command::Loss(args) => loss(&args),
         Command::Sample(args) => sample(&args),
         Command::Bench(args) => bench(&args),
+        Command::Train(args) => crate::train::train(&args),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
         Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
         Command::Data(DataCommand::Synth { out, episodes, frames, preset, mixed }) => {
@@ -168,11 +184,28 @@ pub fn run() -> Result<()> {
     }
 }
 
+/// A model and its task names: from --checkpoint (EMA weights), else random-init (seed 0).
+fn load_model(args: &ModelArgs) -> Result<(Wam, Vec<String>)> {
+    let dev = Device::Cpu;
+    match &args.checkpoint {
+        Some(path) => {
+            let ckpt = Checkpoint::load(path)?;
+            let cfg = overrides(ckpt.config.clone(), args)?;
+            Ok((ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?, ckpt.tasks.clone()))
+        }
+        None => Ok((Wam::new(&load_config(args)?, 0, &dev)?, Vec::new())),
+    }
+}
+
 fn load_config(args: &ModelArgs) -> Result<Config> {
-    let mut cfg = match &args.config {
+    let cfg = match &args.config {
         Some(path) => Config::from_toml_file(path)?,
         None => Config::preset(&args.preset)?,
     };
+    overrides(cfg, args)
+}
+
+fn overrides(mut cfg: Config, args: &ModelArgs) -> Result<Config> {
     if let Some(list) = &args.modalities {
         cfg = cfg.with_modalities(Modality::parse_list(list)?).context("--modalities")?;
     }
@@ -184,9 +217,28 @@ fn load_config(args: &ModelArgs) -> Result<Config> {
 }
 
 fn info(args: &ModelArgs) -> Result<()> {
-    let cfg = load_config(args)?;
-    let model = Wam::new(&cfg, 0, &Device::Cpu)?;
+    let (model, tasks) = load_model(args)?;
+    let cfg = model.config().clone();
     let m = &cfg.model;
+    if let Some(path) = &args.checkpoint {
+        let ckpt = Checkpoint::load(path)?;
+        let s = &ckpt.state;
+        println!("checkpoint: {}", path.display());
+        println!(
+            "  step {}, {} samples seen, {:.0} s of training, best validation loss {}",
+            s.step,
+            s.samples_seen,
+            s.train_secs,
+            s.best_val_loss.map_or("n/a".to_string(), |b| format!("{b:.4}"))
+        );
+        println!("  tasks: {}", tasks.join(", "));
+        println!(
+            "  contents: weights{}{}, statistics {}",
+            if ckpt.ema.is_some() { " + EMA" } else { "" },
+            if ckpt.adam.is_some() { " + AdamW moments" } else { "" },
+            if ckpt.stats.is_some() { "yes" } else { "no" }
+        );
+    }
     println!("preset: {}", cfg.preset);
     println!("formulation: {}", cfg.objective.formulation.name());
     println!(
@@ -305,10 +357,17 @@ impl modar_core::sample::DenoiseObserver for PhaseTimer {
 
 fn sample(args: &SampleArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
-    let cfg = load_config(&args.model)?;
+    let (model, tasks) = load_model(&args.model)?;
+    let cfg = model.config().clone();
     let dev = Device::Cpu;
-    let model = Wam::new(&cfg, 0, &dev)?;
-    let obs = synthetic::batch(&cfg, args.batch, 1, &dev)?.obs;
+    let batch = match &args.episode {
+        Some(path) => {
+            anyhow::ensure!(args.batch == 1, "--batch applies to generated observations, not --episode");
+            modar_core::dataset::episode_batch(path, args.frame, &cfg.model, &tasks, &dev)?
+        }
+        None => synthetic::batch(&cfg, args.batch, 1, &dev)?,
+    };
+    let obs = batch.obs.clone();
     let mut opts = modar_core::sample::SampleOptions::from_config(&model, args.seed);
     if let Some(steps) = args.steps {
         opts.steps_per_stream = steps;
@@ -332,14 +391,20 @@ fn sample(args: &SampleArgs) -> Result<()> {
     }
     println!("network evaluations: {}", out.evaluations);
     println!("total: {total:.3} s");
+    if args.episode.is_some() {
+        println!("error against the episode's ground truth:");
+        for (s, e) in modar_core::eval::stream_errors(&out.streams, &batch)? {
+            println!("  {:<8} {:>10.4}  {}", s.name(), e.value, e.metric);
+        }
+    }
     Ok(())
 }
 
 fn bench(args: &BenchArgs) -> Result<()> {
     anyhow::ensure!(args.reps > 0, "--reps must be at least 1");
-    let cfg = load_config(&args.model)?;
+    let (model, _) = load_model(&args.model)?;
+    let cfg = model.config().clone();
     let dev = Device::Cpu;
-    let model = Wam::new(&cfg, 0, &dev)?;
     let obs = synthetic::batch(&cfg, 1, 1, &dev)?.obs;
     println!(
         "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, {} threads, mkl {}",

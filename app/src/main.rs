@@ -1,6 +1,7 @@
 //! `modar`: the ModAR Workbench command-line tool.
 
 mod cli;
+mod train;
 
 // Links Intel MKL's static libraries when built with `--features mkl`.
 #[cfg(feature = "mkl")]
@@ -37,7 +38,18 @@ fn tune_thread_pools() {
     }
 }
 
+/// Dies quietly on a closed pipe (`modar info | head`) as command-line tools do, instead
+/// of Rust's default of ignoring SIGPIPE and panicking in `println!`.
+#[allow(unsafe_code)]
+fn default_sigpipe() {
+    // SAFETY: restoring the default disposition of one signal, before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    default_sigpipe();
     tune_thread_pools();
     keep_freed_pages();
     match cli::run() {

@@ -140,6 +140,69 @@ pub struct SamplingConfig {
     pub context_tau: f64,
 }
 
+/// The optimisation recipe (defaults: the paper's, DESIGN.md "Optimiser").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Samples per step, split into equal labeled and actionless halves.
+    pub batch_size: usize,
+    /// AdamW peak learning rate.
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Decoupled weight decay, applied to matrices (rank >= 2) only.
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (0 = off).
+    pub grad_clip: f64,
+    /// Linear learning-rate warmup over this many samples, then constant.
+    pub warmup_samples: u64,
+    /// EMA decay of the weights used for sampling.
+    pub ema_decay: f64,
+    /// Ramp the EMA decay as min(decay, (1 + n) / (10 + n)) so a short run's EMA is not
+    /// dominated by the random initialisation.
+    pub ema_warmup: bool,
+    /// Seed of weights, data order and noise.
+    pub seed: u64,
+    /// Fraction of each task's episodes held out for validation (at least one when a task
+    /// has two or more episodes; 0 = none).
+    pub val_fraction: f64,
+    /// Validation every this many steps (0 = only at checkpoints).
+    pub val_every_steps: u64,
+    /// Batches per validation.
+    pub val_batches: usize,
+    /// Checkpoint every this many steps (0 = by wall time only).
+    pub checkpoint_every_steps: u64,
+    /// Checkpoint every this many seconds of wall time (0 = by steps only).
+    pub checkpoint_every_secs: f64,
+    /// Periodic checkpoints kept on disk (the best one by validation loss is kept too).
+    pub keep_last: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 48,
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 0.1,
+            grad_clip: 1.0,
+            warmup_samples: 48_000,
+            ema_decay: 0.999,
+            ema_warmup: true,
+            seed: 0,
+            val_fraction: 0.1,
+            val_every_steps: 500,
+            val_batches: 4,
+            checkpoint_every_steps: 0,
+            checkpoint_every_secs: 300.0,
+            keep_last: 3,
+        }
+    }
+}
+
 /// Everything that defines a model and how it is trained and sampled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -149,6 +212,7 @@ pub struct Config {
     pub model: ModelConfig,
     pub objective: ObjectiveConfig,
     pub sampling: SamplingConfig,
+    pub train: TrainConfig,
 }
 
 fn expert(blocks: usize, width: usize) -> ExpertConfig {
@@ -232,6 +296,7 @@ impl Config {
             model: ModelConfig::default(),
             objective: ObjectiveConfig::default(),
             sampling: SamplingConfig::default(),
+            train: TrainConfig::default(),
         }
     }
 
@@ -255,6 +320,13 @@ impl Config {
             rgb: expert(1, 128),
             actions: expert(2, 64),
         };
+        // A CPU-sized recipe: smaller batches, a shorter warmup and a higher peak rate
+        // (docs/architecture.md); everything else is the paper's.
+        let t = &mut cfg.train;
+        t.batch_size = 16;
+        t.lr = 3e-4;
+        t.warmup_samples = 3_200;
+        t.val_every_steps = 200;
         cfg
     }
 
@@ -396,6 +468,40 @@ impl Config {
                     format!("needs a finite mu and sigma > 0, got mu={} sigma={}", d.mu, d.sigma),
                 ));
             }
+        }
+        let t = &self.train;
+        if t.batch_size == 0 {
+            return Err(ModarError::config("train.batch_size", "must be at least 1"));
+        }
+        let unit = [("train.beta1", t.beta1), ("train.beta2", t.beta2), ("train.ema_decay", t.ema_decay)];
+        for (field, v) in unit {
+            if !(0.0..1.0).contains(&v) {
+                return Err(ModarError::config(field, format!("{v} must be in [0, 1)")));
+            }
+        }
+        let non_negative = [
+            ("train.lr", t.lr),
+            ("train.eps", t.eps),
+            ("train.weight_decay", t.weight_decay),
+            ("train.grad_clip", t.grad_clip),
+            ("train.checkpoint_every_secs", t.checkpoint_every_secs),
+        ];
+        for (field, v) in non_negative {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(ModarError::config(field, format!("{v} must be finite and >= 0")));
+            }
+        }
+        if !(0.0..1.0).contains(&t.val_fraction) {
+            return Err(ModarError::config("train.val_fraction", format!("{} must be in [0, 1)", t.val_fraction)));
+        }
+        if t.checkpoint_every_steps == 0 && t.checkpoint_every_secs == 0.0 {
+            return Err(ModarError::config(
+                "train.checkpoint_every_steps",
+                "checkpoint_every_steps and checkpoint_every_secs cannot both be 0",
+            ));
+        }
+        if t.keep_last == 0 {
+            return Err(ModarError::config("train.keep_last", "must keep at least 1 checkpoint"));
         }
         if !(0.0..=1.0).contains(&self.sampling.context_tau) {
             return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));

@@ -65,27 +65,51 @@ fn index_episode(path: &Path) -> Result<EpisodeEntry> {
     Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames })
 }
 
+/// Indexes every `.mcap` file in `dir` (sorted by name) from the MCAP summaries.
+pub fn index_dir(dir: &Path) -> Result<Vec<EpisodeEntry>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| bad(dir, e))?;
+    let mut files: Vec<PathBuf> = Vec::new();
+    for entry in entries {
+        let p = entry.map_err(|e| bad(dir, e))?.path();
+        if p.extension().is_some_and(|e| e == "mcap") {
+            files.push(p);
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(bad(dir, "no .mcap episode files"));
+    }
+    files.iter().map(|f| index_episode(f)).collect()
+}
+
+/// Sorted, distinct task names of `entries`.
+pub fn task_names(entries: &[EpisodeEntry]) -> Vec<String> {
+    let mut tasks: Vec<String> = entries.iter().map(|e| e.task.clone()).collect();
+    tasks.sort();
+    tasks.dedup();
+    tasks
+}
+
 impl Dataset {
-    /// Indexes every `.mcap` file in `dir` for a model of shape `cfg`.
+    /// Indexes every `.mcap` file in `dir` for a model of shape `cfg`; task ids follow the
+    /// sorted task names.
     pub fn open(dir: &Path, cfg: &ModelConfig) -> Result<Self> {
-        let entries = std::fs::read_dir(dir).map_err(|e| bad(dir, e))?;
-        let mut files: Vec<PathBuf> = Vec::new();
-        for entry in entries {
-            let p = entry.map_err(|e| bad(dir, e))?.path();
-            if p.extension().is_some_and(|e| e == "mcap") {
-                files.push(p);
-            }
-        }
-        files.sort();
-        if files.is_empty() {
-            return Err(bad(dir, "no .mcap episode files"));
-        }
-        let episodes = files.iter().map(|f| index_episode(f)).collect::<Result<Vec<_>>>()?;
-        let mut tasks: Vec<String> = episodes.iter().map(|e| e.task.clone()).collect();
-        tasks.sort();
-        tasks.dedup();
+        let entries = index_dir(dir)?;
+        let tasks = task_names(&entries);
+        Self::from_entries(entries, tasks, cfg)
+    }
+
+    /// A dataset of the given episodes with the task list `tasks` (a task's id is its
+    /// index), e.g. a training/validation split sharing one list.
+    pub fn from_entries(episodes: Vec<EpisodeEntry>, tasks: Vec<String>, cfg: &ModelConfig) -> Result<Self> {
         if tasks.len() > cfg.n_tasks {
-            return Err(bad(dir, format!("{} tasks but the model has {} task embeddings", tasks.len(), cfg.n_tasks)));
+            let dir = episodes.first().map(|e| e.path.clone()).unwrap_or_default();
+            return Err(bad(&dir, format!("{} tasks but the model has {} task embeddings", tasks.len(), cfg.n_tasks)));
+        }
+        for e in &episodes {
+            if !tasks.contains(&e.task) {
+                return Err(bad(&e.path, format!("task `{}` is not one of the model's tasks {tasks:?}", e.task)));
+            }
         }
         let (mut labeled, mut actionless) = (Vec::new(), Vec::new());
         for (i, e) in episodes.iter().enumerate() {
@@ -208,4 +232,21 @@ impl Prefetcher {
     pub fn next_batch(&self) -> Result<Batch> {
         self.rx.recv().map_err(|_| ModarError::Batch("the data worker stopped".into()))?
     }
+}
+
+/// The one-window batch of frame `t` of the episode at `path`, its task looked up in
+/// `tasks` (a checkpoint's list; an empty list means task 0).
+pub fn episode_batch(path: &Path, t: usize, cfg: &ModelConfig, tasks: &[String], device: &Device) -> Result<Batch> {
+    let ep = read_episode(path)?;
+    let task = if tasks.is_empty() {
+        0
+    } else {
+        tasks.iter().position(|n| *n == ep.meta.task).ok_or_else(|| {
+            bad(path, format!("task `{}` is not one the model was trained on ({})", ep.meta.task, tasks.join(", ")))
+        })? as u32
+    };
+    if t >= ep.frames.len() {
+        return Err(bad(path, format!("frame {t} is past the episode's end ({} frames)", ep.frames.len())));
+    }
+    collate(&[window(&ep, path, t, cfg, task)?], cfg, device)
 }

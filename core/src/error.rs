@@ -23,6 +23,12 @@ pub enum ModarError {
     /// An episode file is unreadable or inconsistent.
     #[error("{path}: {location}{reason}")]
     Episode { path: PathBuf, location: crate::episode::Location, reason: String },
+    /// A checkpoint file is unreadable, incomplete or does not fit the model.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
+    /// Training produced a non-finite loss or gradient; nothing was updated or saved.
+    #[error("training stopped at step {step}: {what} is not finite ({value}); the weights were not updated")]
+    NonFinite { step: u64, what: String, value: f64 },
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -12,15 +12,18 @@
 
 pub mod attention;
 pub mod cache;
+pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod episode;
 pub mod error;
+pub mod eval;
 pub mod fastmath;
 pub mod formulation;
 pub mod gelu;
 pub mod layers;
 pub mod model;
+pub mod normalize;
 pub mod objective;
 pub mod params;
 pub mod rope;
@@ -30,6 +33,7 @@ pub mod stats;
 pub mod stream;
 pub mod synthetic;
 pub mod tokens;
+pub mod train;
 pub mod window;
 
 pub use config::Config;

@@ -12,8 +12,10 @@ use crate::cache::KvCache;
 use crate::config::{Config, ModelConfig};
 use crate::error::{ModarError, Result};
 use crate::layers::{Block, FinalLayer, Linear, SegmentCond, TimestepEmbedder, linear};
+use crate::normalize::Normalizer;
 use crate::params::Params;
 use crate::rope::{Position, RopeTables};
+use crate::stats::NormStats;
 use crate::stream::{Modality, Stream};
 use crate::tokens;
 
@@ -62,6 +64,7 @@ pub struct Wam {
     experts: BTreeMap<Stream, Expert>,
     rope_obs: RopeTables,
     rope_stream: BTreeMap<Stream, RopeTables>,
+    norm: Normalizer,
 }
 
 fn grid_positions(cfg: &ModelConfig, time: f32) -> Vec<Position> {
@@ -77,16 +80,28 @@ fn grid_positions(cfg: &ModelConfig, time: f32) -> Vec<Position> {
 impl Wam {
     /// Builds the network for `cfg` with weights drawn deterministically from `seed`.
     pub fn new(cfg: &Config, seed: u64, device: &Device) -> Result<Self> {
-        Self::build(cfg, Params::new(seed), device)
+        let norm = Normalizer::new(&cfg.model, None, device)?;
+        Self::build(cfg, Params::new(seed), norm, device)
+    }
+
+    /// Uses normalisation statistics of the training data (see [`crate::normalize`]).
+    pub fn set_stats(&mut self, stats: Option<&NormStats>) -> Result<()> {
+        self.norm = Normalizer::new(&self.cfg.model, stats, &self.device)?;
+        Ok(())
+    }
+
+    /// The map between modality space and the network's token space.
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.norm
     }
 
     /// The same network over detached weights, for sampling: no autograd graph is
     /// recorded and layers use candle's fused (forward-only) kernels.
     pub fn inference(&self) -> Result<Self> {
-        Self::build(&self.cfg, self.params.frozen(), &self.device)
+        Self::build(&self.cfg, self.params.frozen(), self.norm.clone(), &self.device)
     }
 
-    fn build(cfg: &Config, params: Params, device: &Device) -> Result<Self> {
+    fn build(cfg: &Config, params: Params, norm: Normalizer, device: &Device) -> Result<Self> {
         cfg.validate()?;
         let vb = params.var_builder(device);
         let m = &cfg.model;
@@ -164,6 +179,7 @@ impl Wam {
             experts,
             rope_obs,
             rope_stream,
+            norm,
         })
     }
 
@@ -210,7 +226,7 @@ impl Wam {
             });
         }
         let has = obs.has_proprio.to_dtype(DType::F32)?.reshape((b, 1))?;
-        let q = self.proprio.forward(&obs.proprio)?;
+        let q = self.proprio.forward(&self.norm.normalize_proprio(&obs.proprio)?)?;
         let null = self.null_proprio.unsqueeze(0)?;
         let proprio = (q.broadcast_mul(&has)? + null.broadcast_mul(&(1.0 - &has)?)?)?;
         let task = obs.task.to_dtype(DType::U32)?;
@@ -260,7 +276,8 @@ impl Wam {
                     frames.dim(0)?
                 )));
             }
-            parts.push(self.embed(Stream::Modality(modality), &tokens::to_tokens(m, modality, &frames)?)?);
+            let s = Stream::Modality(modality);
+            parts.push(self.embed(s, &self.norm.normalize(s, &tokens::to_tokens(m, modality, &frames)?)?)?);
         }
         if let Some((lin, grid)) = &self.track_query {
             let q = lin.forward(grid)?.broadcast_add(&self.modality_emb[&Stream::Modality(Modality::Tracks)])?;

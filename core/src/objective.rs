@@ -152,7 +152,12 @@ pub fn training_forward(model: &Wam, batch: &Batch, noise: &TrainingNoise) -> Re
     let cfg = model.config();
     let formulation = cfg.objective.formulation;
     let order = cfg.modalities();
-    let target = batch.target_tokens(cfg)?;
+    let norm = model.normalizer();
+    let target = batch
+        .target_tokens(cfg)?
+        .into_iter()
+        .map(|(s, t)| Ok((s, norm.normalize(s, &t)?)))
+        .collect::<Result<BTreeMap<_, _>>>()?;
     let b = batch.batch_size()?;
     let device = model.device();
     let base = model.base_condition(&batch.obs)?;

@@ -112,11 +112,12 @@ pub struct Sample {
     pub evaluations: usize,
 }
 
-/// Converts a stream's tokens to modality space.
+/// Converts a stream's network-space tokens to modality space (physical units).
 pub fn untokenize(model: &Wam, stream: Stream, x: &Tensor) -> Result<Tensor> {
+    let x = model.normalizer().denormalize(stream, x)?;
     match stream {
-        Stream::Modality(m) => tokens::from_tokens(&model.config().model, m, x),
-        Stream::Actions => Ok(x.clone()),
+        Stream::Modality(m) => tokens::from_tokens(&model.config().model, m, &x),
+        Stream::Actions => Ok(x),
     }
 }
 

@@ -63,3 +63,28 @@ pub fn episode(n: usize, labeled: bool, cfg: &modar_core::config::ModelConfig) -
         .collect();
     Episode { meta, frames }
 }
+
+/// Writes `episode(n, labeled)` files with the given tasks into a fresh folder.
+pub fn write_folder(dir: &std::path::Path, cfg: &modar_core::config::ModelConfig, spec: &[(usize, bool, &str)]) {
+    std::fs::remove_dir_all(dir).ok();
+    std::fs::create_dir_all(dir).unwrap();
+    for (i, &(n, labeled, task)) in spec.iter().enumerate() {
+        let mut ep = episode(n, labeled, cfg);
+        ep.meta.task = task.into();
+        let mut w = modar_core::episode::EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &ep.meta).unwrap();
+        for f in &ep.frames {
+            w.write_frame(f).unwrap();
+        }
+        w.finish().unwrap();
+    }
+}
+
+/// The tiny preset cut down to one trunk block at width 64: the same streams and masks,
+/// fast enough for training-loop tests.
+pub fn micro() -> modar_core::Config {
+    let text = "preset = \"tiny\"\n[model]\nwidth = 64\nheads = 1\ndepth = 1\n\
+        [model.experts]\ntracks = { blocks = 1, width = 64 }\ndino = { blocks = 1, width = 64 }\n\
+        depth = { blocks = 1, width = 64 }\nrgb = { blocks = 1, width = 64 }\nactions = { blocks = 1, width = 64 }\n\
+        [train]\nbatch_size = 4\nwarmup_samples = 8\nlr = 1e-3\n";
+    modar_core::Config::from_toml_str(text).unwrap()
+}

@@ -6,26 +6,13 @@ mod common;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use common::{episode, fast_alloc};
+use common::{fast_alloc, write_folder};
 use modar_core::Config;
 use modar_core::dataset::{Dataset, Prefetcher};
-use modar_core::episode::EpisodeWriter;
 
 fn folder(name: &str) -> PathBuf {
-    let cfg = Config::tiny().model;
     let dir = std::env::temp_dir().join(format!("modar-dataset-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    for (i, (n, labeled, task)) in
-        [(20, true, "lift"), (30, true, "stack"), (25, false, "lift")].into_iter().enumerate()
-    {
-        let mut ep = episode(n, labeled, &cfg);
-        ep.meta.task = task.into();
-        let mut w = EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &ep.meta).unwrap();
-        for f in &ep.frames {
-            w.write_frame(f).unwrap();
-        }
-        w.finish().unwrap();
-    }
+    write_folder(&dir, &Config::tiny().model, &[(20, true, "lift"), (30, true, "stack"), (25, false, "lift")]);
     dir
 }
 

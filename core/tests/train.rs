@@ -1,0 +1,167 @@
+//! The training recipe: exact resume, guards, checkpoints that refuse the wrong model,
+//! and a loss that falls.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use common::{fast_alloc, max_abs_diff, micro, write_folder};
+use modar_core::checkpoint::{Checkpoint, TensorSet, WeightSet};
+use modar_core::dataset::Dataset;
+use modar_core::sample::{NoObserver, SampleOptions, sample};
+use modar_core::stats::NormStats;
+use modar_core::train::Trainer;
+use modar_core::{Config, ModarError, Stream};
+
+fn data(name: &str, cfg: &Config) -> (PathBuf, Dataset, NormStats) {
+    let dir = std::env::temp_dir().join(format!("modar-train-{}-{name}", std::process::id()));
+    write_folder(&dir, &cfg.model, &[(30, true, "lift"), (24, true, "stack"), (30, false, "lift")]);
+    let ds = Dataset::open(&dir, &cfg.model).unwrap();
+    let files: Vec<PathBuf> = ds.episodes().iter().map(|e| e.path.clone()).collect();
+    let stats = NormStats::compute(&files).unwrap();
+    (dir, ds, stats)
+}
+
+/// Losses of steps `from..to`.
+fn run(trainer: &mut Trainer, ds: &Dataset, from: u64, to: u64) -> Vec<f32> {
+    let t = trainer.config().train.clone();
+    (from..to)
+        .map(|step| {
+            assert_eq!(trainer.state().step, step);
+            let batch = ds.batch(t.batch_size, t.seed, step, &Device::Cpu).unwrap();
+            trainer.step(&batch).unwrap().loss
+        })
+        .collect()
+}
+
+fn assert_sets_equal(a: &TensorSet, b: &TensorSet, what: &str) {
+    assert_eq!(a.len(), b.len());
+    for (name, x) in a {
+        assert_eq!(max_abs_diff(x, &b[name]), 0.0, "{what}/{name} differs");
+    }
+}
+
+#[test]
+fn resume_from_a_checkpoint_is_exact() {
+    fast_alloc();
+    let cfg = micro();
+    let (dir, ds, stats) = data("resume", &cfg);
+    let tasks = ds.tasks().to_vec();
+    let mut straight = Trainer::new(&cfg, Some(stats.clone()), tasks.clone(), &Device::Cpu).unwrap();
+    let init = straight.checkpoint().unwrap();
+    let all = run(&mut straight, &ds, 0, 5);
+
+    let mut first = Trainer::new(&cfg, Some(stats), tasks, &Device::Cpu).unwrap();
+    let mut losses = run(&mut first, &ds, 0, 3);
+    let path = dir.join("step-3.safetensors");
+    first.checkpoint().unwrap().save(&path).unwrap();
+    drop(first);
+    let ckpt = Checkpoint::load(&path).unwrap();
+    assert_eq!(ckpt.state.step, 3);
+    let mut resumed = Trainer::resume(&ckpt, None, &path, &Device::Cpu).unwrap();
+    losses.extend(run(&mut resumed, &ds, 3, 5));
+    assert_eq!(losses, all, "the resumed run's losses differ");
+
+    let (a, b) = (straight.checkpoint().unwrap(), resumed.checkpoint().unwrap());
+    assert_sets_equal(&a.weights, &b.weights, "weights");
+    assert_sets_equal(a.ema.as_ref().unwrap(), b.ema.as_ref().unwrap(), "ema");
+    assert_sets_equal(&a.adam.as_ref().unwrap().1, &b.adam.as_ref().unwrap().1, "adam_v");
+    assert_eq!(a.state.adam_step, 5);
+    // Not vacuous: five steps moved the weights, and the EMA lags behind them.
+    let moved: f32 = a.weights.iter().map(|(n, w)| max_abs_diff(w, &init.weights[n])).fold(0.0, f32::max);
+    assert!(moved > 1e-4, "{moved}");
+    let lag: f32 = a.weights.iter().map(|(n, w)| max_abs_diff(w, &a.ema.as_ref().unwrap()[n])).fold(0.0, f32::max);
+    assert!(lag > 0.0);
+}
+
+#[test]
+fn a_non_finite_loss_stops_without_touching_the_weights() {
+    fast_alloc();
+    let cfg = micro();
+    let (_, ds, stats) = data("nan", &cfg);
+    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    run(&mut trainer, &ds, 0, 1);
+    let before = trainer.checkpoint().unwrap();
+    let mut batch = ds.batch(4, 0, 1, &Device::Cpu).unwrap();
+    batch.actions = (batch.actions.ones_like().unwrap() * f64::NAN).unwrap();
+    let e = trainer.step(&batch).unwrap_err();
+    assert!(matches!(e, ModarError::NonFinite { step: 2, .. }), "{e}");
+    assert!(e.to_string().contains("not finite"), "{e}");
+    let after = trainer.checkpoint().unwrap();
+    assert_eq!(after.state.step, 1);
+    assert_sets_equal(&before.weights, &after.weights, "weights");
+    assert_sets_equal(before.ema.as_ref().unwrap(), after.ema.as_ref().unwrap(), "ema");
+}
+
+#[test]
+fn a_checkpoint_of_another_shape_or_a_broken_file_is_refused_by_name() {
+    fast_alloc();
+    let cfg = micro();
+    let trainer = Trainer::new(&cfg, None, vec!["lift".into()], &Device::Cpu).unwrap();
+    let dir = std::env::temp_dir().join(format!("modar-train-{}-shape", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("micro.safetensors");
+    trainer.checkpoint().unwrap().save(&path).unwrap();
+    let ckpt = Checkpoint::load(&path).unwrap();
+    let e = Trainer::resume(&ckpt, Some(&Config::tiny()), &path, &Device::Cpu).unwrap_err().to_string();
+    assert!(e.contains("micro.safetensors") && e.contains("has shape [") && e.contains("in the model"), "{e}");
+    assert!(e.contains("weights/"), "names the tensor: {e}");
+
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Checkpoint::load(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.safetensors") && e.contains("not a safetensors file"), "{e}");
+    let e = Checkpoint::load(Path::new("/nonexistent/x.safetensors")).unwrap_err().to_string();
+    assert!(e.contains("/nonexistent/x.safetensors"), "{e}");
+}
+
+#[test]
+fn an_inference_export_samples_like_the_ema_model() {
+    fast_alloc();
+    let cfg = micro();
+    let (dir, ds, stats) = data("export", &cfg);
+    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    run(&mut trainer, &ds, 0, 2);
+    let path = dir.join("export.safetensors");
+    let full = trainer.checkpoint().unwrap();
+    full.for_inference().save(&path).unwrap();
+    let export = Checkpoint::load(&path).unwrap();
+    assert!(export.ema.is_none() && export.adam.is_none());
+    assert!(export.stats.is_some());
+    let model = export.model(WeightSet::Ema, &path, &Device::Cpu).unwrap();
+    let obs = ds.batch(2, 0, 0, &Device::Cpu).unwrap().obs;
+    let opts = SampleOptions::from_config(&model, 3);
+    let a = sample(&model, &obs, opts, &mut NoObserver).unwrap();
+    let b = sample(trainer.ema_model(), &obs, opts, &mut NoObserver).unwrap();
+    for (s, x) in &a.streams {
+        assert_eq!(max_abs_diff(x, &b.streams[s]), 0.0, "{s}");
+    }
+    // and the raw weights give a different model
+    let raw = full.model(WeightSet::Raw, &path, &Device::Cpu).unwrap();
+    let c = sample(&raw, &obs, opts, &mut NoObserver).unwrap();
+    assert!(max_abs_diff(&c.streams[&Stream::Actions], &a.streams[&Stream::Actions]) > 0.0);
+}
+
+#[test]
+fn per_stream_losses_fall_on_learnable_episodes() {
+    fast_alloc();
+    let cfg = micro();
+    let (_, ds, stats) = data("falls", &cfg);
+    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    let t = trainer.config().train.clone();
+    let mut per_stream: Vec<std::collections::BTreeMap<Stream, f32>> = Vec::new();
+    for step in 0..60 {
+        let batch = ds.batch(t.batch_size, t.seed, step, &Device::Cpu).unwrap();
+        per_stream.push(trainer.step(&batch).unwrap().per_stream);
+    }
+    let mean = |range: std::ops::Range<usize>, s: Stream| {
+        per_stream[range.clone()].iter().map(|p| p[&s]).sum::<f32>() / range.len() as f32
+    };
+    for s in cfg.streams() {
+        let (early, late) = (mean(0..10, s), mean(50..60, s));
+        assert!(late < 0.7 * early, "{s}: {early} -> {late}");
+    }
+}

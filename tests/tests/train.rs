@@ -1,0 +1,191 @@
+//! `modar train` end to end: resume gives the uninterrupted run's numbers, and `kill -9`
+//! never leaves a partial checkpoint.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use modar_core::checkpoint::Checkpoint;
+use modar_tests::{modar_bin, run_modar};
+
+/// A scratch folder with synthetic tiny-size episodes and a one-block config.
+fn setup(name: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("modar-cli-train-{}-{name}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("data");
+    let (ok, _, err) = run_modar(&[
+        "data",
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--episodes",
+        "4",
+        "--frames",
+        "30",
+        "--preset",
+        "tiny",
+        "--mixed",
+    ]);
+    assert!(ok, "{err}");
+    let config = dir.join("micro.toml");
+    std::fs::write(
+        &config,
+        "preset = \"tiny\"\n[model]\nwidth = 64\nheads = 1\ndepth = 1\n[model.experts]\n\
+         tracks = { blocks = 1, width = 64 }\ndino = { blocks = 1, width = 64 }\n\
+         depth = { blocks = 1, width = 64 }\nrgb = { blocks = 1, width = 64 }\n\
+         actions = { blocks = 1, width = 64 }\n[train]\nbatch_size = 4\nwarmup_samples = 8\nlr = 1e-3\n\
+         val_batches = 1\n",
+    )
+    .unwrap();
+    (dir, data, config)
+}
+
+fn train(config: &Path, data: &Path, out: &Path, steps: u64, extra: &[&str]) -> (bool, String, String) {
+    let steps = steps.to_string();
+    let mut args = vec!["train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", &steps];
+    if !extra.contains(&"--resume") {
+        args.extend(["--config", config.to_str().unwrap()]);
+    }
+    args.extend(extra);
+    run_modar(&args)
+}
+
+/// (step, loss) of every training line of a run's metrics.
+fn losses(out: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn resumed_training_repeats_the_uninterrupted_run() {
+    let (dir, data, config) = setup("resume");
+    let (straight, split) = (dir.join("straight"), dir.join("split"));
+    let (ok, _, err) = train(&config, &data, &straight, 6, &["--checkpoint-every-steps", "3"]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = train(&config, &data, &split, 4, &["--checkpoint-every-steps", "3"]);
+    assert!(ok, "{err}");
+    // without --resume an existing run is never overwritten
+    let (ok, _, err) = train(&config, &data, &split, 6, &[]);
+    assert!(!ok && err.contains("--resume"), "{err}");
+    let (ok, _, err) = train(&config, &data, &split, 6, &["--resume", "--checkpoint-every-steps", "3"]);
+    assert!(ok, "{err}");
+    assert!(err.contains("resuming") && err.contains("step 4"), "{err}");
+    let (a, b) = (losses(&straight), losses(&split));
+    assert_eq!(a.len(), 6);
+    assert_eq!(a, b, "losses per step differ after resume (metrics of repeated steps must be replaced)");
+    let load = |p: PathBuf| Checkpoint::load(&p).unwrap();
+    let (x, y) = (
+        load(straight.join("checkpoints/step-00000006.safetensors")),
+        load(split.join("checkpoints/step-00000006.safetensors")),
+    );
+    for (name, w) in &x.weights {
+        let d = (w - &y.weights[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0, "{name}");
+    }
+    assert!(split.join("checkpoints/best.safetensors").exists());
+
+    // the checkpoint drives `modar info` and `modar sample` on a real episode frame
+    let ckpt = split.join("checkpoints/step-00000006.safetensors");
+    let (ok, out, err) = run_modar(&["info", "--checkpoint", ckpt.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("step 6, 24 samples seen") && out.contains("weights + EMA + AdamW moments"), "{out}");
+    let episode = data.join("episode_0000.mcap");
+    let (ok, out, err) = run_modar(&[
+        "sample",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episode",
+        episode.to_str().unwrap(),
+        "--frame",
+        "5",
+    ]);
+    assert!(ok, "{err}");
+    for stream in ["tracks", "dino", "depth", "rgb", "actions"] {
+        let line =
+            out.lines().skip_while(|l| !l.starts_with("error against")).find(|l| l.trim_start().starts_with(stream));
+        let value: f64 =
+            line.and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+        assert!(value.is_finite() && value >= 0.0, "{stream}: {out}");
+    }
+    let (ok, _, err) = run_modar(&["sample", "--checkpoint", episode.to_str().unwrap()]);
+    assert!(!ok && err.contains("episode_0000.mcap") && err.contains("not a safetensors file"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Newest (step, path) among the periodic checkpoints.
+fn periodic(out: &Path) -> Vec<(u64, PathBuf)> {
+    let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(out.join("checkpoints"))
+        .map(|rd| {
+            rd.flatten()
+                .filter_map(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let step = name.strip_prefix("step-")?.strip_suffix(".safetensors")?.parse().ok()?;
+                    Some((step, e.path()))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn kill_9_loses_at_most_one_interval_and_never_leaves_a_partial_checkpoint() {
+    let (dir, data, config) = setup("kill");
+    let out = dir.join("run");
+    let mut resumed = false;
+    for (cycle, delay_ms) in [0u64, 5, 11].into_iter().enumerate() {
+        let mut cmd = Command::new(modar_bin());
+        cmd.args(["train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "1000"]);
+        cmd.args(["--checkpoint-every-steps", "1", "--val-every-steps", "0"]);
+        if resumed {
+            cmd.arg("--resume");
+        } else {
+            cmd.args(["--config", config.to_str().unwrap()]);
+        }
+        let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+        let before = periodic(&out).last().map_or(0, |c| c.0);
+        let t = Instant::now();
+        while periodic(&out).last().map_or(0, |c| c.0) < before + 2 {
+            assert!(t.elapsed() < Duration::from_secs(120), "cycle {cycle}: no checkpoints appeared");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        resumed = true;
+        // every checkpoint file on disk is complete
+        let ckpts = periodic(&out);
+        for (step, path) in &ckpts {
+            let c = Checkpoint::load(path).unwrap_or_else(|e| panic!("cycle {cycle}: {e}"));
+            assert_eq!(c.state.step, *step);
+        }
+        // and at most one step (the interval) of logged training is lost
+        let last_logged = losses(&out).last().unwrap().0;
+        let newest = ckpts.last().unwrap().0;
+        assert!(last_logged <= newest + 1, "cycle {cycle}: logged {last_logged}, newest checkpoint {newest}");
+    }
+    let newest = periodic(&out).last().unwrap().0;
+    let target = (newest + 2).to_string();
+    let (ok, _, err) = run_modar(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        &target,
+        "--resume",
+    ]);
+    assert!(ok, "{err}");
+    let steps: Vec<u64> = losses(&out).iter().map(|l| l.0).collect();
+    assert_eq!(steps, (1..=newest + 2).collect::<Vec<_>>(), "one metrics line per step, none repeated");
+    std::fs::remove_dir_all(&dir).ok();
+}
