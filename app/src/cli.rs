@@ -40,6 +40,9 @@ enum Command {
     /// Train a model on a folder of episodes with the paper's recipe (the config's
     /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
     Train(crate::train::TrainArgs),
+    /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
+    #[command(subcommand)]
+    Sim(crate::sim::SimCommand),
     /// Demonstration episodes (MCAP files, see docs/data-format.md).
     #[command(subcommand)]
     Data(DataCommand),
@@ -175,6 +178,7 @@ pub fn run() -> Result<()> {
         Command::Sample(args) => sample(&args),
         Command::Bench(args) => bench(&args),
         Command::Train(args) => crate::train::train(&args),
+        Command::Sim(cmd) => crate::sim::run(cmd),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
         Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
         Command::Data(DataCommand::Synth { out, episodes, frames, preset, mixed }) => {

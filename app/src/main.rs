@@ -1,6 +1,7 @@
 //! `modar`: the ModAR Workbench command-line tool.
 
 mod cli;
+mod sim;
 mod train;
 
 // Links Intel MKL's static libraries when built with `--features mkl`.

@@ -127,7 +127,9 @@ pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32)
                 f.depth.as_deref().and_then(|v| resize_plane(v, cam, (oh, ow))).ok_or_else(|| bad("/camera/depth"))
             }
             Modality::Dino => {
-                let [c, r, cc] = m.dino_shape.ok_or_else(|| bad("/features/dino"))?;
+                let [c, r, cc] = m.dino_shape.ok_or_else(|| {
+                    err(path, "/features/dino", i, "the episode has no DINO features but the model uses them (leave dino out of model.modalities and model.observation)")
+                })?;
                 let v = f.dino.as_deref().ok_or_else(|| bad("/features/dino"))?;
                 let mut out = Vec::with_capacity(c * grid.0 * grid.1);
                 for plane in v.chunks_exact(r * cc) {
@@ -233,5 +235,51 @@ pub fn collate(windows: &[Window], cfg: &ModelConfig, device: &Device) -> Result
             b,
             device,
         )?,
+    })
+}
+
+/// The model's observation of one live camera frame (closed-loop control): `rgb`
+/// `[H, W, 3]` bytes and planar `depth` `[H, W]` in metres at `size` = (H, W), resized to
+/// the model's size; `proprio` in action order (None: the null embedding).
+pub fn live_observation(
+    cfg: &ModelConfig,
+    rgb: &[u8],
+    depth: &[f32],
+    size: (usize, usize),
+    proprio: Option<&[f32]>,
+    task: u32,
+    device: &Device,
+) -> Result<Observation> {
+    let (oh, ow) = (cfg.image_height, cfg.image_width);
+    let bad = |what: &str| ModarError::Batch(format!("live {what} of size {size:?} cannot be resized to the model's"));
+    let mut frames = BTreeMap::new();
+    for &m in &cfg.observation {
+        let (values, c) = match m {
+            Modality::Rgb => (resize_rgb(rgb, size, (oh, ow)).ok_or_else(|| bad("rgb"))?, 3),
+            Modality::Depth => (resize_plane(depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1),
+            other => {
+                return Err(ModarError::Batch(format!(
+                    "the model observes `{other}`, which a live camera frame does not carry (train on rgb and depth)"
+                )));
+            }
+        };
+        frames.insert(m, Tensor::from_vec(values, (1, c, oh, ow), device)?);
+    }
+    let (q, has) = match proprio {
+        Some(q) if q.len() == cfg.proprio_dim => (q.to_vec(), 1f32),
+        Some(q) => {
+            return Err(ModarError::Batch(format!(
+                "proprio has {} values, the model expects {}",
+                q.len(),
+                cfg.proprio_dim
+            )));
+        }
+        None => (vec![0.0; cfg.proprio_dim], 0.0),
+    };
+    Ok(Observation {
+        frames,
+        proprio: Tensor::from_vec(q, (1, cfg.proprio_dim), device)?,
+        has_proprio: Tensor::from_vec(vec![has], 1, device)?,
+        task: Tensor::from_vec(vec![task], 1, device)?,
     })
 }

@@ -1,0 +1,203 @@
+//! `modar sim`: list tasks, record demonstrations, evaluate policies in closed loop.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use indicatif::{ProgressBar, ProgressStyle};
+use modar_sim::World;
+use modar_sim::record::{RecordOptions, record_episode};
+use modar_sim::robot::default_urdf;
+use modar_sim::rollout::{ExpertPolicy, Policy, rollout};
+use modar_sim::tasks::{TASKS, describe};
+
+/// First seed of `modar sim eval` by default: far from the recording seeds, so evaluation
+/// runs on held-out initial conditions.
+pub const EVAL_SEED: u64 = 1_000_000;
+
+#[derive(Debug, Subcommand)]
+pub enum SimCommand {
+    /// List the tasks.
+    Tasks,
+    /// Record scripted-expert demonstrations as episode files (failed attempts are
+    /// skipped and the next seed is tried).
+    Record {
+        /// A task name (see `modar sim tasks`) or `all`.
+        #[arg(long)]
+        task: String,
+        /// Episodes to write per task.
+        #[arg(long)]
+        episodes: usize,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// First seed (episode k uses seed + k, skipping failures).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Record without actions and proprio (video-only demonstrations).
+        #[arg(long)]
+        actionless: bool,
+        /// Track query grids, e.g. 12x16,4x4 (the paper's and the tiny preset's).
+        #[arg(long, default_value = "12x16,4x4")]
+        grids: String,
+        /// The robot description (default: assets/urdf/bimanual.urdf).
+        #[arg(long)]
+        urdf: Option<PathBuf>,
+    },
+    /// A contact sheet (PNG) of the scripted expert's episode: frames from start to end.
+    Snapshot {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Frames on the sheet.
+        #[arg(long, default_value_t = 4)]
+        panels: usize,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Closed-loop success rates: the policy replans every 16 steps.
+    Eval {
+        /// A checkpoint from `modar train` (omit to evaluate the scripted expert).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// A task name or `all`.
+        #[arg(long, default_value = "all")]
+        task: String,
+        /// Episodes per task.
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// First seed (default: held-out seeds from 1,000,000).
+        #[arg(long, default_value_t = EVAL_SEED)]
+        seed: u64,
+        #[arg(long)]
+        urdf: Option<PathBuf>,
+    },
+}
+
+fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
+    if name == "all" {
+        return Ok(TASKS.to_vec());
+    }
+    let t = modar_sim::tasks::Task::by_name(name)?;
+    Ok(vec![t.name])
+}
+
+fn parse_grids(text: &str) -> Result<Vec<[usize; 2]>> {
+    text.split(',')
+        .map(|g| {
+            let (r, c) = g.trim().split_once('x').with_context(|| format!("--grids: `{g}` is not ROWSxCOLS"))?;
+            let (r, c): (usize, usize) = (r.parse()?, c.parse()?);
+            anyhow::ensure!(r > 0 && c > 0, "--grids: `{g}` has an empty side");
+            Ok([r, c])
+        })
+        .collect()
+}
+
+fn bar(len: u64) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Tasks => {
+            for t in TASKS {
+                let task = modar_sim::tasks::Task::by_name(t)?;
+                println!("{t:<14} up to {:>3} steps  {}", task.max_steps(), describe(t));
+            }
+            Ok(())
+        }
+        SimCommand::Record { task, episodes, out, seed, actionless, grids, urdf } => {
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            let opts = RecordOptions { grids: parse_grids(&grids)?, actionless };
+            let urdf = urdf.unwrap_or_else(default_urdf);
+            for name in tasks_of(&task)? {
+                let mut world = World::new(name, &urdf, true)?;
+                let pb = bar(episodes as u64);
+                pb.set_message(name);
+                let (mut written, mut tried, mut s) = (0, 0, seed);
+                let (mut sim_ms, mut post_ms, mut frames) = (0.0, 0.0, 0usize);
+                let t = Instant::now();
+                while written < episodes {
+                    anyhow::ensure!(
+                        tried < 3 * episodes + 10,
+                        "{name}: the expert failed too often ({tried} attempts for {written} episodes)"
+                    );
+                    let r = record_episode(&mut world, s, &out, &opts, false)?;
+                    tried += 1;
+                    s += 1;
+                    if r.success {
+                        written += 1;
+                        sim_ms += r.sim_ms_per_frame * r.frames as f64;
+                        post_ms += r.post_ms_per_frame * r.frames as f64;
+                        frames += r.frames;
+                        pb.inc(1);
+                    }
+                }
+                pb.finish_and_clear();
+                println!(
+                    "{name}: wrote {written} episodes ({frames} frames, {} failed attempts skipped) to {} in {:.1} s; per frame {:.1} ms simulate+render+rays, {:.1} ms tracks+write",
+                    tried - written,
+                    out.display(),
+                    t.elapsed().as_secs_f64(),
+                    sim_ms / frames.max(1) as f64,
+                    post_ms / frames.max(1) as f64
+                );
+            }
+            Ok(())
+        }
+        SimCommand::Snapshot { task, seed, panels, out } => {
+            let name = modar_sim::tasks::Task::by_name(&task)?.name;
+            let mut world = World::new(name, &default_urdf(), true)?;
+            let (w, h, rgb, success) = modar_sim::record::contact_sheet(&mut world, seed, panels)?;
+            image::save_buffer(&out, &rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{name} seed {seed}: expert {}; wrote {}",
+                if success { "succeeded" } else { "failed" },
+                out.display()
+            );
+            Ok(())
+        }
+        SimCommand::Eval { checkpoint, task, episodes, seed, urdf } => {
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            let urdf = urdf.unwrap_or_else(default_urdf);
+            let mut rows = Vec::new();
+            for name in tasks_of(&task)? {
+                let mut world = World::new(name, &urdf, true)?;
+                let mut policy: Box<dyn Policy> = match &checkpoint {
+                    None => Box::new(ExpertPolicy::default()),
+                    Some(path) => Box::new(modar_sim::model_policy::ModelPolicy::load(path, name)?),
+                };
+                let pb = bar(episodes as u64);
+                pb.set_message(name);
+                let t = Instant::now();
+                let mut ok = 0;
+                for k in 0..episodes as u64 {
+                    if rollout(&mut world, policy.as_mut(), seed + k)?.success {
+                        ok += 1;
+                    }
+                    pb.inc(1);
+                }
+                pb.finish_and_clear();
+                rows.push((name, ok, t.elapsed().as_secs_f64(), policy.name()));
+            }
+            println!("{:<14} {:>9} {:>8} {:>9}  policy", "task", "success", "rate", "wall s");
+            for (name, ok, secs, policy) in &rows {
+                println!(
+                    "{name:<14} {:>9} {:>7.0}% {secs:>9.1}  {policy}",
+                    format!("{ok}/{episodes}"),
+                    100.0 * *ok as f64 / episodes as f64
+                );
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,231 @@
+//! The simulator: experts solve their tasks (and doing nothing does not), ground-truth
+//! tracks agree with the rendered segmentation, the MJCF twin matches the URDF, recorded
+//! episodes feed the training windows, and bad inputs are named.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+
+use modar_core::Config;
+use modar_core::episode::read_episode;
+use modar_core::window::window;
+use modar_sim::math::{M3, V3, add, mat_vec, rpy_to_mat};
+use modar_sim::record::{RecordOptions, record_episode};
+use modar_sim::robot::{RobotDescription, default_urdf};
+use modar_sim::rollout::{ExpertPolicy, Policy, PolicyInput, rollout};
+use modar_sim::tracks::{TrackFrame, query_pixels, tracks_for};
+use modar_sim::{Action, Result, SimEnv, World, scene};
+
+/// Keeps commanding the current targets.
+struct Hold;
+impl Policy for Hold {
+    fn name(&self) -> String {
+        "hold".into()
+    }
+    fn reset(&mut self, _: &World) -> Result<()> {
+        Ok(())
+    }
+    fn act(&mut self, world: &mut World, _: &PolicyInput) -> Result<Vec<Action>> {
+        Ok(vec![world.env.target(); 16])
+    }
+    fn needs_image(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn experts_solve_every_task_and_holding_still_solves_none() {
+    for task in modar_sim::tasks::TASKS {
+        let mut world = World::new(task, &default_urdf(), false).unwrap();
+        let ok =
+            (0..10).filter(|&s| rollout(&mut world, &mut ExpertPolicy::default(), 500 + s).unwrap().success).count();
+        assert!(ok >= 9, "{task}: expert {ok}/10");
+        let idle = (0..4).filter(|&s| rollout(&mut world, &mut Hold, 500 + s).unwrap().success).count();
+        assert_eq!(idle, 0, "{task}: holding still counted as success");
+    }
+}
+
+#[test]
+fn visible_track_points_land_on_the_body_they_started_on() {
+    let mut world = World::new("lift", &default_urdf(), true).unwrap();
+    world.reset(7).unwrap();
+    let mut plan = world.expert().unwrap();
+    let grid = [12, 16];
+    let cam = world.env.camera.clone();
+    let queries = query_pixels(grid, cam.width, cam.height);
+    let nbody = world.env.model.ffi().nbody as usize;
+    let (mut frames, mut segs) = (Vec::new(), Vec::new());
+    for _ in 0..plan.len() {
+        let img = world.env.render().unwrap();
+        let hit = vec![queries.iter().map(|&xy| world.env.ray_through_pixel(xy).map(|h| h.0)).collect()];
+        let poses = (0..nbody).map(|b| world.env.body_pose(b)).collect();
+        frames.push(TrackFrame { depth: img.depth, poses, hit_bodies: hit });
+        segs.push(world.env.segmentation());
+        let a = plan.next(&mut world.ik);
+        world.env.step(&a).unwrap();
+    }
+    let (mut checked, mut agree, mut moving) = (0, 0, 0);
+    let cube = world.env.body_id("cube").unwrap();
+    let mut cube_points = 0;
+    for t in 0..frames.len() - 8 {
+        let tr = tracks_for(&frames, &cam, grid, 0, t, &[8]);
+        for (q, p) in tr.chunks_exact(3).enumerate() {
+            if p[2] < 0.5 {
+                continue;
+            }
+            let body = frames[t].hit_bodies[0][q].unwrap();
+            let (u, v) = (queries[q][0] + p[0] as f64, queries[q][1] + p[1] as f64);
+            let seg = segs[t + 8][v as usize * cam.width + u as usize];
+            checked += 1;
+            agree += usize::from(seg == body as i32);
+            if p[0].hypot(p[1]) > 3.0 {
+                moving += 1;
+            }
+            cube_points += usize::from(body == cube);
+        }
+    }
+    assert!(checked > 1000, "{checked}");
+    let rate = agree as f64 / checked as f64;
+    eprintln!(
+        "track/segmentation agreement: {agree}/{checked} visible points ({:.1}%), {moving} moved > 3 px",
+        100.0 * rate
+    );
+    assert!(rate > 0.9, "{agree}/{checked} visible points land on their body");
+    assert!(moving > 50, "only {moving} tracked points moved");
+    assert!(cube_points > 0, "no query point hit the cube");
+}
+
+/// World pose of every URDF link at joint positions `q` (by joint name), by composing the
+/// URDF's joint origins and motions.
+fn urdf_fk(robot: &RobotDescription, q: &std::collections::HashMap<String, f64>) -> Vec<(String, V3)> {
+    fn walk(
+        r: &RobotDescription,
+        link: &str,
+        p: V3,
+        rot: M3,
+        q: &std::collections::HashMap<String, f64>,
+        out: &mut Vec<(String, V3)>,
+    ) {
+        out.push((link.to_string(), p));
+        for j in r.urdf.joints.iter().filter(|j| j.parent.link == link) {
+            let o = rpy_to_mat(j.origin.rpy.0);
+            let mut rot_c = mul(&rot, &o);
+            let mut p_c = add(p, mat_vec(&rot, j.origin.xyz.0));
+            let v = j.mimic.as_ref().map_or_else(|| q.get(&j.name).copied().unwrap_or(0.0), |m| q[&m.joint]);
+            let axis = j.axis.xyz.0;
+            match j.joint_type {
+                urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => {
+                    rot_c = mul(&rot_c, &axis_angle(axis, v))
+                }
+                urdf_rs::JointType::Prismatic => {
+                    p_c = add(p_c, mat_vec(&rot_c, [axis[0] * v, axis[1] * v, axis[2] * v]))
+                }
+                _ => {}
+            }
+            walk(r, &j.child.link, p_c, rot_c, q, out);
+        }
+    }
+    let mut out = Vec::new();
+    walk(robot, &robot.root, [0.0; 3], [1., 0., 0., 0., 1., 0., 0., 0., 1.], q, &mut out);
+    out
+}
+
+fn mul(a: &M3, b: &M3) -> M3 {
+    let mut o = [0.0; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            o[r * 3 + c] = (0..3).map(|k| a[r * 3 + k] * b[k * 3 + c]).sum();
+        }
+    }
+    o
+}
+
+fn axis_angle(a: V3, t: f64) -> M3 {
+    let (s, c) = t.sin_cos();
+    let v = 1.0 - c;
+    let [x, y, z] = a;
+    [
+        c + x * x * v,
+        x * y * v - z * s,
+        x * z * v + y * s,
+        y * x * v + z * s,
+        c + y * y * v,
+        y * z * v - x * s,
+        z * x * v - y * s,
+        z * y * v + x * s,
+        c + z * z * v,
+    ]
+}
+
+#[test]
+fn the_mujoco_twin_matches_the_urdf() {
+    let robot = RobotDescription::load(&default_urdf()).unwrap();
+    let xml = scene::scene_xml("check", &robot, "").unwrap();
+    let mut env = SimEnv::new(&xml, "check", robot.clone(), false).unwrap();
+    let limits = robot.limits();
+    let q: Action = std::array::from_fn(|k| {
+        let (lo, hi) = limits[k];
+        lo + (hi - lo) * (0.2 + 0.6 * ((k as f64 * 0.37).sin() * 0.5 + 0.5))
+    });
+    env.reset_to(&q);
+    let named: std::collections::HashMap<String, f64> = robot.actuated.iter().cloned().zip(q).collect();
+    let links = urdf_fk(&robot, &named);
+    let mut compared = 0;
+    for (link, p) in links {
+        let Ok(id) = env.body_id(&link) else { continue };
+        let x = env.body_pose(id).0;
+        let d = ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt();
+        assert!(d < 1e-6, "{link}: MuJoCo {x:?} vs URDF {p:?}");
+        compared += 1;
+    }
+    assert_eq!(compared, robot.urdf.links.len() - 2, "every link but the two tool frames is a body");
+    let total_urdf: f64 = robot.urdf.links.iter().map(|l| l.inertial.mass.value).sum();
+    let total_mj: f64 = env.model.body_mass().iter().sum();
+    assert!((total_urdf - total_mj).abs() < 1e-3, "mass {total_urdf} vs {total_mj}");
+}
+
+#[test]
+fn a_recorded_episode_is_valid_and_cuts_into_model_windows() {
+    let dir = std::env::temp_dir().join(format!("modar-sim-record-{}", std::process::id()));
+    let mut world = World::new("press_buttons", &default_urdf(), true).unwrap();
+    let r = record_episode(&mut world, 3, &dir, &RecordOptions::default(), false).unwrap();
+    assert!(r.success);
+    let path = r.path.unwrap();
+    let ep = read_episode(&path).unwrap();
+    assert_eq!(ep.frames.len(), r.frames);
+    assert_eq!(ep.meta.track_grids, vec![[12, 16], [4, 4]]);
+    assert_eq!(ep.meta.joint_names.len(), 14);
+    let depth = ep.frames[0].depth.as_ref().unwrap();
+    let table = depth[depth.len() / 2];
+    assert!((0.3..2.0).contains(&table), "depth at the image centre {table} m");
+    let mut cfg =
+        Config::tiny().with_modalities(vec![modar_core::Modality::Tracks, modar_core::Modality::Depth]).unwrap();
+    cfg.model.observation = vec![modar_core::Modality::Rgb, modar_core::Modality::Depth];
+    let w = window(&ep, &path, 5, &cfg.model, 0).unwrap();
+    assert_eq!(w.actions.len(), 16 * 14);
+    assert!(w.targets[&modar_core::Modality::Tracks].chunks_exact(3).any(|p| p[2] == 1.0));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_robot_scene_and_task_names_are_errors_that_say_what() {
+    let e = World::new("lift", Path::new("/nonexistent/robot.urdf"), false).unwrap_err().to_string();
+    assert!(e.contains("/nonexistent/robot.urdf") && e.contains("no such file"), "{e}");
+    let dir = std::env::temp_dir().join(format!("modar-sim-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("broken.urdf");
+    std::fs::write(&bad, "<robot name=\"x\"><link name=\"a\"/><joint name=\"j\" type=\"revolute\">").unwrap();
+    let e = World::new("lift", &bad, false).unwrap_err().to_string();
+    assert!(e.contains("broken.urdf") && e.contains("not a valid URDF"), "{e}");
+    let one = dir.join("one_arm.urdf");
+    std::fs::write(&one, "<robot name=\"x\"><link name=\"a\"/><link name=\"b\"/><joint name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/><limit lower=\"-1\" upper=\"1\" effort=\"1\" velocity=\"1\"/></joint></robot>").unwrap();
+    let e = World::new("lift", &one, false).unwrap_err().to_string();
+    assert!(e.contains("one_arm.urdf") && e.contains("1 actuated joints"), "{e}");
+    let e = World::new("juggle", &default_urdf(), false).unwrap_err().to_string();
+    assert!(e.contains("juggle") && e.contains("place_in_bin"), "{e}");
+    let robot = RobotDescription::load(&default_urdf()).unwrap();
+    let e = SimEnv::new("<mujoco><worldbody><geom type=\"box\"/></worldbody>", "broken scene", robot, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("broken scene"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
