@@ -270,7 +270,7 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
         log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
         let msg =
-            format!("loss {:.4} ({}) {:.1} samples/s", report.loss, streams_text(&report.per_stream), samples_per_sec);
+            format!("loss {:.4} ({}) {:.2} samples/s", report.loss, streams_text(&report.per_stream), samples_per_sec);
         bar.set_position(report.step);
         bar.set_message(msg.clone());
         if !interactive && (report.step % log_every == 0 || report.step == steps) {

@@ -131,9 +131,9 @@ impl Ik {
             let dq = damped_least_squares(&j, &e, 0.05);
             let step = dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
             let s = if step > 0.3 { 0.3 / step } else { 1.0 };
-            for k in 0..6 {
+            for (k, d) in dq.iter().enumerate() {
                 let i = arm.offset() + k;
-                q[i] = (q[i] + s * dq[k]).clamp(c.limits[k].0, c.limits[k].1);
+                q[i] = (q[i] + s * d).clamp(c.limits[k].0, c.limits[k].1);
             }
         }
         (q, residual)
@@ -166,10 +166,11 @@ fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
         if d.abs() < 1e-12 {
             continue;
         }
+        let pivot = a[col];
         for r in col + 1..6 {
             let f = a[r][col] / d;
-            for c in col..6 {
-                a[r][c] -= f * a[col][c];
+            for (x, p) in a[r].iter_mut().zip(pivot).skip(col) {
+                *x -= f * p;
             }
             b[r] -= f * b[col];
         }

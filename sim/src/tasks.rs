@@ -289,12 +289,16 @@ impl Segment {
     }
 }
 
+/// Where one arm is in its plan: segment, step within it, the segment's start pose (set
+/// on its first step) and start gripper target.
+type Cursor = (usize, usize, Option<(V3, M3)>, f64);
+
 /// A two-arm plan executed step by step through IK.
 #[derive(Debug, Clone)]
 pub struct Plan {
     pub arms: [Vec<Segment>; 2],
     /// Per arm: (segment index, step in segment, start pose, start gripper).
-    cursor: [(usize, usize, Option<(V3, M3)>, f64); 2],
+    cursor: [Cursor; 2],
     q: Action,
 }
 
