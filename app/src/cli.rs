@@ -37,6 +37,12 @@ enum Command {
     /// Inference latency: median over repetitions (after one warm-up) with and without
     /// the KV cache, on a generated observation at batch 1.
     Bench(BenchArgs),
+    /// Stream one inference on an episode frame to Rerun: every denoising step of every
+    /// stream, attention, errors against ground truth, the action chunk on the robot.
+    Inspect(crate::inspect::InspectArgs),
+    /// The same observation through several checkpoints or settings, side by side in
+    /// Rerun, with a table of per-stream errors.
+    Compare(crate::inspect::CompareArgs),
     /// Train a model on a folder of episodes with the paper's recipe (the config's
     /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
     Train(crate::train::TrainArgs),
@@ -135,7 +141,7 @@ struct SampleArgs {
 /// Which model: a checkpoint, a preset or a TOML config, optionally overriding
 /// formulation and modalities.
 #[derive(Debug, Args)]
-struct ModelArgs {
+pub(crate) struct ModelArgs {
     /// A checkpoint from `modar train` (its config, EMA weights and statistics).
     #[arg(long, conflicts_with_all = ["preset", "config"])]
     checkpoint: Option<PathBuf>,
@@ -178,6 +184,8 @@ pub fn run() -> Result<()> {
         Command::Sample(args) => sample(&args),
         Command::Bench(args) => bench(&args),
         Command::Train(args) => crate::train::train(&args),
+        Command::Inspect(args) => crate::inspect::inspect(&args),
+        Command::Compare(args) => crate::inspect::compare(&args),
         Command::Sim(cmd) => crate::sim::run(cmd),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
         Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
@@ -188,8 +196,15 @@ pub fn run() -> Result<()> {
     }
 }
 
+impl ModelArgs {
+    /// A checkpoint (or, without one, a preset) with an optional formulation override.
+    pub(crate) fn new(checkpoint: Option<PathBuf>, preset: &str, formulation: Option<String>) -> Self {
+        Self { checkpoint, preset: preset.to_string(), config: None, modalities: None, formulation }
+    }
+}
+
 /// A model and its task names: from --checkpoint (EMA weights), else random-init (seed 0).
-fn load_model(args: &ModelArgs) -> Result<(Wam, Vec<String>)> {
+pub(crate) fn load_model(args: &ModelArgs) -> Result<(Wam, Vec<String>)> {
     let dev = Device::Cpu;
     match &args.checkpoint {
         Some(path) => {

@@ -48,8 +48,9 @@ pub trait DenoiseObserver {
     fn enabled(&self) -> bool {
         true
     }
-    /// True to receive attention weights (an extra pass over the probabilities per layer).
-    fn wants_attention(&self) -> bool {
+    /// True to receive attention weights at Euler step `step` (of `steps`) of phase
+    /// `phase` (an extra pass over the probabilities per layer, so views ask sparingly).
+    fn wants_attention(&self, _phase: usize, _step: usize, _steps: usize) -> bool {
         false
     }
     fn on_step(&mut self, _step: &DenoiseStep) {}
@@ -190,7 +191,7 @@ pub fn sample(
     let device = model.device();
     let base = model.base_condition(obs)?;
     let n = opts.steps_per_stream;
-    let (events, attention) = (observer.enabled(), observer.enabled() && observer.wants_attention());
+    let events = observer.enabled();
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let full = |v: f64| Tensor::full(v as f32, b, device);
     let mut prefix = Prefix::new(opts.kv_cache);
@@ -229,7 +230,7 @@ pub fn sample(
                 });
             }
             let seq = Sequence::assemble(model, &base, &segments, formulation, &order)?;
-            let mut weights = attention.then(Vec::new);
+            let mut weights = (events && observer.wants_attention(phase, i, n)).then(Vec::new);
             let h = match &prefix.cache {
                 Some(cache) => {
                     let queries: Vec<(Role, usize)> = seq.spans.iter().map(|s| (s.0, s.2)).collect();

@@ -132,7 +132,7 @@ struct AttentionRecorder {
 }
 
 impl DenoiseObserver for AttentionRecorder {
-    fn wants_attention(&self) -> bool {
+    fn wants_attention(&self, _phase: usize, _step: usize, _steps: usize) -> bool {
         true
     }
     fn on_attention(&mut self, a: &modar_core::sample::AttentionEvent) {

@@ -1,0 +1,135 @@
+//! `modar inspect` and `modar compare` headless: the saved .rrd is read back and holds
+//! every view's entities and one `denoise_step` per Euler step of every stream.
+#![allow(clippy::unwrap_used)]
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use modar_tests::run_modar;
+use re_entity_db::StoreBundle;
+
+/// Per entity path: the distinct times on `timeline` (recordings only, not blueprints).
+fn times(rrd: &Path, timeline: &'static str) -> BTreeMap<String, BTreeSet<i64>> {
+    let file = std::fs::File::open(rrd).unwrap();
+    let source = re_log_channel::LogSource::File { path: rrd.to_path_buf() };
+    let bundle = StoreBundle::from_rrd(std::io::BufReader::new(file), &source).unwrap();
+    let mut out: BTreeMap<String, BTreeSet<i64>> = BTreeMap::new();
+    let mut recordings = 0;
+    for db in bundle.entity_dbs() {
+        if format!("{:?}", db.store_kind()) != "Recording" {
+            continue;
+        }
+        recordings += 1;
+        let engine = db.storage_engine();
+        for chunk in engine.store().iter_physical_chunks() {
+            // Rerun escapes `+` when it prints paths (t\+8); compare unescaped.
+            let entry = out.entry(chunk.entity_path().to_string().replace('\\', "")).or_default();
+            if let Some(col) = chunk.timelines().get(&timeline.into()) {
+                entry.extend(col.times_raw().iter().copied());
+            }
+        }
+    }
+    assert_eq!(recordings, 1, "one recording in {}", rrd.display());
+    out
+}
+
+#[test]
+fn a_saved_inspection_holds_every_stream_step_by_step() {
+    let dir = std::env::temp_dir().join(format!("modar-cli-inspect-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let data = dir.join("data");
+    let (ok, _, err) = run_modar(&[
+        "data",
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--frames",
+        "30",
+        "--preset",
+        "tiny",
+    ]);
+    assert!(ok, "{err}");
+    let episode = data.join("episode_0000.mcap");
+    let rrd = dir.join("inspect.rrd");
+    let (ok, out, err) = run_modar(&[
+        "inspect",
+        "--preset",
+        "tiny",
+        "--episode",
+        episode.to_str().unwrap(),
+        "--frame",
+        "4",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("wrote") && out.contains("rerun "), "{out}");
+    let t = times(&rrd, "denoise_step");
+    for m in ["tracks", "dino", "depth", "rgb"] {
+        for f in ["t+8", "t+16"] {
+            let x_hat = format!("/pred/{m}/{f}/x_hat");
+            let steps = t.get(&x_hat).unwrap_or_else(|| panic!("no {x_hat} in {:?}", t.keys().collect::<Vec<_>>()));
+            assert_eq!(steps.len(), 8, "{x_hat}: {steps:?}");
+            assert!(
+                t.contains_key(&format!("/gt/{m}/{f}")) || t.contains_key(&format!("/gt/{m}/{f}/tracks")),
+                "gt {m} {f}"
+            );
+        }
+        assert_eq!(t[&format!("/error/{m}")].len(), 8, "error/{m}");
+    }
+    // ModAR runs the four modalities one after another, then actions: 40 steps in all
+    let all: BTreeSet<i64> = t.values().flatten().copied().collect();
+    assert_eq!(all, (0..40).collect(), "denoise_step timeline");
+    assert_eq!(t["/pred/actions/tau"].len(), 8);
+    assert_eq!(
+        t["/pred/rgb/tau"].iter().copied().collect::<Vec<_>>(),
+        (24..32).collect::<Vec<_>>(),
+        "rgb is the fourth phase"
+    );
+    for e in ["/obs/rgb", "/obs/depth", "/obs/dino", "/attention/mask", "/attention/layer_0", "/attention/layer_2"] {
+        assert!(t.contains_key(e), "no {e}");
+    }
+    let frames = times(&rrd, "frame");
+    assert_eq!(frames["/actions/pred/left_shoulder_pan"].len(), 16);
+    assert_eq!(frames["/actions/gt/right_gripper"].len(), 16);
+    assert_eq!(frames["/robot/pred/left_hand"].len(), 16);
+    assert!(frames.contains_key("/robot/actual/right_hand"));
+
+    // compare: two seeds side by side under run_0/ and run_1/
+    let cmp = dir.join("compare.rrd");
+    let (ok, out, err) = run_modar(&[
+        "compare",
+        "--preset",
+        "tiny",
+        "--seeds",
+        "0,1",
+        "--episode",
+        episode.to_str().unwrap(),
+        "--no-x-tau",
+        "--save",
+        cmp.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let rows: Vec<&str> = out.lines().filter(|l| l.starts_with("run_")).collect();
+    assert_eq!(rows.len(), 2, "{out}");
+    let t = times(&cmp, "denoise_step");
+    assert_eq!(t["/run_0/pred/depth/t+8/x_hat"].len(), 8);
+    assert_eq!(t["/run_1/pred/depth/t+8/x_hat"].len(), 8);
+    assert!(!t.contains_key("/run_0/pred/depth/t+8/x_tau"), "--no-x-tau");
+
+    let (ok, _, err) = run_modar(&["inspect", "--preset", "tiny", "--episode", episode.to_str().unwrap()]);
+    assert!(!ok && err.contains("--save"), "{err}");
+    let (ok, _, err) = run_modar(&[
+        "inspect",
+        "--preset",
+        "tiny",
+        "--episode",
+        "/nonexistent/e.mcap",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("/nonexistent/e.mcap"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,279 @@
+//! Modality tensors as pictures, shared by the Rerun views and the workbench: RGB frames,
+//! depth (metres and a turbo colormap), DINO feature maps through one PCA basis per run,
+//! track displacements, attention matrices with segment boundaries.
+
+use candle_core::Tensor;
+
+use crate::error::{Result, ViewError};
+
+/// An 8-bit RGB picture, row-major `[height, width, 3]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Picture {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+}
+
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
+fn dims<const N: usize>(t: &Tensor, what: &str) -> Result<[usize; N]> {
+    let d = t.dims();
+    d.try_into().map_err(|_| ViewError::Shape(format!("{what}: expected {N} dimensions, got {d:?}")))
+}
+
+/// `[3, H, W]` in [0, 1] -> picture.
+pub fn rgb_picture(frame: &Tensor) -> Result<Picture> {
+    let [c, h, w] = dims::<3>(frame, "rgb frame")?;
+    if c != 3 {
+        return Err(ViewError::Shape(format!("rgb frame has {c} channels")));
+    }
+    let v = values(frame)?;
+    let mut rgb = vec![0u8; h * w * 3];
+    for i in 0..h * w {
+        for ch in 0..3 {
+            rgb[i * 3 + ch] = (v[ch * h * w + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
+    Ok(Picture { width: w, height: h, rgb })
+}
+
+/// `[1, H, W]` depth in metres -> (width, height, values).
+pub fn depth_values(frame: &Tensor) -> Result<(usize, usize, Vec<f32>)> {
+    let [_, h, w] = dims::<3>(frame, "depth frame")?;
+    Ok((w, h, values(frame)?))
+}
+
+/// Turbo colormap (Google's polynomial approximation), `x` in [0, 1].
+pub fn turbo(x: f32) -> [u8; 3] {
+    let x = x.clamp(0.0, 1.0) as f64;
+    let r =
+        0.13572138 + x * (4.6153926 + x * (-42.66032258 + x * (132.13108234 + x * (-152.94239396 + x * 59.28637943))));
+    let g = 0.09140261 + x * (2.19418839 + x * (4.84296658 + x * (-14.18503333 + x * (4.27729857 + x * 2.82956604))));
+    let b =
+        0.1066733 + x * (12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973))));
+    let c = |v: f64| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    [c(r), c(g), c(b)]
+}
+
+/// Depth `[1, H, W]` (metres) colormapped over `[near, far]`, near = red... far = blue.
+pub fn depth_picture(frame: &Tensor, near: f32, far: f32) -> Result<Picture> {
+    let (w, h, v) = depth_values(frame)?;
+    let span = (far - near).max(1e-6);
+    let rgb = v.iter().flat_map(|&d| turbo(1.0 - (d - near) / span)).collect();
+    Ok(Picture { width: w, height: h, rgb })
+}
+
+/// A 3-component PCA basis of DINO features, fit once per run (on the observation's
+/// features) so every step's and every stream's picture uses the same colours.
+#[derive(Debug, Clone)]
+pub struct PcaBasis {
+    mean: Vec<f32>,
+    /// 3 unit vectors of length `channels`.
+    axes: [Vec<f32>; 3],
+    /// Per component (low, high) of the fitted projections, for scaling to [0, 1].
+    range: [(f32, f32); 3],
+}
+
+impl PcaBasis {
+    /// Fits on a feature map `[C, rows, cols]` (power iteration with deflation).
+    pub fn fit(features: &Tensor) -> Result<Self> {
+        let [c, r, cc] = dims::<3>(features, "dino features")?;
+        let n = r * cc;
+        let v = values(features)?;
+        let mean: Vec<f32> = (0..c).map(|ch| v[ch * n..(ch + 1) * n].iter().sum::<f32>() / n.max(1) as f32).collect();
+        let centred: Vec<Vec<f32>> = (0..n).map(|p| (0..c).map(|ch| v[ch * n + p] - mean[ch]).collect()).collect();
+        let mut axes: [Vec<f32>; 3] = Default::default();
+        for k in 0..3 {
+            let mut a: Vec<f32> = (0..c).map(|i| ((i * 7 + k * 13) % 11) as f32 - 5.0 + 0.5).collect();
+            for _ in 0..50 {
+                // a <- C a, with C the covariance, minus the earlier components.
+                let mut next = vec![0f32; c];
+                for x in &centred {
+                    let d: f32 = x.iter().zip(&a).map(|(p, q)| p * q).sum();
+                    for (o, xi) in next.iter_mut().zip(x) {
+                        *o += d * xi;
+                    }
+                }
+                for prev in axes.iter().take(k) {
+                    let d: f32 = next.iter().zip(prev).map(|(p, q)| p * q).sum();
+                    for (o, pi) in next.iter_mut().zip(prev) {
+                        *o -= d * pi;
+                    }
+                }
+                let norm = next.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if norm < 1e-12 {
+                    break;
+                }
+                a = next.into_iter().map(|x| x / norm).collect();
+            }
+            axes[k] = a;
+        }
+        let mut basis = Self { mean, axes, range: [(0.0, 1.0); 3] };
+        let proj = basis.project(features)?;
+        for k in 0..3 {
+            let (lo, hi) = proj.iter().map(|p| p[k]).fold((f32::MAX, f32::MIN), |(a, b), x| (a.min(x), b.max(x)));
+            basis.range[k] = (lo, hi.max(lo + 1e-6));
+        }
+        Ok(basis)
+    }
+
+    fn project(&self, features: &Tensor) -> Result<Vec<[f32; 3]>> {
+        let [c, r, cc] = dims::<3>(features, "dino features")?;
+        if c != self.mean.len() {
+            return Err(ViewError::Shape(format!(
+                "dino features have {c} channels, the PCA basis {}",
+                self.mean.len()
+            )));
+        }
+        let n = r * cc;
+        let v = values(features)?;
+        Ok((0..n)
+            .map(|p| {
+                let mut out = [0f32; 3];
+                for (k, axis) in self.axes.iter().enumerate() {
+                    out[k] = (0..c).map(|ch| (v[ch * n + p] - self.mean[ch]) * axis[ch]).sum();
+                }
+                out
+            })
+            .collect())
+    }
+
+    /// A feature map `[C, rows, cols]` as colours, each patch `scale` pixels wide.
+    pub fn picture(&self, features: &Tensor, scale: usize) -> Result<Picture> {
+        let [_, r, cc] = dims::<3>(features, "dino features")?;
+        let proj = self.project(features)?;
+        let s = scale.max(1);
+        let (w, h) = (cc * s, r * s);
+        let mut rgb = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                let p = proj[(y / s) * cc + x / s];
+                for k in 0..3 {
+                    let (lo, hi) = self.range[k];
+                    rgb[(y * w + x) * 3 + k] = (((p[k] - lo) / (hi - lo)).clamp(0.0, 1.0) * 255.0) as u8;
+                }
+            }
+        }
+        Ok(Picture { width: w, height: h, rgb })
+    }
+}
+
+/// Query points (patch centres) of a rows x cols grid over a width x height image.
+pub fn track_queries(rows: usize, cols: usize, width: usize, height: usize) -> Vec<[f32; 2]> {
+    let mut out = Vec::with_capacity(rows * cols);
+    for r in 0..rows {
+        for c in 0..cols {
+            out.push([(c as f32 + 0.5) * width as f32 / cols as f32, (r as f32 + 0.5) * height as f32 / rows as f32]);
+        }
+    }
+    out
+}
+
+/// One track drawn from its query: (start, end, visible), pixels.
+pub type TrackSegment = ([f32; 2], [f32; 2], bool);
+
+/// Tracks `[Q, 3]` (dx, dy, visibility) from `queries` as line segments.
+pub fn track_segments(tracks: &Tensor, queries: &[[f32; 2]]) -> Result<Vec<TrackSegment>> {
+    let [q, three] = dims::<2>(tracks, "tracks")?;
+    if three != 3 || q != queries.len() {
+        return Err(ViewError::Shape(format!("tracks are [{q}, {three}], expected [{}, 3]", queries.len())));
+    }
+    let v = values(tracks)?;
+    Ok(queries
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (*s, [s[0] + v[i * 3], s[1] + v[i * 3 + 1]], v[i * 3 + 2] >= 0.5))
+        .collect())
+}
+
+/// A matrix `[rows, cols]` of values in [0, 1] as a heatmap at most `max_side` pixels on
+/// a side, with white lines at the column (and row) `boundaries` (token indices).
+pub fn heatmap(
+    values: &[f32],
+    rows: usize,
+    cols: usize,
+    max_side: usize,
+    col_bounds: &[usize],
+    row_bounds: &[usize],
+) -> Picture {
+    let scale = |n: usize| if n > max_side { max_side } else { n };
+    let (h, w) = (scale(rows), scale(cols));
+    let hi = values.iter().cloned().fold(1e-12f32, f32::max);
+    let mut rgb = vec![0u8; w * h * 3];
+    for y in 0..h {
+        let r0 = y * rows / h;
+        let r1 = ((y + 1) * rows / h).max(r0 + 1);
+        for x in 0..w {
+            let c0 = x * cols / w;
+            let c1 = ((x + 1) * cols / w).max(c0 + 1);
+            let mut m = 0f32;
+            for r in r0..r1 {
+                for c in c0..c1 {
+                    m = m.max(values[r * cols + c]);
+                }
+            }
+            // sqrt stretches the small weights most of attention mass sits in
+            let px = turbo((m / hi).sqrt());
+            rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&px);
+        }
+    }
+    for &b in col_bounds {
+        let x = b * w / cols.max(1);
+        if b > 0 && x < w {
+            for y in 0..h {
+                rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&[255, 255, 255]);
+            }
+        }
+    }
+    for &b in row_bounds {
+        let y = b * h / rows.max(1);
+        if b > 0 && y < h {
+            for x in 0..w {
+                rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&[255, 255, 255]);
+            }
+        }
+    }
+    Picture { width: w, height: h, rgb }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn pca_separates_two_feature_clusters_with_the_same_colours_each_time() {
+        // 2 channels of signal + noise; left half and right half differ along one axis.
+        let (c, r, cc) = (8, 2, 4);
+        let mut v = vec![0f32; c * r * cc];
+        for p in 0..r * cc {
+            let side = if p % cc < 2 { 1.0 } else { -1.0 };
+            for ch in 0..c {
+                v[ch * r * cc + p] = side * (ch as f32 + 1.0) + 0.01 * ((p * 31 + ch * 7) % 5) as f32;
+            }
+        }
+        let f = Tensor::from_vec(v, (c, r, cc), &Device::Cpu).unwrap();
+        let basis = PcaBasis::fit(&f).unwrap();
+        let a = basis.picture(&f, 1).unwrap();
+        assert_eq!(a, basis.picture(&f, 1).unwrap());
+        let first = |x: usize| a.rgb[x * 3] as i32;
+        assert!((first(0) - first(3)).abs() > 200, "{} vs {}", first(0), first(3));
+        assert!((first(0) - first(1)).abs() < 20);
+    }
+
+    #[test]
+    fn depth_colours_run_from_near_to_far_and_tracks_end_where_they_moved() {
+        let d = Tensor::from_vec(vec![0.5f32, 1.0, 2.0], (1, 1, 3), &Device::Cpu).unwrap();
+        let p = depth_picture(&d, 0.5, 2.0).unwrap();
+        let sum = |i: usize| p.rgb[i * 3..i * 3 + 3].iter().map(|&v| v as u32).sum::<u32>();
+        assert!(p.rgb[0] > 100 && p.rgb[2] < 20, "near is red: {:?}", p.rgb);
+        assert!(sum(2) < sum(1) / 3, "far is dark: {:?}", p.rgb);
+        let t = Tensor::from_vec(vec![2f32, -1.0, 1.0, 0.0, 0.0, 0.0], (2, 3), &Device::Cpu).unwrap();
+        let s = track_segments(&t, &[[1.0, 1.0], [5.0, 5.0]]).unwrap();
+        assert_eq!(s[0], ([1.0, 1.0], [3.0, 0.0], true));
+        assert!(!s[1].2);
+    }
+}

@@ -1,0 +1,470 @@
+//! Rerun logging of one inspection: the observation, ground truth, every denoising step
+//! of every stream (x_hat and x_tau) on the `denoise_step` timeline, per-step error
+//! against ground truth, attention masks and weights, and the action chunk as joint
+//! curves and on the URDF robot on the `frame` timeline.
+//!
+//! Entity paths (under an optional root, e.g. `run_0/` in `modar compare`):
+//! `obs/rgb`, `obs/depth`, `obs/dino`, `gt/{stream}/t+{k}`, `pred/{stream}/t+{k}/x_hat`,
+//! `pred/{stream}/t+{k}/x_tau`, `pred/{stream}/tau`, `error/{stream}`,
+//! `attention/mask`, `attention/layer_{l}`, `actions/{pred|gt}/{joint}`,
+//! `robot/{pred|actual}/{link}`.
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+use modar_core::Wam;
+use modar_core::eval::stream_errors;
+use modar_core::formulation::Role;
+use modar_core::objective::Batch;
+use modar_core::sample::{AttentionEvent, DenoiseObserver, DenoiseStep};
+use modar_core::stream::{Modality, Stream};
+use rerun::RecordingStream;
+
+use crate::error::{Result, ViewError};
+use crate::pictures::{PcaBasis, Picture, heatmap, rgb_picture, track_queries, track_segments};
+use crate::robot::{RobotModel, Shape};
+
+/// Timeline of the Euler steps of one inference.
+pub const DENOISE_STEP: &str = "denoise_step";
+/// Timeline of episode control steps.
+pub const FRAME: &str = "frame";
+
+fn rr_err(e: impl std::fmt::Display) -> ViewError {
+    ViewError::Rerun(e.to_string())
+}
+
+fn image(p: &Picture) -> rerun::Image {
+    rerun::Image::from_rgb24(p.rgb.clone(), [p.width as u32, p.height as u32])
+}
+
+fn depth_image(frame: &Tensor, range: (f32, f32)) -> Result<rerun::DepthImage> {
+    let (w, h, v) = crate::pictures::depth_values(frame)?;
+    let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    Ok(rerun::DepthImage::from_data_type_and_bytes(bytes, [w as u32, h as u32], rerun::ChannelDatatype::F32)
+        .with_meter(1.0)
+        .with_colormap(rerun::components::Colormap::Turbo)
+        .with_depth_range([range.0 as f64, range.1 as f64]))
+}
+
+/// Name of future copy `j` of a modality.
+pub fn future_name(future_times: &[usize], j: usize) -> String {
+    format!("t+{}", future_times.get(j).copied().unwrap_or(j))
+}
+
+/// Logs one inspection into `rec` under `root` ("" for none).
+#[derive(Debug)]
+pub struct RerunObserver<'a> {
+    rec: &'a RecordingStream,
+    root: String,
+    future_times: Vec<usize>,
+    image_size: (usize, usize),
+    grid: (usize, usize),
+    pca: Option<PcaBasis>,
+    depth_range: (f32, f32),
+    ground_truth: Option<Batch>,
+    /// Log x_tau too (twice the images).
+    pub log_x_tau: bool,
+    /// Steps whose attention weights are logged.
+    pub attention: AttentionSteps,
+    /// Errors of the final sample per stream (filled by `on_stream_done`).
+    pub final_errors: BTreeMap<Stream, f64>,
+    obs_rgb: Option<Picture>,
+    failures: usize,
+}
+
+impl<'a> RerunObserver<'a> {
+    /// Prepares logging for `model` on one observation whose ground truth is `batch`
+    /// (batch size 1), and logs the observation, ground truth and attention mask.
+    pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch) -> Result<Self> {
+        let m = &model.config().model;
+        let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
+        let depth_range = batch
+            .obs
+            .frames
+            .get(&Modality::Depth)
+            .or_else(|| batch.targets.get(&Modality::Depth))
+            .map(|d| -> Result<(f32, f32)> {
+                let v = d.flatten_all()?.to_vec1::<f32>()?;
+                let lo = v.iter().cloned().fold(f32::MAX, f32::min);
+                let hi = v.iter().cloned().fold(f32::MIN, f32::max);
+                Ok((lo.max(0.0), hi.max(lo + 0.01)))
+            })
+            .transpose()?
+            .unwrap_or((0.0, 2.0));
+        let dino = batch
+            .obs
+            .frames
+            .get(&Modality::Dino)
+            .map(|d| d.get(0))
+            .transpose()?
+            .or_else(|| batch.targets.get(&Modality::Dino).and_then(|t| t.get(0).and_then(|t| t.get(0)).ok()));
+        let pca = dino.as_ref().map(PcaBasis::fit).transpose()?;
+        let mut obs = Self {
+            rec,
+            root,
+            future_times: m.future_times.clone(),
+            image_size: (m.image_height, m.image_width),
+            grid: (m.grid_rows(), m.grid_cols()),
+            pca,
+            depth_range,
+            ground_truth: Some(batch.clone()),
+            log_x_tau: true,
+            attention: AttentionSteps::Last,
+            final_errors: BTreeMap::new(),
+            obs_rgb: None,
+            failures: 0,
+        };
+        obs.log_observation(batch)?;
+        obs.log_ground_truth(batch)?;
+        obs.log_mask(model)?;
+        Ok(obs)
+    }
+
+    fn path(&self, p: &str) -> String {
+        format!("{}{p}", self.root)
+    }
+
+    fn log_observation(&mut self, batch: &Batch) -> Result<()> {
+        let f = &batch.obs.frames;
+        if let Some(rgb) = f.get(&Modality::Rgb) {
+            let p = rgb_picture(&rgb.get(0)?)?;
+            self.rec.log_static(self.path("obs/rgb"), &image(&p)).map_err(rr_err)?;
+            self.obs_rgb = Some(p);
+        }
+        if let Some(d) = f.get(&Modality::Depth) {
+            self.rec.log_static(self.path("obs/depth"), &depth_image(&d.get(0)?, self.depth_range)?).map_err(rr_err)?;
+        }
+        if let (Some(d), Some(pca)) = (f.get(&Modality::Dino), &self.pca) {
+            let scale = self.image_size.1 / self.grid.1.max(1);
+            self.rec.log_static(self.path("obs/dino"), &image(&pca.picture(&d.get(0)?, scale)?)).map_err(rr_err)?;
+        }
+        Ok(())
+    }
+
+    /// One future copy `x` (`[..frame]`) of `modality` logged at `path`.
+    fn log_frame(&self, path: &str, modality: Modality, x: &Tensor, static_: bool) -> Result<()> {
+        let log = |a: &dyn rerun::AsComponents| {
+            if static_ { self.rec.log_static(path, a) } else { self.rec.log(path, a) }.map_err(rr_err)
+        };
+        match modality {
+            Modality::Rgb => log(&image(&rgb_picture(x)?)),
+            Modality::Depth => log(&depth_image(x, self.depth_range)?),
+            Modality::Dino => match &self.pca {
+                Some(pca) => log(&image(&pca.picture(x, self.image_size.1 / self.grid.1.max(1))?)),
+                None => Ok(()),
+            },
+            Modality::Tracks => {
+                let q = track_queries(self.grid.0, self.grid.1, self.image_size.1, self.image_size.0);
+                let segs = track_segments(x, &q)?;
+                let strips: Vec<Vec<[f32; 2]>> = segs.iter().map(|(a, b, _)| vec![*a, *b]).collect();
+                let colors: Vec<rerun::Color> = segs
+                    .iter()
+                    .map(
+                        |s| if s.2 { rerun::Color::from_rgb(40, 230, 90) } else { rerun::Color::from_rgb(230, 60, 60) },
+                    )
+                    .collect();
+                log(&rerun::LineStrips2D::new(strips).with_colors(colors).with_radii([0.6f32]))
+            }
+        }
+    }
+
+    fn log_ground_truth(&mut self, batch: &Batch) -> Result<()> {
+        for (&m, t) in &batch.targets {
+            let x = t.get(0)?;
+            for j in 0..x.dim(0)? {
+                let base = self.path(&format!("gt/{m}/{}", future_name(&self.future_times, j)));
+                if m == Modality::Tracks {
+                    if let Some(p) = &self.obs_rgb {
+                        self.rec.log_static(format!("{base}/image"), &image(p)).map_err(rr_err)?;
+                    }
+                    self.log_frame(&format!("{base}/tracks"), m, &x.get(j)?, true)?;
+                } else {
+                    self.log_frame(&base, m, &x.get(j)?, true)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn log_mask(&self, model: &Wam) -> Result<()> {
+        let cfg = model.config();
+        let f = cfg.objective.formulation;
+        let order = cfg.modalities();
+        let roles = f.training_segments(&order);
+        let len = |r: &Role| match r {
+            Role::Observation => model.observation_tokens(),
+            Role::Context(m) => cfg.model.stream_tokens(Stream::Modality(*m)),
+            Role::Prediction(s) => cfg.model.stream_tokens(*s),
+        };
+        let n: usize = roles.iter().map(len).sum();
+        let side = n.min(512);
+        let mut bounds = Vec::new();
+        let mut start = 0;
+        let mut owner = Vec::with_capacity(n);
+        for (i, r) in roles.iter().enumerate() {
+            bounds.push(start);
+            start += len(r);
+            owner.extend(std::iter::repeat_n(i, len(r)));
+        }
+        let mut v = vec![0f32; side * side];
+        for y in 0..side {
+            for x in 0..side {
+                let (q, k) = (owner[y * n / side], owner[x * n / side]);
+                v[y * side + x] = if f.visible(roles[q], roles[k], &order) { 1.0 } else { 0.0 };
+            }
+        }
+        let b: Vec<usize> = bounds.iter().map(|b| b * side / n.max(1)).collect();
+        let p = heatmap(&v, side, side, side, &b, &b);
+        self.rec.log_static(self.path("attention/mask"), &image(&p)).map_err(rr_err)?;
+        let labels: Vec<String> = roles
+            .iter()
+            .map(|r| match r {
+                Role::Observation => "observation".to_string(),
+                Role::Context(m) => format!("context {m}"),
+                Role::Prediction(s) => format!("predict {s}"),
+            })
+            .collect();
+        let text = format!(
+            "Training attention mask of `{}` (rows attend to columns; white lines are segment boundaries):\n\n{}",
+            f.name(),
+            labels.iter().enumerate().map(|(i, l)| format!("{}. {l}", i + 1)).collect::<Vec<_>>().join("\n")
+        );
+        self.rec.log_static(self.path("attention/segments"), &rerun::TextDocument::new(text)).map_err(rr_err)?;
+        Ok(())
+    }
+
+    fn step(&mut self, s: &DenoiseStep) -> Result<()> {
+        self.rec.set_time_sequence(DENOISE_STEP, s.global_step as i64);
+        let name = s.stream.name();
+        self.rec.log(self.path(&format!("pred/{name}/tau")), &rerun::Scalars::single(s.tau)).map_err(rr_err)?;
+        match s.stream {
+            Stream::Modality(m) => {
+                let (xh, xt) = (s.x_hat.get(0)?, s.x_tau.get(0)?);
+                for j in 0..xh.dim(0)? {
+                    let base = self.path(&format!("pred/{name}/{}", future_name(&self.future_times, j)));
+                    if let (Modality::Tracks, Some(p)) = (m, &self.obs_rgb) {
+                        self.rec.log_static(format!("{base}/image"), &image(p)).map_err(rr_err)?;
+                    }
+                    self.log_frame(&format!("{base}/x_hat"), m, &xh.get(j)?, false)?;
+                    if self.log_x_tau {
+                        self.log_frame(&format!("{base}/x_tau"), m, &xt.get(j)?, false)?;
+                    }
+                }
+            }
+            Stream::Actions => {}
+        }
+        if let Some(gt) = &self.ground_truth {
+            let one: BTreeMap<Stream, Tensor> = [(s.stream, s.x_hat.clone())].into();
+            if let Some(e) = stream_errors(&one, gt)?.get(&s.stream) {
+                self.rec.log(self.path(&format!("error/{name}")), &rerun::Scalars::single(e.value)).map_err(rr_err)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn attention(&mut self, a: &AttentionEvent) -> Result<()> {
+        self.rec.set_time_sequence(DENOISE_STEP, a.global_step as i64);
+        let w = a.weights.get(0)?;
+        let (rows, cols) = (w.dim(0)?, w.dim(1)?);
+        let v = w.flatten_all()?.to_vec1::<f32>()?;
+        let mut bounds = Vec::new();
+        let mut start = 0;
+        for (_, n) in a.keys {
+            bounds.push(start);
+            start += n;
+        }
+        let p = heatmap(&v, rows, cols, 256, &bounds, &[]);
+        self.rec.log(self.path(&format!("attention/layer_{}", a.layer)), &image(&p)).map_err(rr_err)
+    }
+
+    fn done(&mut self, stream: Stream, clean: &Tensor) -> Result<()> {
+        if let Some(gt) = &self.ground_truth {
+            let one: BTreeMap<Stream, Tensor> = [(stream, clean.clone())].into();
+            if let Some(e) = stream_errors(&one, gt)?.get(&stream) {
+                self.final_errors.insert(stream, e.value);
+            }
+        }
+        Ok(())
+    }
+
+    /// Events that could not be logged (a logging failure never stops sampling).
+    pub fn failures(&self) -> usize {
+        self.failures
+    }
+}
+
+/// Which denoising steps log attention weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AttentionSteps {
+    /// None (the mask is still logged).
+    Off,
+    /// The last Euler step of every phase (the default: the nearly clean prediction's
+    /// attention, at a fifth of the cost of all steps).
+    Last,
+    /// The first and last Euler step of every phase.
+    Ends,
+    /// Every step.
+    All,
+}
+
+impl DenoiseObserver for RerunObserver<'_> {
+    fn wants_attention(&self, _phase: usize, step: usize, steps: usize) -> bool {
+        match self.attention {
+            AttentionSteps::Off => false,
+            AttentionSteps::Last => step + 1 == steps,
+            AttentionSteps::Ends => step == 0 || step + 1 == steps,
+            AttentionSteps::All => true,
+        }
+    }
+    fn on_step(&mut self, step: &DenoiseStep) {
+        if self.step(step).is_err() {
+            self.failures += 1;
+        }
+    }
+    fn on_stream_done(&mut self, stream: Stream, clean: &Tensor) {
+        if self.done(stream, clean).is_err() {
+            self.failures += 1;
+        }
+    }
+    fn on_attention(&mut self, attention: &AttentionEvent) {
+        if self.attention(attention).is_err() {
+            self.failures += 1;
+        }
+    }
+}
+
+/// Logs an action chunk `[H, A]` as one scalar series per joint under
+/// `{root}actions/{kind}/{joint}` on the `frame` timeline starting at `frame0`.
+pub fn log_action_chunk(
+    rec: &RecordingStream,
+    root: &str,
+    kind: &str,
+    chunk: &Tensor,
+    joints: &[String],
+    frame0: usize,
+) -> Result<()> {
+    let rows = chunk.to_vec2::<f32>()?;
+    let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
+    for (h, row) in rows.iter().enumerate() {
+        rec.set_time_sequence(FRAME, (frame0 + h) as i64);
+        for (j, v) in row.iter().enumerate() {
+            let name = joints.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"));
+            rec.log(format!("{root}actions/{kind}/{name}"), &rerun::Scalars::single(*v as f64)).map_err(rr_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// Logs `robot`'s geometry once under `{root}robot/{kind}/{link}` and its link poses for
+/// every step of `chunk` `[H, A]` on the `frame` timeline.
+pub fn log_robot_chunk(
+    rec: &RecordingStream,
+    root: &str,
+    kind: &str,
+    robot: &RobotModel,
+    chunk: &Tensor,
+    frame0: usize,
+    tint: Option<[u8; 4]>,
+) -> Result<()> {
+    let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
+    let base = format!("{root}robot/{kind}");
+    for (i, part) in robot.parts.iter().enumerate() {
+        let path = format!("{base}/{}/geom_{i}", part.link);
+        let c = tint.unwrap_or(part.rgba);
+        let color = rerun::Color::from_unmultiplied_rgba(c[0], c[1], c[2], c[3]);
+        let o = &part.origin;
+        let t = rerun::Transform3D::from_translation_rotation(
+            [o.pos[0] as f32, o.pos[1] as f32, o.pos[2] as f32],
+            rerun::Quaternion::from_xyzw(o.quat_xyzw()),
+        );
+        rec.log_static(path.as_str(), &t).map_err(rr_err)?;
+        match part.shape {
+            Shape::Box(h) => rec.log_static(path, &rerun::Boxes3D::from_half_sizes([h]).with_colors([color])),
+            Shape::Cylinder { radius, length } => rec
+                .log_static(path, &rerun::Cylinders3D::from_lengths_and_radii([length], [radius]).with_colors([color])),
+            Shape::Sphere(r) => rec.log_static(path, &rerun::Ellipsoids3D::from_radii([r]).with_colors([color])),
+        }
+        .map_err(rr_err)?;
+    }
+    let rows = chunk.to_vec2::<f32>()?;
+    for (h, q) in rows.iter().enumerate() {
+        rec.set_time_sequence(FRAME, (frame0 + h) as i64);
+        // The chunk's first pose also goes on the denoise_step timeline (at step 0), so the
+        // robot stands in place while one browses the denoising steps; the chunk itself
+        // plays on the frame timeline.
+        if h == 0 {
+            rec.set_time_sequence(DENOISE_STEP, 0);
+        } else {
+            rec.disable_timeline(DENOISE_STEP);
+        }
+        for (link, pose) in robot.link_poses(q) {
+            let t = rerun::Transform3D::from_translation_rotation(
+                [pose.pos[0] as f32, pose.pos[1] as f32, pose.pos[2] as f32],
+                rerun::Quaternion::from_xyzw(pose.quat_xyzw()),
+            );
+            rec.log(format!("{base}/{link}"), &t).map_err(rr_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// The default layout: observation and ground truth, per-modality predictions, robot and
+/// action curves, attention — one tab per run root.
+pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{
+        ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView, TimeSeriesView, Vertical,
+    };
+    let mut tabs: Vec<ContainerLike> = Vec::new();
+    for root in roots {
+        let r = if root.is_empty() { String::new() } else { format!("{root}/") };
+        let mut obs: Vec<ContainerLike> = vec![
+            Spatial2DView::new("observation rgb").with_origin(format!("{r}obs/rgb")).into(),
+            Spatial2DView::new("observation depth").with_origin(format!("{r}obs/depth")).into(),
+        ];
+        if modalities.contains(&Modality::Dino) {
+            obs.push(Spatial2DView::new("observation dino (PCA)").with_origin(format!("{r}obs/dino")).into());
+        }
+        let mut preds: Vec<ContainerLike> = Vec::new();
+        for m in modalities {
+            for (j, _) in future_times.iter().enumerate() {
+                let t = future_name(future_times, j);
+                let pred = format!("{r}pred/{m}/{t}");
+                if *m == Modality::Tracks {
+                    // tracks are drawn over the observation image logged beside them
+                    let v = Spatial2DView::new(format!("{m} {t} x_hat")).with_origin(pred.clone());
+                    preds.push(v.with_contents([format!("{pred}/image"), format!("{pred}/x_hat")]).into());
+                    let v = Spatial2DView::new(format!("{m} {t} x_tau")).with_origin(pred.clone());
+                    preds.push(v.with_contents([format!("{pred}/image"), format!("{pred}/x_tau")]).into());
+                } else {
+                    preds
+                        .push(Spatial2DView::new(format!("{m} {t} x_hat")).with_origin(format!("{pred}/x_hat")).into());
+                    preds
+                        .push(Spatial2DView::new(format!("{m} {t} x_tau")).with_origin(format!("{pred}/x_tau")).into());
+                }
+                let gt = format!("{r}gt/{m}/{t}");
+                preds.push(Spatial2DView::new(format!("{m} {t} ground truth")).with_origin(gt).into());
+            }
+        }
+        let robot = Spatial3DView::new("robot: predicted vs demonstrated").with_origin(format!("{r}robot"));
+        let actions = TimeSeriesView::new("actions (pred vs gt)").with_origin(format!("{r}actions"));
+        let errors = TimeSeriesView::new("error vs ground truth per step").with_origin(format!("{r}error"));
+        let taus = TimeSeriesView::new("tau").with_origin(format!("{r}pred")).with_contents([format!("{r}pred/*/tau")]);
+        let attention = Tabs::new([
+            ContainerLike::from(Spatial2DView::new("attention mask").with_origin(format!("{r}attention/mask"))),
+            Spatial2DView::new("attention weights").with_origin(format!("{r}attention")).into(),
+            TextDocumentView::new("segments").with_origin(format!("{r}attention/segments")).into(),
+        ]);
+        let left = Vertical::new([ContainerLike::from(Vertical::new(obs)), errors.into(), taus.into()]);
+        let right = Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()]);
+        let body =
+            Horizontal::new([ContainerLike::from(left), Grid::new(preds).with_grid_columns(6).into(), right.into()])
+                .with_column_shares([1.0, 2.5, 1.5]);
+        tabs.push(
+            Vertical::new([ContainerLike::from(body)]).with_name(if root.is_empty() { "run" } else { root }).into(),
+        );
+    }
+    let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
+    // Open on the denoising timeline, paused: the user scrubs through the steps.
+    let time = rerun::blueprint::TimePanel::new().with_timeline(DENOISE_STEP).with_fps(8.0);
+    rerun::blueprint::Blueprint::new(root).with_time_panel(time)
+}
