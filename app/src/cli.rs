@@ -46,6 +46,16 @@ enum Command {
     /// Train a model on a folder of episodes with the paper's recipe (the config's
     /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
     Train(crate::train::TrainArgs),
+    /// Write an inference-only copy of a training checkpoint (EMA weights, config,
+    /// statistics and tasks; no optimizer state): a quarter of the size, for shipping.
+    Export {
+        /// A checkpoint from `modar train`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
     #[command(subcommand)]
     Sim(crate::sim::SimCommand),
@@ -187,6 +197,7 @@ pub fn run() -> Result<()> {
         Command::Inspect(args) => crate::inspect::inspect(&args),
         Command::Compare(args) => crate::inspect::compare(&args),
         Command::Sim(cmd) => crate::sim::run(cmd),
+        Command::Export { checkpoint, out } => export(&checkpoint, &out),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
         Command::Data(DataCommand::Stats { path, out }) => data_stats(&path, out),
         Command::Data(DataCommand::Synth { out, episodes, frames, preset, mixed }) => {
@@ -582,6 +593,22 @@ fn data_bench(path: &std::path::Path, preset: &str, batch: usize, steps: u64) ->
         "{} episodes indexed in {open_secs:.3} s ({lab} labeled + {act} actionless windows); {steps} batches of {batch}: {:.1} windows/s",
         ds.episodes().len(),
         (steps as f64 * batch as f64) / secs
+    );
+    Ok(())
+}
+
+fn export(checkpoint: &std::path::Path, out: &std::path::Path) -> Result<()> {
+    let ckpt = Checkpoint::load(checkpoint)?;
+    let slim = ckpt.for_inference();
+    slim.save(out)?;
+    let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}",
+        out.display(),
+        size as f64 / 1e6,
+        slim.state.step,
+        if ckpt.ema.is_some() { "EMA" } else { "raw" },
+        slim.tasks.join(", ")
     );
     Ok(())
 }
