@@ -179,24 +179,27 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 let pb = bar(episodes as u64);
                 pb.set_message(name);
                 let t = Instant::now();
-                let mut ok = 0;
+                let (mut ok, mut closest) = (0, Vec::with_capacity(episodes));
                 for k in 0..episodes as u64 {
-                    if rollout(&mut world, policy.as_mut(), seed + k)?.success {
-                        ok += 1;
-                    }
+                    let o = rollout(&mut world, policy.as_mut(), seed + k)?;
+                    ok += usize::from(o.success);
+                    closest.push(o.closest_m);
                     pb.inc(1);
                 }
                 pb.finish_and_clear();
-                rows.push((name, ok, t.elapsed().as_secs_f64(), policy.name()));
+                closest.sort_by(f64::total_cmp);
+                let median_cm = 100.0 * closest[closest.len() / 2];
+                rows.push((name, ok, median_cm, t.elapsed().as_secs_f64(), policy.name()));
             }
-            println!("{:<14} {:>9} {:>8} {:>9}  policy", "task", "success", "rate", "wall s");
-            for (name, ok, secs, policy) in &rows {
+            println!("{:<14} {:>9} {:>8} {:>12} {:>9}  policy", "task", "success", "rate", "closest cm", "wall s");
+            for (name, ok, cm, secs, policy) in &rows {
                 println!(
-                    "{name:<14} {:>9} {:>7.0}% {secs:>9.1}  {policy}",
+                    "{name:<14} {:>9} {:>7.0}% {cm:>12.1} {secs:>9.1}  {policy}",
                     format!("{ok}/{episodes}"),
                     100.0 * *ok as f64 / episodes as f64
                 );
             }
+            println!("closest cm: median over episodes of the closest approach of the tool centre to the object");
             Ok(())
         }
     }

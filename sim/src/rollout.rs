@@ -62,6 +62,8 @@ pub struct Outcome {
     pub seed: u64,
     pub success: bool,
     pub steps: usize,
+    /// Closest approach of the tool centre(s) to the task's object over the episode (m).
+    pub closest_m: f64,
 }
 
 /// Runs `policy` on episode `seed` of `world`'s task until the task's step limit.
@@ -70,6 +72,7 @@ pub fn rollout(world: &mut World, policy: &mut dyn Policy, seed: u64) -> Result<
     policy.reset(world)?;
     let max = world.task.max_steps();
     let mut step = 0;
+    let mut closest = world.task.gap_m(&world.env).unwrap_or(f64::INFINITY);
     while step < max {
         let image = if policy.needs_image() { Some(world.env.render()?) } else { None };
         let input = PolicyInput { task: world.task.name, step, image: image.as_ref(), proprio: world.env.proprio() };
@@ -84,8 +87,9 @@ pub fn rollout(world: &mut World, policy: &mut dyn Policy, seed: u64) -> Result<
         for a in chunk.iter().take(max - step) {
             world.env.step(a)?;
             world.task.update(&world.env);
+            closest = closest.min(world.task.gap_m(&world.env).unwrap_or(f64::INFINITY));
             step += 1;
         }
     }
-    Ok(Outcome { seed, success: world.task.success(&world.env), steps: step })
+    Ok(Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest })
 }

@@ -187,6 +187,25 @@ impl Task {
         }
     }
 
+    /// How far the working tool centre(s) are from the task's object right now, in metres:
+    /// lift and place_in_bin the acting arm's tool centre to the cube, press_buttons the
+    /// larger of the two tool-to-button-top distances. A graded measure for policies that
+    /// do not succeed yet (rollouts report its minimum over the episode).
+    pub fn gap_m(&self, env: &SimEnv) -> Option<f64> {
+        let tcp = |arm: &str| env.site_id(&format!("{arm}_tcp")).ok().map(|id| env.data.site_xpos()[id]);
+        let dist = |a: V3, b: V3| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        match self.name {
+            "lift" => Some(dist(tcp("right")?, Self::cube_pos(env)?)),
+            "place_in_bin" => Some(dist(tcp("left")?, Self::cube_pos(env)?)),
+            _ => {
+                let top = |side: &str| env.body_id(&format!("{side}_button")).ok().map(|id| env.body_pose(id).0);
+                let l = dist(tcp("left")?, top("left")?);
+                let r = dist(tcp("right")?, top("right")?);
+                Some(l.max(r))
+            }
+        }
+    }
+
     /// Whether the episode succeeded (checked at its end).
     pub fn success(&self, env: &SimEnv) -> bool {
         match self.name {

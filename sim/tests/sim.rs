@@ -41,6 +41,11 @@ fn experts_solve_every_task_and_holding_still_solves_none() {
         assert!(ok >= 9, "{task}: expert {ok}/10");
         let idle = (0..4).filter(|&s| rollout(&mut world, &mut Hold, 500 + s).unwrap().success).count();
         assert_eq!(idle, 0, "{task}: holding still counted as success");
+        // the graded measure separates them too
+        let expert = rollout(&mut world, &mut ExpertPolicy::default(), 600).unwrap().closest_m;
+        let hold = rollout(&mut world, &mut Hold, 600).unwrap().closest_m;
+        eprintln!("{task}: closest approach expert {:.1} cm, holding still {:.1} cm", 100.0 * expert, 100.0 * hold);
+        assert!(expert < 0.03 && hold > 0.05 && hold.is_finite(), "{task}: expert {expert} m, hold {hold} m");
     }
 }
 
