@@ -8,7 +8,6 @@ use std::path::Path;
 use modar_core::Config;
 use modar_core::episode::read_episode;
 use modar_core::window::window;
-use modar_sim::math::{M3, V3, add, mat_vec, rpy_to_mat};
 use modar_sim::record::{RecordOptions, record_episode};
 use modar_sim::robot::{RobotDescription, default_urdf};
 use modar_sim::rollout::{ExpertPolicy, Policy, PolicyInput, rollout};
@@ -99,68 +98,6 @@ fn visible_track_points_land_on_the_body_they_started_on() {
     assert!(cube_points > 0, "no query point hit the cube");
 }
 
-/// World pose of every URDF link at joint positions `q` (by joint name), by composing the
-/// URDF's joint origins and motions.
-fn urdf_fk(robot: &RobotDescription, q: &std::collections::HashMap<String, f64>) -> Vec<(String, V3)> {
-    fn walk(
-        r: &RobotDescription,
-        link: &str,
-        p: V3,
-        rot: M3,
-        q: &std::collections::HashMap<String, f64>,
-        out: &mut Vec<(String, V3)>,
-    ) {
-        out.push((link.to_string(), p));
-        for j in r.urdf.joints.iter().filter(|j| j.parent.link == link) {
-            let o = rpy_to_mat(j.origin.rpy.0);
-            let mut rot_c = mul(&rot, &o);
-            let mut p_c = add(p, mat_vec(&rot, j.origin.xyz.0));
-            let v = j.mimic.as_ref().map_or_else(|| q.get(&j.name).copied().unwrap_or(0.0), |m| q[&m.joint]);
-            let axis = j.axis.xyz.0;
-            match j.joint_type {
-                urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => {
-                    rot_c = mul(&rot_c, &axis_angle(axis, v))
-                }
-                urdf_rs::JointType::Prismatic => {
-                    p_c = add(p_c, mat_vec(&rot_c, [axis[0] * v, axis[1] * v, axis[2] * v]))
-                }
-                _ => {}
-            }
-            walk(r, &j.child.link, p_c, rot_c, q, out);
-        }
-    }
-    let mut out = Vec::new();
-    walk(robot, &robot.root, [0.0; 3], [1., 0., 0., 0., 1., 0., 0., 0., 1.], q, &mut out);
-    out
-}
-
-fn mul(a: &M3, b: &M3) -> M3 {
-    let mut o = [0.0; 9];
-    for r in 0..3 {
-        for c in 0..3 {
-            o[r * 3 + c] = (0..3).map(|k| a[r * 3 + k] * b[k * 3 + c]).sum();
-        }
-    }
-    o
-}
-
-fn axis_angle(a: V3, t: f64) -> M3 {
-    let (s, c) = t.sin_cos();
-    let v = 1.0 - c;
-    let [x, y, z] = a;
-    [
-        c + x * x * v,
-        x * y * v - z * s,
-        x * z * v + y * s,
-        y * x * v + z * s,
-        c + y * y * v,
-        y * z * v - x * s,
-        z * x * v - y * s,
-        z * y * v + x * s,
-        c + z * z * v,
-    ]
-}
-
 #[test]
 fn the_mujoco_twin_matches_the_urdf() {
     let robot = RobotDescription::load(&default_urdf()).unwrap();
@@ -172,10 +109,14 @@ fn the_mujoco_twin_matches_the_urdf() {
         lo + (hi - lo) * (0.2 + 0.6 * ((k as f64 * 0.37).sin() * 0.5 + 0.5))
     });
     env.reset_to(&q);
-    let named: std::collections::HashMap<String, f64> = robot.actuated.iter().cloned().zip(q).collect();
-    let links = urdf_fk(&robot, &named);
+    // The views' URDF forward kinematics (written independently of the MJCF generator)
+    // must put every link where MuJoCo does.
+    let views_robot = modar_views::robot::RobotModel::load(&default_urdf()).unwrap();
+    assert_eq!(views_robot.actuated, robot.actuated);
+    let q32: Vec<f32> = q.iter().map(|&v| v as f32).collect();
     let mut compared = 0;
-    for (link, p) in links {
+    for (link, pose) in views_robot.link_poses(&q32) {
+        let p = pose.pos;
         let Ok(id) = env.body_id(&link) else { continue };
         let x = env.body_pose(id).0;
         let d = ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt();
