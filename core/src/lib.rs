@@ -21,6 +21,7 @@ pub mod eval;
 pub mod fastmath;
 pub mod formulation;
 pub mod gelu;
+pub mod geometry;
 pub mod layers;
 pub mod model;
 pub mod normalize;

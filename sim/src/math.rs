@@ -66,23 +66,8 @@ pub fn rpy_to_quat(rpy: V3) -> [f64; 4] {
     [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 }
 
-/// Rotation matrix (row-major) of URDF roll-pitch-yaw: Rz(yaw) Ry(pitch) Rx(roll).
-pub fn rpy_to_mat(rpy: [f64; 3]) -> M3 {
-    let (sr, cr) = rpy[0].sin_cos();
-    let (sp, cp) = rpy[1].sin_cos();
-    let (sy, cy) = rpy[2].sin_cos();
-    [
-        cy * cp,
-        cy * sp * sr - sy * cr,
-        cy * sp * cr + sy * sr,
-        sy * cp,
-        sy * sp * sr + cy * cr,
-        sy * sp * cr - cy * sr,
-        -sp,
-        cp * sr,
-        cp * cr,
-    ]
-}
+/// URDF roll-pitch-yaw as a rotation (shared with the views).
+pub use modar_core::geometry::rpy_to_mat;
 
 /// Rotation error `e` with `exp([e]x) * current ~= target`, for small errors (the sum of
 /// column cross products / 2).

@@ -26,3 +26,16 @@ pub fn run_modar(args: &[&str]) -> (bool, String, String) {
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
 }
+
+/// Writes `episodes` generated tiny-size episodes of `frames` frames into `dir` with
+/// `modar data synth` (every other one actionless when `mixed`).
+pub fn synth_episodes(dir: &std::path::Path, episodes: usize, frames: usize, mixed: bool) {
+    let (e, f) = (episodes.to_string(), frames.to_string());
+    let out = dir.to_string_lossy().into_owned();
+    let mut args = vec!["data", "synth", "--out", &out, "--episodes", &e, "--frames", &f, "--preset", "tiny"];
+    if mixed {
+        args.push("--mixed");
+    }
+    let (ok, _, err) = run_modar(&args);
+    assert!(ok, "modar data synth failed: {err}");
+}

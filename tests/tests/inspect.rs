@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use modar_tests::run_modar;
+use modar_tests::{run_modar, synth_episodes};
 use re_entity_db::StoreBundle;
 
 /// Per entity path: the distinct times on `timeline` (recordings only, not blueprints).
@@ -38,19 +38,7 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     let dir = std::env::temp_dir().join(format!("modar-cli-inspect-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
     let data = dir.join("data");
-    let (ok, _, err) = run_modar(&[
-        "data",
-        "synth",
-        "--out",
-        data.to_str().unwrap(),
-        "--episodes",
-        "1",
-        "--frames",
-        "30",
-        "--preset",
-        "tiny",
-    ]);
-    assert!(ok, "{err}");
+    synth_episodes(&data, 1, 30, false);
     let episode = data.join("episode_0000.mcap");
     let rrd = dir.join("inspect.rrd");
     let (ok, out, err) = run_modar(&[

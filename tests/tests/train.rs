@@ -7,7 +7,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use modar_core::checkpoint::Checkpoint;
-use modar_tests::{modar_bin, run_modar};
+use modar_tests::{modar_bin, run_modar, synth_episodes};
 
 /// A scratch folder with synthetic tiny-size episodes and a one-block config.
 fn setup(name: &str) -> (PathBuf, PathBuf, PathBuf) {
@@ -15,20 +15,7 @@ fn setup(name: &str) -> (PathBuf, PathBuf, PathBuf) {
     std::fs::remove_dir_all(&dir).ok();
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("data");
-    let (ok, _, err) = run_modar(&[
-        "data",
-        "synth",
-        "--out",
-        data.to_str().unwrap(),
-        "--episodes",
-        "4",
-        "--frames",
-        "30",
-        "--preset",
-        "tiny",
-        "--mixed",
-    ]);
-    assert!(ok, "{err}");
+    synth_episodes(&data, 4, 30, true);
     let config = dir.join("micro.toml");
     std::fs::write(
         &config,

@@ -33,24 +33,7 @@ impl Pose {
     }
 
     fn from_origin(o: &urdf_rs::Pose) -> Pose {
-        let [r, p, y] = o.rpy.0;
-        let (sr, cr) = r.sin_cos();
-        let (sp, cp) = p.sin_cos();
-        let (sy, cy) = y.sin_cos();
-        Pose {
-            rot: [
-                cy * cp,
-                cy * sp * sr - sy * cr,
-                cy * sp * cr + sy * sr,
-                sy * cp,
-                sy * sp * sr + cy * cr,
-                sy * sp * cr - cy * sr,
-                -sp,
-                cp * sr,
-                cp * cr,
-            ],
-            pos: o.xyz.0,
-        }
+        Pose { rot: modar_core::geometry::rpy_to_mat(o.rpy.0), pos: o.xyz.0 }
     }
 
     fn axis_angle(a: [f64; 3], t: f64) -> Pose {
