@@ -43,6 +43,10 @@ enum Command {
     /// The same observation through several checkpoints or settings, side by side in
     /// Rerun, with a table of per-stream errors.
     Compare(crate::inspect::CompareArgs),
+    /// The workbench window: pick checkpoints and an episode frame, run an inference
+    /// off the UI thread, step through every stream's denoising with ground truth,
+    /// tracks, attention and the action chunk; compare runs; hand a run to Rerun.
+    Gui(crate::gui::GuiArgs),
     /// Train a model on a folder of episodes with the paper's recipe (the config's
     /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
     Train(crate::train::TrainArgs),
@@ -196,6 +200,7 @@ pub fn run() -> Result<()> {
         Command::Train(args) => crate::train::train(&args),
         Command::Inspect(args) => crate::inspect::inspect(&args),
         Command::Compare(args) => crate::inspect::compare(&args),
+        Command::Gui(args) => crate::gui::gui(&args),
         Command::Sim(cmd) => crate::sim::run(cmd),
         Command::Export { checkpoint, out } => export(&checkpoint, &out),
         Command::Data(DataCommand::Inspect { path }) => data_inspect(&path),
@@ -211,6 +216,12 @@ impl ModelArgs {
     /// A checkpoint (or, without one, a preset) with an optional formulation override.
     pub(crate) fn new(checkpoint: Option<PathBuf>, preset: &str, formulation: Option<String>) -> Self {
         Self { checkpoint, preset: preset.to_string(), config: None, modalities: None, formulation }
+    }
+
+    /// Predicted modalities in generation order (a comma-separated list), e.g. a subset.
+    pub(crate) fn with_modalities(mut self, list: Option<String>) -> Self {
+        self.modalities = list;
+        self
     }
 }
 

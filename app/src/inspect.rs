@@ -20,13 +20,13 @@ use modar_views::robot::RobotModel;
 pub struct SinkArgs {
     /// Write a .rrd file (headless: no display or viewer needed).
     #[arg(long)]
-    save: Option<PathBuf>,
+    pub(crate) save: Option<PathBuf>,
     /// Start a Rerun viewer (`pip install rerun-sdk==0.36.3`) and stream to it.
     #[arg(long)]
-    spawn: bool,
+    pub(crate) spawn: bool,
     /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
     #[arg(long)]
-    connect: Option<String>,
+    pub(crate) connect: Option<String>,
 }
 
 /// What to sample and how.
@@ -34,19 +34,19 @@ pub struct SinkArgs {
 pub struct ObservationArgs {
     /// An episode file (`.mcap`) giving the observation and ground truth.
     #[arg(long)]
-    episode: PathBuf,
+    pub(crate) episode: PathBuf,
     /// Frame of the episode.
     #[arg(long, default_value_t = 0)]
-    frame: usize,
+    pub(crate) frame: usize,
     /// Skip x_tau images (halves the file).
     #[arg(long)]
-    no_x_tau: bool,
+    pub(crate) no_x_tau: bool,
     /// Denoising steps whose attention weights are logged.
     #[arg(long, value_enum, default_value = "last")]
-    attention: AttentionSteps,
+    pub(crate) attention: AttentionSteps,
     /// The robot drawn in 3D (default: assets/urdf/bimanual.urdf).
     #[arg(long)]
-    urdf: Option<PathBuf>,
+    pub(crate) urdf: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -91,7 +91,7 @@ pub struct CompareArgs {
     sink: SinkArgs,
 }
 
-fn recording(sink: &SinkArgs, app: &'static str) -> Result<rerun::RecordingStream> {
+pub(crate) fn recording(sink: &SinkArgs, app: &'static str) -> Result<rerun::RecordingStream> {
     use rerun::sink::{FileSink, GrpcSink, LogSink};
     if sink.save.is_none() && !sink.spawn && sink.connect.is_none() {
         bail!("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL");
@@ -117,7 +117,7 @@ fn recording(sink: &SinkArgs, app: &'static str) -> Result<rerun::RecordingStrea
     Ok(rec)
 }
 
-fn finish(rec: rerun::RecordingStream, sink: &SinkArgs) -> Result<()> {
+pub(crate) fn finish(rec: rerun::RecordingStream, sink: &SinkArgs) -> Result<()> {
     rec.flush_blocking().context("flushing the Rerun log")?;
     drop(rec);
     if let Some(path) = &sink.save {
@@ -132,14 +132,14 @@ fn finish(rec: rerun::RecordingStream, sink: &SinkArgs) -> Result<()> {
     Ok(())
 }
 
-fn robot(args: &ObservationArgs) -> Result<RobotModel> {
+pub(crate) fn robot(args: &ObservationArgs) -> Result<RobotModel> {
     let path = args.urdf.clone().unwrap_or_else(modar_sim::robot::default_urdf);
     Ok(RobotModel::load(&path)?)
 }
 
 /// Samples one observation into `rec` under `root`; returns per-stream errors and seconds.
 #[allow(clippy::too_many_arguments)]
-fn run_one(
+pub(crate) fn run_one(
     rec: &rerun::RecordingStream,
     root: &str,
     model: &Wam,
@@ -174,14 +174,38 @@ fn run_one(
     Ok((errors, secs))
 }
 
+/// A recording for one inspection of `model`, its default blueprint sent.
+fn inspection(sink: &SinkArgs, model: &Wam) -> Result<rerun::RecordingStream> {
+    let cfg = model.config();
+    let rec = recording(sink, "modar_inspect")?;
+    blueprint(&[String::new()], &cfg.modalities(), &cfg.model.future_times)
+        .send(&rec, rerun::blueprint::BlueprintActivation::default())
+        .context("sending the blueprint")?;
+    Ok(rec)
+}
+
+/// One inspection logged to `sink` (what `modar inspect` does, without printing): the
+/// workbench's hand-over. Returns the per-stream errors.
+pub(crate) fn log_to(
+    sink: &SinkArgs,
+    model: &crate::cli::ModelArgs,
+    obs: &ObservationArgs,
+    steps: Option<usize>,
+    seed: u64,
+) -> Result<std::collections::BTreeMap<Stream, f64>> {
+    let (model, tasks) = crate::cli::load_model(model)?;
+    let robot = robot(obs)?;
+    let rec = inspection(sink, &model)?;
+    let (errors, _) = run_one(&rec, "", &model, &tasks, obs, steps, seed, &robot)?;
+    rec.flush_blocking().context("flushing the Rerun log")?;
+    Ok(errors)
+}
+
 pub fn inspect(args: &InspectArgs) -> Result<()> {
     let (model, tasks) = crate::cli::load_model(&args.model)?;
     let robot = robot(&args.obs)?;
     let cfg = model.config().clone();
-    let rec = recording(&args.sink, "modar_inspect")?;
-    blueprint(&[String::new()], &cfg.modalities(), &cfg.model.future_times)
-        .send(&rec, rerun::blueprint::BlueprintActivation::default())
-        .context("sending the blueprint")?;
+    let rec = inspection(&args.sink, &model)?;
     // With --time-baseline: a warm-up inference, then plain sampling timed, then the
     // logged one, so both see the same warm caches.
     let baseline = if args.time_baseline {

@@ -1,6 +1,7 @@
 //! `modar`: the ModAR Workbench command-line tool.
 
 mod cli;
+mod gui;
 mod inspect;
 mod sim;
 mod train;

@@ -201,13 +201,26 @@ impl Checkpoint {
     }
 
     /// [`Checkpoint::model`] under another config of the same shapes (e.g. sampling with
-    /// another formulation or number of steps); a shape mismatch names the tensor.
+    /// another formulation or number of steps, or the modalities in another order); a
+    /// shape mismatch names the tensor. A config predicting a subset of the checkpoint's
+    /// modalities gets a model without the dropped modalities' parameters (an ablation:
+    /// later streams then see no context from them).
     pub fn model_as(&self, config: &Config, which: WeightSet, path: &Path, device: &Device) -> Result<Wam> {
         let set = match (which, &self.ema) {
             (WeightSet::Ema, Some(e)) => e,
             _ => &self.weights,
         };
         let mut model = Wam::new(config, self.state.seed, device)?;
+        let (ours, theirs) = (&config.model.modalities, &self.config.model.modalities);
+        let subset = ours.len() < theirs.len() && ours.iter().all(|m| theirs.contains(m));
+        let filtered: TensorSet;
+        let set = if subset {
+            let names: std::collections::BTreeSet<String> = model.params().vars().into_iter().map(|v| v.0).collect();
+            filtered = set.iter().filter(|(k, _)| names.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+            &filtered
+        } else {
+            set
+        };
         load_params(model.params(), set, path, "weights")?;
         model.set_stats(self.stats.as_ref())?;
         Ok(model)

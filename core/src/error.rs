@@ -29,6 +29,9 @@ pub enum ModarError {
     /// Training produced a non-finite loss or gradient; nothing was updated or saved.
     #[error("training stopped at step {step}: {what} is not finite ({value}); the weights were not updated")]
     NonFinite { step: u64, what: String, value: f64 },
+    /// The observer asked the sampler to stop before step `global_step`.
+    #[error("sampling cancelled before denoising step {global_step}")]
+    Cancelled { global_step: usize },
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -60,6 +60,11 @@ pub trait DenoiseObserver {
     /// `phase` at `global_step`: `[B, phase tokens, keys]`, keys = the prefix (observation
     /// and finished context blocks, see `keys`) followed by the phase's own tokens.
     fn on_attention(&mut self, _attention: &AttentionEvent) {}
+    /// True to stop the inference: the sampler asks before every Euler step and returns
+    /// [`ModarError::Cancelled`] (a workbench's Cancel button, a closing window).
+    fn cancelled(&self) -> bool {
+        false
+    }
 }
 
 /// Attention weights of one trunk layer at one denoising step.
@@ -212,6 +217,9 @@ pub fn sample(
             x.insert(s, Tensor::from_vec(v, shape, device)?);
         }
         for i in 0..n {
+            if observer.cancelled() {
+                return Err(ModarError::Cancelled { global_step });
+            }
             let tau = i as f64 / n as f64;
             let mut segments = Vec::new();
             if prefix.cache.is_none() {

@@ -105,6 +105,34 @@ fn zero_steps_is_an_error() {
     assert!(e.contains("steps_per_stream"), "{e}");
 }
 
+/// Asks to stop once `after` steps were seen.
+struct StopAfter {
+    after: usize,
+    seen: usize,
+}
+
+impl DenoiseObserver for StopAfter {
+    fn on_step(&mut self, _s: &DenoiseStep) {
+        self.seen += 1;
+    }
+    fn cancelled(&self) -> bool {
+        self.seen >= self.after
+    }
+}
+
+#[test]
+fn an_observer_can_cancel_between_steps() {
+    fast_alloc();
+    let m = model(Formulation::ModAr);
+    let obs = synthetic::batch(m.config(), 1, 2, &Device::Cpu).unwrap().obs;
+    // 11 steps: all 8 of tracks and 3 of the next stream; the 12th is never computed.
+    let mut stop = StopAfter { after: 11, seen: 0 };
+    let e = sample(&m, &obs, SampleOptions::from_config(&m, 0), &mut stop).unwrap_err();
+    assert!(matches!(e, modar_core::ModarError::Cancelled { global_step: 11 }), "{e}");
+    assert_eq!(stop.seen, 11);
+    assert!(e.to_string().contains("cancelled"), "{e}");
+}
+
 #[test]
 fn cached_and_uncached_sampling_agree_for_every_formulation() {
     fast_alloc();

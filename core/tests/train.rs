@@ -146,6 +146,45 @@ fn an_inference_export_samples_like_the_ema_model() {
 }
 
 #[test]
+fn a_checkpoint_samples_a_subset_of_its_modalities() {
+    fast_alloc();
+    let cfg = micro();
+    let (dir, ds, stats) = data("subset", &cfg);
+    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    run(&mut trainer, &ds, 0, 1);
+    let path = dir.join("subset.safetensors");
+    trainer.checkpoint().unwrap().save(&path).unwrap();
+    let ckpt = Checkpoint::load(&path).unwrap();
+    let order = cfg.modalities();
+    assert!(order.len() >= 3, "{order:?}");
+    let obs = ds.batch(1, 0, 0, &Device::Cpu).unwrap().obs;
+    let full = ckpt.model(WeightSet::Ema, &path, &Device::Cpu).unwrap();
+    let opts = SampleOptions::from_config(&full, 3);
+    let a = sample(&full, &obs, opts, &mut NoObserver).unwrap();
+    // Drop the second modality: the first sees only the observation in both, so it is
+    // the same sample; the dropped one is not predicted; the actions lose its context.
+    let kept = vec![order[0], order[2]];
+    let sub_cfg = ckpt.config.clone().with_modalities(kept).unwrap();
+    let sub = ckpt.model_as(&sub_cfg, WeightSet::Ema, &path, &Device::Cpu).unwrap();
+    assert!(sub.params().count() < full.params().count());
+    let b = sample(&sub, &obs, opts, &mut NoObserver).unwrap();
+    let first = Stream::Modality(order[0]);
+    assert_eq!(max_abs_diff(&a.streams[&first], &b.streams[&first]), 0.0);
+    assert!(!b.streams.contains_key(&Stream::Modality(order[1])));
+    assert!(max_abs_diff(&a.streams[&Stream::Actions], &b.streams[&Stream::Actions]) > 0.0);
+    // A checkpoint missing a modality's tensors is still refused, naming the tensor.
+    let mut fewer = ckpt.clone();
+    let dropped = format!(".{}", order[1]);
+    for set in [Some(&mut fewer.weights), fewer.ema.as_mut()].into_iter().flatten() {
+        set.retain(|k, _| !k.contains(&dropped));
+    }
+    match fewer.model_as(&cfg, WeightSet::Ema, &path, &Device::Cpu) {
+        Ok(_) => panic!("a checkpoint without the {} tensors loaded", order[1]),
+        Err(e) => assert!(e.to_string().contains("has no tensor"), "{e}"),
+    }
+}
+
+#[test]
 fn per_stream_losses_fall_on_learnable_episodes() {
     fast_alloc();
     let cfg = micro();

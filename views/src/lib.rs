@@ -4,6 +4,7 @@
 
 pub mod error;
 pub mod pictures;
+pub mod record;
 pub mod rerun_log;
 pub mod robot;
 

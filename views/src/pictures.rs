@@ -2,7 +2,14 @@
 //! depth (metres and a turbo colormap), DINO feature maps through one PCA basis per run,
 //! track displacements, attention matrices with segment boundaries.
 
+use std::collections::BTreeMap;
+
 use candle_core::Tensor;
+use modar_core::Wam;
+use modar_core::eval::stream_errors;
+use modar_core::formulation::Role;
+use modar_core::objective::Batch;
+use modar_core::stream::{Modality, Stream};
 
 use crate::error::{Result, ViewError};
 
@@ -236,6 +243,138 @@ pub fn heatmap(
         }
     }
     Picture { width: w, height: h, rgb }
+}
+
+/// Depth colour range (metres) of one inspection: the observation's depth, else the
+/// ground truth's, so every step and every view share one scale.
+pub fn depth_range(batch: &Batch) -> Result<(f32, f32)> {
+    let Some(d) = batch.obs.frames.get(&Modality::Depth).or_else(|| batch.targets.get(&Modality::Depth)) else {
+        return Ok((0.0, 2.0));
+    };
+    let v = d.flatten_all()?.to_vec1::<f32>()?;
+    let lo = v.iter().cloned().fold(f32::MAX, f32::min);
+    let hi = v.iter().cloned().fold(f32::MIN, f32::max);
+    Ok((lo.max(0.0), hi.max(lo + 0.01)))
+}
+
+/// How one inspection turns modality frames into pictures: image and grid size, the
+/// depth range and the DINO PCA basis fit on the observation (the Rerun views and the
+/// workbench both draw through it, so their colours agree).
+#[derive(Debug, Clone)]
+pub struct Painter {
+    /// (height, width) of the images.
+    pub image_size: (usize, usize),
+    /// (rows, cols) of the patch grid (DINO and track queries).
+    pub grid: (usize, usize),
+    pub depth_range: (f32, f32),
+    pub pca: Option<PcaBasis>,
+    queries: Vec<[f32; 2]>,
+}
+
+impl Painter {
+    /// For `model` on the one-observation `batch` (its observation, else ground truth,
+    /// sets the depth range and the PCA basis).
+    pub fn new(model: &Wam, batch: &Batch) -> Result<Self> {
+        let m = &model.config().model;
+        let dino = batch
+            .obs
+            .frames
+            .get(&Modality::Dino)
+            .map(|d| d.get(0))
+            .transpose()?
+            .or_else(|| batch.targets.get(&Modality::Dino).and_then(|t| t.get(0).and_then(|t| t.get(0)).ok()));
+        let (image_size, grid) = ((m.image_height, m.image_width), (m.grid_rows(), m.grid_cols()));
+        Ok(Self {
+            image_size,
+            grid,
+            depth_range: depth_range(batch)?,
+            pca: dino.as_ref().map(PcaBasis::fit).transpose()?,
+            queries: track_queries(grid.0, grid.1, image_size.1, image_size.0),
+        })
+    }
+
+    /// Pixels per DINO patch in pictures (DINO maps are drawn at image size).
+    pub fn dino_scale(&self) -> usize {
+        (self.image_size.1 / self.grid.1.max(1)).max(1)
+    }
+
+    /// One frame of an image-like modality (`[C, H, W]` / `[C, rows, cols]`) as a picture;
+    /// `None` for tracks (drawn as segments) and for DINO without a basis.
+    pub fn picture(&self, modality: Modality, x: &Tensor) -> Result<Option<Picture>> {
+        Ok(match modality {
+            Modality::Rgb => Some(rgb_picture(x)?),
+            Modality::Depth => Some(depth_picture(x, self.depth_range.0, self.depth_range.1)?),
+            Modality::Dino => self.pca.as_ref().map(|p| p.picture(x, self.dino_scale())).transpose()?,
+            Modality::Tracks => None,
+        })
+    }
+
+    /// Tracks `[Q, 3]` of the patch-centre queries as segments.
+    pub fn tracks(&self, x: &Tensor) -> Result<Vec<TrackSegment>> {
+        track_segments(x, &self.queries)
+    }
+}
+
+/// Error of one stream's sample `x` (modality space, batch of one) against `batch`'s
+/// ground truth, `None` where there is none (e.g. actions of an actionless episode).
+pub fn stream_error(stream: Stream, x: &Tensor, batch: &Batch) -> Result<Option<f64>> {
+    let one: BTreeMap<Stream, Tensor> = [(stream, x.clone())].into();
+    Ok(stream_errors(&one, batch)?.get(&stream).map(|e| e.value))
+}
+
+/// The training attention mask of `model`'s formulation (rows attend to columns) at
+/// most 512 pixels on a side with segment boundaries, and the segments' names in order.
+pub fn mask_picture(model: &Wam) -> (Picture, Vec<String>) {
+    let cfg = model.config();
+    let f = cfg.objective.formulation;
+    let order = cfg.modalities();
+    let roles = f.training_segments(&order);
+    let len = |r: &Role| match r {
+        Role::Observation => model.observation_tokens(),
+        Role::Context(m) => cfg.model.stream_tokens(Stream::Modality(*m)),
+        Role::Prediction(s) => cfg.model.stream_tokens(*s),
+    };
+    let n: usize = roles.iter().map(len).sum::<usize>().max(1);
+    let side = n.min(512);
+    let mut bounds = Vec::new();
+    let mut start = 0;
+    let mut owner = Vec::with_capacity(n);
+    for (i, r) in roles.iter().enumerate() {
+        bounds.push(start);
+        start += len(r);
+        owner.extend(std::iter::repeat_n(i, len(r)));
+    }
+    let mut v = vec![0f32; side * side];
+    for y in 0..side {
+        for x in 0..side {
+            let (q, k) = (owner[y * n / side], owner[x * n / side]);
+            v[y * side + x] = if f.visible(roles[q], roles[k], &order) { 1.0 } else { 0.0 };
+        }
+    }
+    let b: Vec<usize> = bounds.iter().map(|b| b * side / n).collect();
+    let labels = roles
+        .iter()
+        .map(|r| match r {
+            Role::Observation => "observation".to_string(),
+            Role::Context(m) => format!("context {m}"),
+            Role::Prediction(s) => format!("predict {s}"),
+        })
+        .collect();
+    (heatmap(&v, side, side, side, &b, &b), labels)
+}
+
+/// Attention weights `[queries, keys]` of one layer as a heatmap (at most 256 pixels on
+/// a side) with lines at the key segments' boundaries; `keys` are (name, tokens).
+pub fn attention_picture(weights: &Tensor, keys: &[(Role, usize)]) -> Result<Picture> {
+    let [rows, cols] = dims::<2>(weights, "attention weights")?;
+    let v = values(weights)?;
+    let mut bounds = Vec::new();
+    let mut start = 0;
+    for (_, n) in keys {
+        bounds.push(start);
+        start += n;
+    }
+    Ok(heatmap(&v, rows, cols, 256, &bounds, &[]))
 }
 
 #[cfg(test)]

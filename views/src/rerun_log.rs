@@ -13,15 +13,13 @@ use std::collections::BTreeMap;
 
 use candle_core::Tensor;
 use modar_core::Wam;
-use modar_core::eval::stream_errors;
-use modar_core::formulation::Role;
 use modar_core::objective::Batch;
 use modar_core::sample::{AttentionEvent, DenoiseObserver, DenoiseStep};
 use modar_core::stream::{Modality, Stream};
 use rerun::RecordingStream;
 
 use crate::error::{Result, ViewError};
-use crate::pictures::{PcaBasis, Picture, heatmap, rgb_picture, track_queries, track_segments};
+use crate::pictures::{Painter, Picture, attention_picture, mask_picture, rgb_picture, stream_error};
 use crate::robot::{RobotModel, Shape};
 
 /// Timeline of the Euler steps of one inference.
@@ -57,10 +55,7 @@ pub struct RerunObserver<'a> {
     rec: &'a RecordingStream,
     root: String,
     future_times: Vec<usize>,
-    image_size: (usize, usize),
-    grid: (usize, usize),
-    pca: Option<PcaBasis>,
-    depth_range: (f32, f32),
+    painter: Painter,
     ground_truth: Option<Batch>,
     /// Log x_tau too (twice the images).
     pub log_x_tau: bool,
@@ -78,35 +73,11 @@ impl<'a> RerunObserver<'a> {
     pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch) -> Result<Self> {
         let m = &model.config().model;
         let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
-        let depth_range = batch
-            .obs
-            .frames
-            .get(&Modality::Depth)
-            .or_else(|| batch.targets.get(&Modality::Depth))
-            .map(|d| -> Result<(f32, f32)> {
-                let v = d.flatten_all()?.to_vec1::<f32>()?;
-                let lo = v.iter().cloned().fold(f32::MAX, f32::min);
-                let hi = v.iter().cloned().fold(f32::MIN, f32::max);
-                Ok((lo.max(0.0), hi.max(lo + 0.01)))
-            })
-            .transpose()?
-            .unwrap_or((0.0, 2.0));
-        let dino = batch
-            .obs
-            .frames
-            .get(&Modality::Dino)
-            .map(|d| d.get(0))
-            .transpose()?
-            .or_else(|| batch.targets.get(&Modality::Dino).and_then(|t| t.get(0).and_then(|t| t.get(0)).ok()));
-        let pca = dino.as_ref().map(PcaBasis::fit).transpose()?;
         let mut obs = Self {
             rec,
             root,
             future_times: m.future_times.clone(),
-            image_size: (m.image_height, m.image_width),
-            grid: (m.grid_rows(), m.grid_cols()),
-            pca,
-            depth_range,
+            painter: Painter::new(model, batch)?,
             ground_truth: Some(batch.clone()),
             log_x_tau: true,
             attention: AttentionSteps::Last,
@@ -132,11 +103,13 @@ impl<'a> RerunObserver<'a> {
             self.obs_rgb = Some(p);
         }
         if let Some(d) = f.get(&Modality::Depth) {
-            self.rec.log_static(self.path("obs/depth"), &depth_image(&d.get(0)?, self.depth_range)?).map_err(rr_err)?;
+            let depth = depth_image(&d.get(0)?, self.painter.depth_range)?;
+            self.rec.log_static(self.path("obs/depth"), &depth).map_err(rr_err)?;
         }
-        if let (Some(d), Some(pca)) = (f.get(&Modality::Dino), &self.pca) {
-            let scale = self.image_size.1 / self.grid.1.max(1);
-            self.rec.log_static(self.path("obs/dino"), &image(&pca.picture(&d.get(0)?, scale)?)).map_err(rr_err)?;
+        if let Some(d) = f.get(&Modality::Dino)
+            && let Some(p) = self.painter.picture(Modality::Dino, &d.get(0)?)?
+        {
+            self.rec.log_static(self.path("obs/dino"), &image(&p)).map_err(rr_err)?;
         }
         Ok(())
     }
@@ -147,15 +120,13 @@ impl<'a> RerunObserver<'a> {
             if static_ { self.rec.log_static(path, a) } else { self.rec.log(path, a) }.map_err(rr_err)
         };
         match modality {
-            Modality::Rgb => log(&image(&rgb_picture(x)?)),
-            Modality::Depth => log(&depth_image(x, self.depth_range)?),
-            Modality::Dino => match &self.pca {
-                Some(pca) => log(&image(&pca.picture(x, self.image_size.1 / self.grid.1.max(1))?)),
+            Modality::Depth => log(&depth_image(x, self.painter.depth_range)?),
+            Modality::Rgb | Modality::Dino => match self.painter.picture(modality, x)? {
+                Some(p) => log(&image(&p)),
                 None => Ok(()),
             },
             Modality::Tracks => {
-                let q = track_queries(self.grid.0, self.grid.1, self.image_size.1, self.image_size.0);
-                let segs = track_segments(x, &q)?;
+                let segs = self.painter.tracks(x)?;
                 let strips: Vec<Vec<[f32; 2]>> = segs.iter().map(|(a, b, _)| vec![*a, *b]).collect();
                 let colors: Vec<rerun::Color> = segs
                     .iter()
@@ -187,46 +158,11 @@ impl<'a> RerunObserver<'a> {
     }
 
     fn log_mask(&self, model: &Wam) -> Result<()> {
-        let cfg = model.config();
-        let f = cfg.objective.formulation;
-        let order = cfg.modalities();
-        let roles = f.training_segments(&order);
-        let len = |r: &Role| match r {
-            Role::Observation => model.observation_tokens(),
-            Role::Context(m) => cfg.model.stream_tokens(Stream::Modality(*m)),
-            Role::Prediction(s) => cfg.model.stream_tokens(*s),
-        };
-        let n: usize = roles.iter().map(len).sum();
-        let side = n.min(512);
-        let mut bounds = Vec::new();
-        let mut start = 0;
-        let mut owner = Vec::with_capacity(n);
-        for (i, r) in roles.iter().enumerate() {
-            bounds.push(start);
-            start += len(r);
-            owner.extend(std::iter::repeat_n(i, len(r)));
-        }
-        let mut v = vec![0f32; side * side];
-        for y in 0..side {
-            for x in 0..side {
-                let (q, k) = (owner[y * n / side], owner[x * n / side]);
-                v[y * side + x] = if f.visible(roles[q], roles[k], &order) { 1.0 } else { 0.0 };
-            }
-        }
-        let b: Vec<usize> = bounds.iter().map(|b| b * side / n.max(1)).collect();
-        let p = heatmap(&v, side, side, side, &b, &b);
+        let (p, labels) = mask_picture(model);
         self.rec.log_static(self.path("attention/mask"), &image(&p)).map_err(rr_err)?;
-        let labels: Vec<String> = roles
-            .iter()
-            .map(|r| match r {
-                Role::Observation => "observation".to_string(),
-                Role::Context(m) => format!("context {m}"),
-                Role::Prediction(s) => format!("predict {s}"),
-            })
-            .collect();
         let text = format!(
             "Training attention mask of `{}` (rows attend to columns; white lines are segment boundaries):\n\n{}",
-            f.name(),
+            model.config().objective.formulation.name(),
             labels.iter().enumerate().map(|(i, l)| format!("{}. {l}", i + 1)).collect::<Vec<_>>().join("\n")
         );
         self.rec.log_static(self.path("attention/segments"), &rerun::TextDocument::new(text)).map_err(rr_err)?;
@@ -253,36 +189,25 @@ impl<'a> RerunObserver<'a> {
             }
             Stream::Actions => {}
         }
-        if let Some(gt) = &self.ground_truth {
-            let one: BTreeMap<Stream, Tensor> = [(s.stream, s.x_hat.clone())].into();
-            if let Some(e) = stream_errors(&one, gt)?.get(&s.stream) {
-                self.rec.log(self.path(&format!("error/{name}")), &rerun::Scalars::single(e.value)).map_err(rr_err)?;
-            }
+        if let Some(gt) = &self.ground_truth
+            && let Some(e) = stream_error(s.stream, s.x_hat, gt)?
+        {
+            self.rec.log(self.path(&format!("error/{name}")), &rerun::Scalars::single(e)).map_err(rr_err)?;
         }
         Ok(())
     }
 
     fn attention(&mut self, a: &AttentionEvent) -> Result<()> {
         self.rec.set_time_sequence(DENOISE_STEP, a.global_step as i64);
-        let w = a.weights.get(0)?;
-        let (rows, cols) = (w.dim(0)?, w.dim(1)?);
-        let v = w.flatten_all()?.to_vec1::<f32>()?;
-        let mut bounds = Vec::new();
-        let mut start = 0;
-        for (_, n) in a.keys {
-            bounds.push(start);
-            start += n;
-        }
-        let p = heatmap(&v, rows, cols, 256, &bounds, &[]);
+        let p = attention_picture(&a.weights.get(0)?, a.keys)?;
         self.rec.log(self.path(&format!("attention/layer_{}", a.layer)), &image(&p)).map_err(rr_err)
     }
 
     fn done(&mut self, stream: Stream, clean: &Tensor) -> Result<()> {
-        if let Some(gt) = &self.ground_truth {
-            let one: BTreeMap<Stream, Tensor> = [(stream, clean.clone())].into();
-            if let Some(e) = stream_errors(&one, gt)?.get(&stream) {
-                self.final_errors.insert(stream, e.value);
-            }
+        if let Some(gt) = &self.ground_truth
+            && let Some(e) = stream_error(stream, clean, gt)?
+        {
+            self.final_errors.insert(stream, e);
         }
         Ok(())
     }
@@ -307,14 +232,21 @@ pub enum AttentionSteps {
     All,
 }
 
-impl DenoiseObserver for RerunObserver<'_> {
-    fn wants_attention(&self, _phase: usize, step: usize, steps: usize) -> bool {
-        match self.attention {
+impl AttentionSteps {
+    /// True at the steps whose attention weights are kept.
+    pub fn wants(self, _phase: usize, step: usize, steps: usize) -> bool {
+        match self {
             AttentionSteps::Off => false,
             AttentionSteps::Last => step + 1 == steps,
             AttentionSteps::Ends => step == 0 || step + 1 == steps,
             AttentionSteps::All => true,
         }
+    }
+}
+
+impl DenoiseObserver for RerunObserver<'_> {
+    fn wants_attention(&self, phase: usize, step: usize, steps: usize) -> bool {
+        self.attention.wants(phase, step, steps)
     }
     fn on_step(&mut self, step: &DenoiseStep) {
         if self.step(step).is_err() {
