@@ -124,6 +124,10 @@ struct BenchArgs {
     /// Time only the cached sampler.
     #[arg(long)]
     cached_only: bool,
+    /// Also time the cached sampler feeding the workbench's recorder (pictures of every
+    /// step's x_hat and x_tau, per-step errors, attention at each phase's last step).
+    #[arg(long)]
+    workbench: bool,
 }
 
 #[derive(Debug, Args)]
@@ -446,7 +450,8 @@ fn bench(args: &BenchArgs) -> Result<()> {
     let (model, _) = load_model(&args.model)?;
     let cfg = model.config().clone();
     let dev = Device::Cpu;
-    let obs = synthetic::batch(&cfg, 1, 1, &dev)?.obs;
+    let batch = synthetic::batch(&cfg, 1, 1, &dev)?;
+    let obs = batch.obs.clone();
     println!(
         "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, {} threads, mkl {}",
         cfg.preset,
@@ -457,13 +462,32 @@ fn bench(args: &BenchArgs) -> Result<()> {
         if candle_core::utils::has_mkl() { "on" } else { "off" },
     );
     let settings: &[bool] = if args.cached_only { &[true] } else { &[true, false] };
-    for &kv_cache in settings {
+    let mut runs: Vec<(&str, bool)> =
+        settings.iter().map(|&kv| (if kv { "kv cache on " } else { "kv cache off" }, false)).collect();
+    if args.workbench {
+        runs.push(("workbench   ", true));
+    }
+    for (name, record) in runs {
         let mut opts = modar_core::sample::SampleOptions::from_config(&model, 0);
-        opts.kv_cache = kv_cache;
+        opts.kv_cache = name != "kv cache off";
         let mut secs = Vec::with_capacity(args.reps);
         for rep in 0..=args.reps {
             let t = Instant::now();
-            let out = modar_core::sample::sample(&model, &obs, opts, &mut modar_core::sample::NoObserver)?;
+            let out = if record {
+                let steps = opts.steps_per_stream;
+                let mut rec = modar_views::record::StepRecorder::new(
+                    &model,
+                    &batch,
+                    steps,
+                    Default::default(),
+                    Default::default(),
+                )?;
+                let out = modar_core::sample::sample(&model, &obs, opts, &mut rec)?;
+                anyhow::ensure!(rec.failures() == 0, "{} events could not be drawn", rec.failures());
+                out
+            } else {
+                modar_core::sample::sample(&model, &obs, opts, &mut modar_core::sample::NoObserver)?
+            };
             if rep > 0 {
                 secs.push(t.elapsed().as_secs_f64());
             }
@@ -471,8 +495,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
         }
         secs.sort_by(f64::total_cmp);
         println!(
-            "kv cache {:<3}  median {:>8.3} s  min {:>8.3} s  max {:>8.3} s  ({} reps)",
-            if kv_cache { "on" } else { "off" },
+            "{name}  median {:>8.3} s  min {:>8.3} s  max {:>8.3} s  ({} reps)",
             secs[secs.len() / 2],
             secs[0],
             secs[secs.len() - 1],
@@ -557,7 +580,13 @@ fn data_stats(path: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn data_synth(out: &std::path::Path, episodes: usize, frames: usize, preset: &str, mixed: bool) -> Result<()> {
+pub(crate) fn data_synth(
+    out: &std::path::Path,
+    episodes: usize,
+    frames: usize,
+    preset: &str,
+    mixed: bool,
+) -> Result<()> {
     use modar_core::episode::{CameraInfo, EpisodeMeta, EpisodeWriter, Frame};
     let cfg = Config::preset(preset)?.model;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;

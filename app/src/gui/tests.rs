@@ -242,3 +242,31 @@ fn save_rrd_hands_the_shown_run_to_a_rerun_file() {
     assert_eq!(&bytes[..3], b"RRF", "{:?}", &bytes[..8.min(bytes.len())]);
     assert!(bytes.len() > 200_000, "{} bytes", bytes.len());
 }
+
+#[test]
+fn without_a_checkpoint_a_random_tiny_model_shows_dino_and_actionless_episodes() {
+    let dir = scratch("dino").join("episodes");
+    crate::cli::data_synth(&dir, 2, 20, "tiny", true).unwrap();
+    let startup = Startup {
+        episodes: Some(dir),
+        recent_file: Some(scratch("dino-recent").join("recent.json")),
+        ..Startup::default()
+    };
+    let mut h = harness(startup);
+    settle(&mut h, "the episode list");
+    h.get_by_label_contains("episode_0000 · synthetic_0 · 20 frames · labeled");
+    h.get_by_label_contains("episode_0001 · synthetic_1 · 20 frames · actionless").click();
+    settle(&mut h, "the actionless episode");
+    click(&mut h, "Run");
+    settle(&mut h, "the run");
+    assert!(h.state().error().is_none(), "{:?}", h.state().error());
+    // The tiny preset predicts DINO too, drawn through the run's PCA basis.
+    for t in ["t+8", "t+16"] {
+        h.get_by_label(&format!("dino {t} x_hat step 8/8"));
+        h.get_by_label(&format!("dino {t} ground truth"));
+    }
+    // An actionless episode has no demonstrated chunk: the actions have no error.
+    let errors = h.state().shown_errors();
+    assert_eq!(errors.last().map(|e| (e.0.as_str(), e.1)), Some(("actions", None)), "{errors:?}");
+    assert!(errors[..errors.len() - 1].iter().all(|e| e.1.is_some()), "{errors:?}");
+}

@@ -742,31 +742,18 @@ impl Workbench {
     fn pick_panel(&mut self, ui: &mut egui::Ui) {
         let ctx = ui.ctx().clone();
         ui.heading("Model");
-        let label = ui.label("Checkpoint");
-        let r = ui.add(
-            egui::TextEdit::singleline(&mut self.checkpoint_text)
-                .hint_text("path/to/checkpoint.safetensors (empty: random tiny)")
-                .desired_width(f32::INFINITY),
-        );
-        let r = r.labelled_by(label.id);
-        let enter = r.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));
-        ui.horizontal(|ui| {
-            if ui.button("Load").clicked() || enter {
-                self.load_checkpoint(&ctx);
-            }
-            let mut pick = None;
-            egui::ComboBox::from_id_salt("recent_ckpt").selected_text("Recent checkpoints").show_ui(ui, |ui| {
-                for c in &self.recent.checkpoints {
-                    if ui.selectable_label(false, c.as_str()).clicked() {
-                        pick = Some(c.clone());
-                    }
-                }
-            });
-            if let Some(c) = pick {
-                self.checkpoint_text = c;
-                self.load_checkpoint(&ctx);
-            }
-        });
+        let hint = "path/to/checkpoint.safetensors (empty: random tiny)";
+        if path_field(
+            ui,
+            "Checkpoint",
+            hint,
+            &mut self.checkpoint_text,
+            "Load",
+            "Recent checkpoints",
+            &self.recent.checkpoints,
+        ) {
+            self.load_checkpoint(&ctx);
+        }
         if let Some(c) = &self.checkpoint {
             ui.small(format!(
                 "{} preset · trained {} · step {} · context-noise beta {}\nobserves {} · predicts {} · tasks {}",
@@ -781,28 +768,17 @@ impl Workbench {
         }
         ui.separator();
         ui.heading("Episodes");
-        let label = ui.label("Episode folder");
-        let r = ui
-            .add(egui::TextEdit::singleline(&mut self.folder_text).desired_width(f32::INFINITY))
-            .labelled_by(label.id);
-        let enter = r.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));
-        ui.horizontal(|ui| {
-            if ui.button("Open").clicked() || enter {
-                self.open_folder(&ctx);
-            }
-            let mut pick = None;
-            egui::ComboBox::from_id_salt("recent_dir").selected_text("Recent folders").show_ui(ui, |ui| {
-                for c in &self.recent.folders {
-                    if ui.selectable_label(false, c.as_str()).clicked() {
-                        pick = Some(c.clone());
-                    }
-                }
-            });
-            if let Some(c) = pick {
-                self.folder_text = c;
-                self.open_folder(&ctx);
-            }
-        });
+        if path_field(
+            ui,
+            "Episode folder",
+            "a folder of .mcap episodes",
+            &mut self.folder_text,
+            "Open",
+            "Recent folders",
+            &self.recent.folders,
+        ) {
+            self.open_folder(&ctx);
+        }
         let mut clicked = None;
         egui::ScrollArea::vertical().id_salt("episodes").max_height(180.0).show(ui, |ui| {
             for (i, e) in self.episodes.iter().enumerate() {
@@ -1092,7 +1068,8 @@ fn attention_view(
         });
         ui.separator();
         ui.vertical(|ui| {
-            let Some(stream) = chosen.filter(|s| record.order.contains(s)).or(record.order.first().copied()) else {
+            // Default: the action phase, which attends to the observation and every context.
+            let Some(stream) = chosen.filter(|s| record.order.contains(s)).or(record.order.last().copied()) else {
                 return;
             };
             egui::ComboBox::from_label("Phase of").selected_text(stream.name()).show_ui(ui, |ui| {
@@ -1118,9 +1095,11 @@ fn attention_view(
                         st.global_step
                     ));
                     let t = tex.get(&ctx, format!("{id}/att/{}/{}", a.global_step, a.layer), &a.picture);
-                    let size = fit(a.picture.width, a.picture.height, 520.0);
+                    // Rows are few (a phase's tokens): stretch them to a readable height.
+                    let size = fit(a.picture.width, a.picture.height, 520.0).max(Vec2::new(520.0, 200.0));
                     ui.add(
                         egui::Image::new(&t)
+                            .maintain_aspect_ratio(false)
                             .fit_to_exact_size(size)
                             .alt_text(format!("attention weights layer {}", a.layer)),
                     );
@@ -1230,6 +1209,34 @@ fn compare_view(ui: &mut egui::Ui, tex: &mut Textures, a: &FinishedRun, b: &Fini
     let gt = ra.streams.get(&Stream::Actions).map(|r| chunk(&r.ground_truth)).unwrap_or_default();
     ui.label(RichText::new("actions").strong());
     action_plots(ui, "compare", &ra.action_names, &series, gt);
+}
+
+/// A labelled path field with its button and a recent-files menu; true when the user
+/// asks to open the path (button, Enter, or a recent entry, which replaces the text).
+fn path_field(
+    ui: &mut egui::Ui,
+    label: &str,
+    hint: &str,
+    text: &mut String,
+    button: &str,
+    recent_title: &str,
+    recent: &[String],
+) -> bool {
+    let l = ui.label(label);
+    let r = ui.add(egui::TextEdit::singleline(text).hint_text(hint).desired_width(f32::INFINITY)).labelled_by(l.id);
+    let mut open = r.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));
+    ui.horizontal(|ui| {
+        open |= ui.button(button).clicked();
+        egui::ComboBox::from_id_salt(recent_title).selected_text(recent_title).show_ui(ui, |ui| {
+            for c in recent {
+                if ui.selectable_label(false, c.as_str()).clicked() {
+                    *text = c.clone();
+                    open = true;
+                }
+            }
+        });
+    });
+    open
 }
 
 fn fmt_err(e: Option<f64>) -> String {
