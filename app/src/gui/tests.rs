@@ -46,7 +46,8 @@ fn settle(h: &mut Harness<'static, Workbench>, what: &str) -> usize {
         h.step();
         frames += 1;
         if !h.state().busy() {
-            h.run_steps(2);
+            // Until nothing changes; also checks every widget shown has an accessible name.
+            h.run();
             return frames;
         }
         assert!(t.elapsed() < Duration::from_secs(300), "timed out waiting for {what}");

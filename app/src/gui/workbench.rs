@@ -1008,7 +1008,7 @@ fn steps_view(ui: &mut egui::Ui, tex: &mut Textures, run: &FinishedRun, view: Vi
     let obs = record.observation.as_ref();
     for s in record.order.iter().copied() {
         let Stream::Modality(_) = s else { continue };
-        let rec = &record.streams[&s];
+        let Some(rec) = record.streams.get(&s) else { continue };
         let Some(st) = rec.steps.get(step) else { continue };
         stream_header(ui, s, st, rec.final_error);
         ui.horizontal(|ui| {
@@ -1037,8 +1037,9 @@ fn steps_view(ui: &mut egui::Ui, tex: &mut Textures, run: &FinishedRun, view: Vi
         });
         ui.separator();
     }
-    let actions = &record.streams[&Stream::Actions];
-    if let Some(st) = actions.steps.get(step) {
+    if let Some(actions) = record.streams.get(&Stream::Actions)
+        && let Some(st) = actions.steps.get(step)
+    {
         stream_header(ui, Stream::Actions, st, actions.final_error);
         let series = [("predicted", PRED, chunk(&st.x_hat))];
         action_plots(ui, "steps", &record.action_names, &series, chunk(&actions.ground_truth));
@@ -1084,7 +1085,7 @@ fn attention_view(
             }
             *layer = (*layer).min(layers - 1);
             ui.add(egui::Slider::new(layer, 0..=layers - 1).text("Layer"));
-            let Some(st) = record.streams[&stream].steps.get(view.step) else { return };
+            let Some(st) = record.streams.get(&stream).and_then(|r| r.steps.get(view.step)) else { return };
             match record.attention_at(st.phase, st.global_step, *layer) {
                 Some(a) => {
                     ui.label(format!(
@@ -1227,7 +1228,7 @@ fn path_field(
     let mut open = r.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));
     ui.horizontal(|ui| {
         open |= ui.button(button).clicked();
-        egui::ComboBox::from_id_salt(recent_title).selected_text(recent_title).show_ui(ui, |ui| {
+        let menu = egui::ComboBox::from_id_salt(recent_title).selected_text(recent_title).show_ui(ui, |ui| {
             for c in recent {
                 if ui.selectable_label(false, c.as_str()).clicked() {
                     *text = c.clone();
@@ -1235,6 +1236,8 @@ fn path_field(
                 }
             }
         });
+        // Its text is not its accessible name: say it (screen readers, the tests).
+        menu.response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::ComboBox, true, recent_title));
     });
     open
 }
