@@ -51,3 +51,27 @@ impl Recent {
         std::fs::rename(tmp, path)
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_newest_entry_comes_first_once_and_the_list_survives_a_round_trip() {
+        let mut r = Recent::default();
+        for i in 0..10 {
+            Recent::push(&mut r.checkpoints, &format!("c{i}"));
+        }
+        Recent::push(&mut r.checkpoints, "c5");
+        assert_eq!(r.checkpoints.len(), KEEP);
+        assert_eq!(&r.checkpoints[..3], ["c5", "c9", "c8"]);
+        assert_eq!(r.checkpoints.iter().filter(|c| *c == "c5").count(), 1);
+        let path = std::env::temp_dir().join(format!("modar-recent-{}", std::process::id())).join("recent.json");
+        r.save(Some(&path)).unwrap();
+        assert_eq!(Recent::load(Some(&path)), r);
+        // A damaged file is an empty list, not an error.
+        std::fs::write(&path, "{ not json").unwrap();
+        assert_eq!(Recent::load(Some(&path)), Recent::default());
+    }
+}

@@ -136,8 +136,12 @@ fn choose_an_episode_and_frame_run_and_step_through_the_denoising() {
     h.get_by_label("attention mask");
     h.get_by_label_contains("attention weights layer");
     // The recent-files list remembers the checkpoint and the folder.
-    let text = std::fs::read_to_string(&recent).unwrap();
-    assert!(text.contains("tiny-sim.safetensors") && text.contains("assets/default"), "{text}");
+    // (absolute, so they work from another directory next time).
+    let recent = super::recent::Recent::load(Some(&recent));
+    let ckpt = std::fs::canonicalize(repo().join("assets/default/tiny-sim.safetensors")).unwrap();
+    let dir = std::fs::canonicalize(repo().join("assets/default")).unwrap();
+    assert_eq!(recent.checkpoints.first(), Some(&ckpt.display().to_string()), "{recent:?}");
+    assert_eq!(recent.folders.first(), Some(&dir.display().to_string()), "{recent:?}");
 }
 
 #[test]

@@ -359,7 +359,7 @@ impl Workbench {
             recent,
         };
         for c in startup.checkpoints.iter().rev() {
-            Recent::push(&mut wb.recent.checkpoints, &c.display().to_string());
+            Recent::push(&mut wb.recent.checkpoints, &absolute(c));
         }
         if let Some(c) = startup.checkpoints.first() {
             wb.checkpoint_text = c.display().to_string();
@@ -497,7 +497,7 @@ impl Workbench {
             self.checkpoint_task = None;
             match r {
                 Ok(info) => {
-                    Recent::push(&mut self.recent.checkpoints, &info.path.display().to_string());
+                    Recent::push(&mut self.recent.checkpoints, &absolute(&info.path));
                     self.remember();
                     self.formulation = info.formulation;
                     self.steps = info.steps_per_stream;
@@ -515,7 +515,7 @@ impl Workbench {
             self.folder_task = None;
             match r {
                 Ok(entries) => {
-                    Recent::push(&mut self.recent.folders, self.folder_text.trim());
+                    Recent::push(&mut self.recent.folders, &absolute(Path::new(self.folder_text.trim())));
                     self.remember();
                     self.episodes = entries;
                     self.selected = None;
@@ -1240,6 +1240,11 @@ fn path_field(
         menu.response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::ComboBox, true, recent_title));
     });
     open
+}
+
+/// `path` made absolute for the recent-files list (the window may start elsewhere next time).
+fn absolute(path: &Path) -> String {
+    std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()).display().to_string()
 }
 
 fn fmt_err(e: Option<f64>) -> String {
