@@ -475,13 +475,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
             let t = Instant::now();
             let out = if record {
                 let steps = opts.steps_per_stream;
-                let mut rec = modar_views::record::StepRecorder::new(
-                    &model,
-                    &batch,
-                    steps,
-                    Default::default(),
-                    Default::default(),
-                )?;
+                let mut rec = modar_views::record::StepRecorder::new(&model, &batch, steps, Default::default())?;
                 let out = modar_core::sample::sample(&model, &obs, opts, &mut rec)?;
                 anyhow::ensure!(rec.failures() == 0, "{} events could not be drawn", rec.failures());
                 out

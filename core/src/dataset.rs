@@ -237,7 +237,18 @@ impl Prefetcher {
 /// The one-window batch of frame `t` of the episode at `path`, its task looked up in
 /// `tasks` (a checkpoint's list; an empty list means task 0).
 pub fn episode_batch(path: &Path, t: usize, cfg: &ModelConfig, tasks: &[String], device: &Device) -> Result<Batch> {
-    let ep = read_episode(path)?;
+    frame_batch(&read_episode(path)?, path, t, cfg, tasks, device)
+}
+
+/// [`episode_batch`] of an episode already in memory (`path` names it in errors).
+pub fn frame_batch(
+    ep: &Episode,
+    path: &Path,
+    t: usize,
+    cfg: &ModelConfig,
+    tasks: &[String],
+    device: &Device,
+) -> Result<Batch> {
     let task = if tasks.is_empty() {
         0
     } else {
@@ -248,5 +259,5 @@ pub fn episode_batch(path: &Path, t: usize, cfg: &ModelConfig, tasks: &[String],
     if t >= ep.frames.len() {
         return Err(bad(path, format!("frame {t} is past the episode's end ({} frames)", ep.frames.len())));
     }
-    collate(&[window(&ep, path, t, cfg, task)?], cfg, device)
+    collate(&[window(ep, path, t, cfg, task)?], cfg, device)
 }

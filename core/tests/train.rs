@@ -24,6 +24,15 @@ fn data(name: &str, cfg: &Config) -> (PathBuf, Dataset, NormStats) {
     (dir, ds, stats)
 }
 
+/// A micro-config trainer on its own folder `name`, after `steps` steps.
+fn trained(name: &str, steps: u64) -> (PathBuf, Dataset, Trainer) {
+    let cfg = micro();
+    let (dir, ds, stats) = data(name, &cfg);
+    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    run(&mut trainer, &ds, 0, steps);
+    (dir, ds, trainer)
+}
+
 /// Losses of steps `from..to`.
 fn run(trainer: &mut Trainer, ds: &Dataset, from: u64, to: u64) -> Vec<f32> {
     let t = trainer.config().train.clone();
@@ -79,10 +88,7 @@ fn resume_from_a_checkpoint_is_exact() {
 #[test]
 fn a_non_finite_loss_stops_without_touching_the_weights() {
     fast_alloc();
-    let cfg = micro();
-    let (_, ds, stats) = data("nan", &cfg);
-    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
-    run(&mut trainer, &ds, 0, 1);
+    let (_, ds, mut trainer) = trained("nan", 1);
     let before = trainer.checkpoint().unwrap();
     let mut batch = ds.batch(4, 0, 1, &Device::Cpu).unwrap();
     batch.actions = (batch.actions.ones_like().unwrap() * f64::NAN).unwrap();
@@ -121,10 +127,7 @@ fn a_checkpoint_of_another_shape_or_a_broken_file_is_refused_by_name() {
 #[test]
 fn an_inference_export_samples_like_the_ema_model() {
     fast_alloc();
-    let cfg = micro();
-    let (dir, ds, stats) = data("export", &cfg);
-    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
-    run(&mut trainer, &ds, 0, 2);
+    let (dir, ds, trainer) = trained("export", 2);
     let path = dir.join("export.safetensors");
     let full = trainer.checkpoint().unwrap();
     full.for_inference().save(&path).unwrap();
@@ -148,10 +151,8 @@ fn an_inference_export_samples_like_the_ema_model() {
 #[test]
 fn a_checkpoint_samples_a_subset_of_its_modalities() {
     fast_alloc();
-    let cfg = micro();
-    let (dir, ds, stats) = data("subset", &cfg);
-    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
-    run(&mut trainer, &ds, 0, 1);
+    let (dir, ds, trainer) = trained("subset", 1);
+    let cfg = trainer.config().clone();
     let path = dir.join("subset.safetensors");
     trainer.checkpoint().unwrap().save(&path).unwrap();
     let ckpt = Checkpoint::load(&path).unwrap();
@@ -187,9 +188,7 @@ fn a_checkpoint_samples_a_subset_of_its_modalities() {
 #[test]
 fn per_stream_losses_fall_on_learnable_episodes() {
     fast_alloc();
-    let cfg = micro();
-    let (_, ds, stats) = data("falls", &cfg);
-    let mut trainer = Trainer::new(&cfg, Some(stats), ds.tasks().to_vec(), &Device::Cpu).unwrap();
+    let (_, ds, mut trainer) = trained("falls", 0);
     let t = trainer.config().train.clone();
     let mut per_stream: Vec<std::collections::BTreeMap<Stream, f32>> = Vec::new();
     for step in 0..60 {
@@ -199,7 +198,7 @@ fn per_stream_losses_fall_on_learnable_episodes() {
     let mean = |range: std::ops::Range<usize>, s: Stream| {
         per_stream[range.clone()].iter().map(|p| p[&s]).sum::<f32>() / range.len() as f32
     };
-    for s in cfg.streams() {
+    for s in trainer.config().streams() {
         let (early, late) = (mean(0..10, s), mean(50..60, s));
         assert!(late < 0.7 * early, "{s}: {early} -> {late}");
     }

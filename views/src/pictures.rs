@@ -322,6 +322,15 @@ pub fn stream_error(stream: Stream, x: &Tensor, batch: &Batch) -> Result<Option<
     Ok(stream_errors(&one, batch)?.get(&stream).map(|e| e.value))
 }
 
+/// A sequence segment's name: `observation`, `context depth`, `predict actions`.
+pub fn role_name(role: &Role) -> String {
+    match role {
+        Role::Observation => "observation".to_string(),
+        Role::Context(m) => format!("context {m}"),
+        Role::Prediction(s) => format!("predict {s}"),
+    }
+}
+
 /// The training attention mask of `model`'s formulation (rows attend to columns) at
 /// most 512 pixels on a side with segment boundaries, and the segments' names in order.
 pub fn mask_picture(model: &Wam) -> (Picture, Vec<String>) {
@@ -352,14 +361,7 @@ pub fn mask_picture(model: &Wam) -> (Picture, Vec<String>) {
         }
     }
     let b: Vec<usize> = bounds.iter().map(|b| b * side / n).collect();
-    let labels = roles
-        .iter()
-        .map(|r| match r {
-            Role::Observation => "observation".to_string(),
-            Role::Context(m) => format!("context {m}"),
-            Role::Prediction(s) => format!("predict {s}"),
-        })
-        .collect();
+    let labels = roles.iter().map(role_name).collect();
     (heatmap(&v, side, side, side, &b, &b), labels)
 }
 

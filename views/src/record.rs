@@ -10,13 +10,12 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use candle_core::Tensor;
 use modar_core::Wam;
-use modar_core::formulation::Role;
 use modar_core::objective::Batch;
 use modar_core::sample::{AttentionEvent, DenoiseObserver, DenoiseStep};
 use modar_core::stream::{Modality, Stream};
 
 use crate::error::Result;
-use crate::pictures::{Painter, Picture, TrackSegment, attention_picture, mask_picture, stream_error};
+use crate::pictures::{Painter, Picture, TrackSegment, attention_picture, mask_picture, role_name, stream_error};
 use crate::rerun_log::AttentionSteps;
 
 /// One future copy of a stream, drawable.
@@ -27,6 +26,8 @@ pub enum Visual {
     Tracks(Vec<TrackSegment>),
     /// An action chunk `[horizon][action_dim]`.
     Chunk(Vec<Vec<f32>>),
+    /// Nothing to draw (DINO without a PCA basis: no DINO in the observation or truth).
+    Missing,
 }
 
 /// One Euler step of one stream.
@@ -62,6 +63,17 @@ pub struct AttentionRecord {
     pub keys: Vec<(String, usize)>,
 }
 
+/// Shared between the sampling thread and the UI: progress and the cancel flag.
+#[derive(Debug, Default)]
+pub struct RunControl {
+    /// Denoising steps begun (streams of one phase share a step).
+    pub done: AtomicUsize,
+    /// Steps on the whole timeline, set when the recorder is made.
+    pub total: AtomicUsize,
+    /// Set to stop the inference before its next step.
+    pub cancel: AtomicBool,
+}
+
 /// One inference, as pictures.
 #[derive(Debug, Clone)]
 pub struct RunRecord {
@@ -84,14 +96,6 @@ pub struct RunRecord {
     pub action_names: Vec<String>,
 }
 
-fn role_name(r: &Role) -> String {
-    match r {
-        Role::Observation => "observation".into(),
-        Role::Context(m) => format!("context {m}"),
-        Role::Prediction(s) => format!("{s}"),
-    }
-}
-
 /// Records an inference of `model` on the one-observation `batch` into a [`RunRecord`].
 #[derive(Debug)]
 pub struct StepRecorder {
@@ -102,21 +106,13 @@ pub struct StepRecorder {
     pub keep_x_tau: bool,
     /// Steps whose attention weights are kept.
     pub attention: AttentionSteps,
-    progress: Arc<AtomicUsize>,
-    cancel: Arc<AtomicBool>,
+    control: Arc<RunControl>,
     failures: usize,
 }
 
 impl StepRecorder {
-    /// `steps` Euler steps per stream; `progress` counts finished global steps and
-    /// `cancel` stops the inference before its next step.
-    pub fn new(
-        model: &Wam,
-        batch: &Batch,
-        steps: usize,
-        progress: Arc<AtomicUsize>,
-        cancel: Arc<AtomicBool>,
-    ) -> Result<Self> {
+    /// `steps` Euler steps per stream, reporting to (and stopped through) `control`.
+    pub fn new(model: &Wam, batch: &Batch, steps: usize, control: Arc<RunControl>) -> Result<Self> {
         let cfg = model.config();
         let painter = Painter::new(model, batch)?;
         let observation =
@@ -144,6 +140,7 @@ impl StepRecorder {
             streams.insert(s, rec);
         }
         let (mask, mask_segments) = mask_picture(model);
+        control.total.store(phases * steps, Ordering::Relaxed);
         let record = RunRecord {
             observation,
             future_times: cfg.model.future_times.clone(),
@@ -163,8 +160,7 @@ impl StepRecorder {
             record,
             keep_x_tau: true,
             attention: AttentionSteps::Last,
-            progress,
-            cancel,
+            control,
             failures: 0,
         })
     }
@@ -206,10 +202,7 @@ impl StepRecorder {
 fn visual(painter: &Painter, stream: Stream, x: &Tensor) -> Result<Visual> {
     Ok(match stream {
         Stream::Modality(Modality::Tracks) => Visual::Tracks(painter.tracks(x)?),
-        Stream::Modality(m) => match painter.picture(m, x)? {
-            Some(p) => Visual::Image(p),
-            None => Visual::Tracks(Vec::new()),
-        },
+        Stream::Modality(m) => painter.picture(m, x)?.map_or(Visual::Missing, Visual::Image),
         Stream::Actions => Visual::Chunk(x.to_vec2::<f32>()?),
     })
 }
@@ -223,7 +216,7 @@ impl DenoiseObserver for StepRecorder {
             self.failures += 1;
         }
         // Streams of one phase share a global step; the count is the steps begun.
-        self.progress.store(step.global_step + 1, Ordering::Relaxed);
+        self.control.done.store(step.global_step + 1, Ordering::Relaxed);
     }
     fn on_stream_done(&mut self, stream: Stream, clean: &Tensor) {
         match stream_error(stream, clean, &self.batch) {
@@ -244,7 +237,7 @@ impl DenoiseObserver for StepRecorder {
         }
     }
     fn cancelled(&self) -> bool {
-        self.cancel.load(Ordering::Relaxed)
+        self.control.cancel.load(Ordering::Relaxed)
     }
 }
 

@@ -4,14 +4,14 @@
 #![allow(clippy::unwrap_used)]
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::Device;
 use modar_core::eval::stream_errors;
 use modar_core::sample::{SampleOptions, sample};
 use modar_core::{Config, Modality, ModarError, Stream, Wam, synthetic};
 use modar_views::pictures::Painter;
-use modar_views::record::{StepRecorder, Visual};
+use modar_views::record::{RunControl, StepRecorder, Visual};
 use modar_views::rerun_log::AttentionSteps;
 
 fn setup() -> (Wam, modar_core::objective::Batch) {
@@ -31,8 +31,8 @@ fn setup() -> (Wam, modar_core::objective::Batch) {
 fn every_step_of_every_stream_is_recorded_and_the_last_one_is_the_sample() {
     let (model, batch) = setup();
     let steps = 4;
-    let progress = Arc::new(AtomicUsize::new(0));
-    let mut rec = StepRecorder::new(&model, &batch, steps, progress.clone(), Arc::default()).unwrap();
+    let control = Arc::new(RunControl::default());
+    let mut rec = StepRecorder::new(&model, &batch, steps, control.clone()).unwrap();
     rec.attention = AttentionSteps::Last;
     let opts = SampleOptions { steps_per_stream: steps, ..SampleOptions::from_config(&model, 0) };
     let out = sample(&model, &batch.obs, opts, &mut rec).unwrap();
@@ -42,7 +42,8 @@ fn every_step_of_every_stream_is_recorded_and_the_last_one_is_the_sample() {
     assert_eq!(r.order, cfg.streams());
     let phases = cfg.objective.formulation.sampling_phases(&cfg.modalities()).len();
     assert_eq!(r.total_steps, phases * steps);
-    assert_eq!(progress.load(Ordering::Relaxed), r.total_steps);
+    assert_eq!(control.total.load(Ordering::Relaxed), r.total_steps);
+    assert_eq!(control.done.load(Ordering::Relaxed), r.total_steps);
     let errors = stream_errors(&out.streams, &batch).unwrap();
     let painter = Painter::new(&model, &batch).unwrap();
     for s in &r.order {
@@ -86,8 +87,8 @@ fn every_step_of_every_stream_is_recorded_and_the_last_one_is_the_sample() {
 #[test]
 fn a_set_cancel_flag_stops_the_inference_before_any_step() {
     let (model, batch) = setup();
-    let cancel = Arc::new(AtomicBool::new(true));
-    let mut rec = StepRecorder::new(&model, &batch, 8, Arc::default(), cancel).unwrap();
+    let control = Arc::new(RunControl { cancel: AtomicBool::new(true), ..RunControl::default() });
+    let mut rec = StepRecorder::new(&model, &batch, 8, control).unwrap();
     let e = sample(&model, &batch.obs, SampleOptions::from_config(&model, 0), &mut rec).unwrap_err();
     assert!(matches!(e, ModarError::Cancelled { global_step: 0 }), "{e}");
     assert!(rec.finish().streams.values().all(|s| s.steps.is_empty()));

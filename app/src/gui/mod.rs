@@ -22,7 +22,7 @@ use anyhow::{Context as _, Result};
 use clap::Args;
 use eframe::egui;
 
-pub use workbench::{Startup, Workbench};
+pub use workbench::{Startup, Tab, Workbench};
 
 #[derive(Debug, Args)]
 pub struct GuiArgs {
@@ -49,8 +49,8 @@ pub struct GuiArgs {
     #[arg(long)]
     compare_seed: Option<u64>,
     /// Tab to open.
-    #[arg(long, value_parser = ["steps", "attention", "compare"])]
-    tab: Option<String>,
+    #[arg(long, value_enum)]
+    tab: Option<Tab>,
     /// Window size in points, WIDTHxHEIGHT.
     #[arg(long, default_value = "1600x1000")]
     window_size: String,
@@ -123,7 +123,7 @@ pub fn gui(args: &GuiArgs) -> Result<()> {
         run: args.run || args.screenshot_to.is_some(),
         recent_file: recent::default_path(),
         compare_seed: args.compare_seed,
-        tab: args.tab.clone(),
+        tab: args.tab,
     };
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default().with_title("ModAR Workbench").with_inner_size(size),

@@ -3,20 +3,20 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use candle_core::Device;
 use eframe::egui::{self, Color32, RichText, TextureHandle, TextureOptions, Vec2};
 use egui_plot::{Line, Plot, PlotPoints};
 use modar_core::checkpoint::Checkpoint;
-use modar_core::dataset::{EpisodeEntry, episode_batch, index_dir};
-use modar_core::episode::read_episode;
+use modar_core::dataset::{EpisodeEntry, frame_batch, index_dir};
+use modar_core::episode::{Episode, read_episode};
 use modar_core::eval::metric;
 use modar_core::sample::{SampleOptions, sample};
 use modar_core::{Formulation, Modality, ModarError, Stream};
 use modar_views::pictures::Picture;
-use modar_views::record::{RunRecord, StepRecorder, Visual};
+use modar_views::record::{RunControl, RunRecord, StepRecorder, Visual};
 use modar_views::rerun_log::AttentionSteps;
 
 use super::recent::Recent;
@@ -40,13 +40,17 @@ struct Textures(HashMap<String, TextureHandle>);
 
 impl Textures {
     fn get(&mut self, ctx: &egui::Context, key: String, picture: &Picture) -> TextureHandle {
-        self.0
-            .entry(key.clone())
-            .or_insert_with(|| {
-                let image = egui::ColorImage::from_rgb([picture.width, picture.height], &picture.rgb);
-                ctx.load_texture(key, image, TextureOptions::NEAREST)
-            })
-            .clone()
+        self.get_with(ctx, key, || egui::ColorImage::from_rgb([picture.width, picture.height], &picture.rgb))
+    }
+
+    /// The texture under `key`, made by `image` only the first time.
+    fn get_with(
+        &mut self,
+        ctx: &egui::Context,
+        key: String,
+        image: impl FnOnce() -> egui::ColorImage,
+    ) -> TextureHandle {
+        self.0.entry(key.clone()).or_insert_with(|| ctx.load_texture(key, image(), TextureOptions::NEAREST)).clone()
     }
 
     fn forget_run(&mut self, id: usize) {
@@ -77,8 +81,8 @@ pub struct Startup {
     pub recent_file: Option<PathBuf>,
     /// After the first run, run again with this seed and open the Compare tab.
     pub compare_seed: Option<u64>,
-    /// Tab to open: steps, attention or compare.
-    pub tab: Option<String>,
+    /// Tab to open.
+    pub tab: Option<Tab>,
 }
 
 /// What a checkpoint says about itself.
@@ -110,33 +114,29 @@ fn read_checkpoint(path: &Path) -> Result<CheckpointInfo, String> {
     })
 }
 
-/// An episode's RGB frames for the scrubber.
-#[derive(Debug)]
+/// The selected episode, decoded once: the scrubber's frames and every run's batch.
+#[derive(Debug, Clone)]
 struct LoadedEpisode {
     path: PathBuf,
-    task: String,
-    labeled: bool,
-    size: (usize, usize),
-    rgb: Vec<Option<Vec<u8>>>,
+    episode: Arc<Episode>,
 }
 
-fn read_frames(path: &Path) -> Result<LoadedEpisode, String> {
-    let ep = read_episode(path).map_err(|e| e.to_string())?;
-    let (h, w) = ep.meta.image_size().unwrap_or((0, 0));
-    Ok(LoadedEpisode {
-        path: path.to_path_buf(),
-        task: ep.meta.task.clone(),
-        labeled: ep.meta.labeled,
-        size: (h, w),
-        rgb: ep.frames.into_iter().map(|f| f.rgb).collect(),
-    })
+impl LoadedEpisode {
+    fn read(path: &Path) -> Result<Self, String> {
+        let episode = Arc::new(read_episode(path).map_err(|e| e.to_string())?);
+        Ok(Self { path: path.to_path_buf(), episode })
+    }
+
+    fn last_frame(&self) -> usize {
+        self.episode.frames.len().saturating_sub(1)
+    }
 }
 
 /// Everything one run was asked for.
 #[derive(Debug, Clone)]
 struct RunSettings {
     checkpoint: Option<PathBuf>,
-    episode: PathBuf,
+    episode: LoadedEpisode,
     frame: usize,
     formulation: Formulation,
     /// `None`: the checkpoint's (or preset's) own list.
@@ -149,7 +149,7 @@ struct RunSettings {
 
 impl RunSettings {
     fn model_args(&self) -> ModelArgs {
-        let list = self.modalities.as_ref().map(|l| l.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(","));
+        let list = self.modalities.as_deref().map(|l| names(l, ","));
         ModelArgs::new(self.checkpoint.clone(), "tiny", Some(self.formulation.name().to_string())).with_modalities(list)
     }
 
@@ -158,14 +158,10 @@ impl RunSettings {
         format!(
             "{} · {} f{} · {} · {} · {} steps · seed {}",
             self.checkpoint.as_deref().map_or("random init".to_string(), name),
-            name(&self.episode),
+            name(&self.episode.path),
             self.frame,
             self.formulation.name(),
-            self.modalities.as_ref().map_or("its modalities".into(), |l| l
-                .iter()
-                .map(|m| m.to_string())
-                .collect::<Vec<_>>()
-                .join(">")),
+            self.modalities.as_deref().map_or("its modalities".into(), |l| names(l, ">")),
             self.steps,
             self.seed
         )
@@ -188,27 +184,17 @@ enum RunOutcome {
     Failed(String),
 }
 
-fn sample_run(
-    s: &RunSettings,
-    progress: Arc<AtomicUsize>,
-    total: Arc<AtomicUsize>,
-    cancel: Arc<AtomicBool>,
-) -> RunOutcome {
+fn sample_run(s: &RunSettings, control: Arc<RunControl>) -> RunOutcome {
     let go = || -> anyhow::Result<RunOutcome> {
         let (model, tasks) = crate::cli::load_model(&s.model_args())?;
-        let batch = episode_batch(&s.episode, s.frame, &model.config().model, &tasks, &Device::Cpu)?;
+        let ep = &s.episode;
+        let batch = frame_batch(&ep.episode, &ep.path, s.frame, &model.config().model, &tasks, &Device::Cpu)?;
         let mut opts = SampleOptions::from_config(&model, s.seed);
         opts.steps_per_stream = s.steps;
-        let mut rec = StepRecorder::new(&model, &batch, s.steps, progress, cancel)?;
+        let mut rec = StepRecorder::new(&model, &batch, s.steps, control)?;
         rec.keep_x_tau = s.x_tau;
         rec.attention = s.attention;
-        if let Ok(robot) = modar_views::robot::RobotModel::load(&modar_sim::robot::default_urdf()) {
-            rec.set_action_names(robot.actuated.clone());
-        }
-        total.store(
-            s.steps * model.config().objective.formulation.sampling_phases(&model.config().modalities()).len(),
-            Ordering::Relaxed,
-        );
+        rec.set_action_names(ep.episode.meta.joint_names.clone());
         let t = Instant::now();
         match sample(&model, &batch.obs, opts, &mut rec) {
             Ok(_) => {}
@@ -225,7 +211,7 @@ fn sample_run(
 /// Logs the same inference (same settings and seed, so the same numbers) to Rerun.
 fn hand_over(s: &RunSettings, sink: SinkArgs) -> Result<String, String> {
     let obs = ObservationArgs {
-        episode: s.episode.clone(),
+        episode: s.episode.path.clone(),
         frame: s.frame,
         no_x_tau: !s.x_tau,
         attention: s.attention,
@@ -243,13 +229,12 @@ fn hand_over(s: &RunSettings, sink: SinkArgs) -> Result<String, String> {
 struct ActiveRun {
     task: Task<RunOutcome>,
     settings: RunSettings,
-    progress: Arc<AtomicUsize>,
-    total: Arc<AtomicUsize>,
-    cancel: Arc<AtomicBool>,
+    control: Arc<RunControl>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Tab {
+/// The central panel's views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Tab {
     Steps,
     Attention,
     Compare,
@@ -341,11 +326,7 @@ impl Workbench {
             step: 0,
             show_x_tau: false,
             show_occluded: true,
-            tab: match startup.tab.as_deref() {
-                Some("attention") => Tab::Attention,
-                Some("compare") => Tab::Compare,
-                _ => Tab::Steps,
-            },
+            tab: startup.tab.unwrap_or(Tab::Steps),
             layer: 0,
             attention_stream: None,
             textures: Textures::default(),
@@ -384,9 +365,7 @@ impl Workbench {
     /// Something is loading or running.
     pub fn busy(&self) -> bool {
         self.active.is_some()
-            || self.checkpoint_task.is_some()
-            || self.folder_task.is_some()
-            || self.episode_task.is_some()
+            || self.loading()
             || self.handover.is_some()
             || self.pending_run
             || self.boot
@@ -415,14 +394,15 @@ impl Workbench {
         let Some(entry) = self.episodes.get(i) else { return };
         self.selected = Some(i);
         let path = entry.path.clone();
-        self.episode_task = Some(Task::spawn(ctx, move || read_frames(&path), |p| Err(format!("panic: {p}"))));
+        self.episode_task = Some(Task::spawn(ctx, move || LoadedEpisode::read(&path), |p| Err(format!("panic: {p}"))));
     }
 
     fn settings(&self) -> Result<RunSettings, String> {
-        let episode = match (self.selected.and_then(|i| self.episodes.get(i)), &self.episode) {
-            (Some(e), _) => e.path.clone(),
-            (None, Some(e)) => e.path.clone(),
-            (None, None) => return Err("choose an episode first (open a folder and click one)".into()),
+        if self.episode_task.is_some() {
+            return Err("the episode is still loading".into());
+        }
+        let Some(episode) = self.episode.clone() else {
+            return Err("choose an episode first (open a folder and click one)".into());
         };
         let chosen: Vec<Modality> = self.modalities.iter().filter(|m| m.1).map(|m| m.0).collect();
         if !self.modalities.is_empty() && chosen.is_empty() && self.formulation != Formulation::ActionOnly {
@@ -456,16 +436,15 @@ impl Workbench {
             }
         };
         self.message = None;
-        let (progress, total, cancel) =
-            (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)), Arc::new(AtomicBool::new(false)));
-        let (p, t, c, s) = (progress.clone(), total.clone(), cancel.clone(), settings.clone());
-        let task = Task::spawn(ctx, move || sample_run(&s, p, t, c), |p| RunOutcome::Failed(format!("panic: {p}")));
-        self.active = Some(ActiveRun { task, settings, progress, total, cancel });
+        let control = Arc::new(RunControl::default());
+        let (c, s) = (control.clone(), settings.clone());
+        let task = Task::spawn(ctx, move || sample_run(&s, c), |p| RunOutcome::Failed(format!("panic: {p}")));
+        self.active = Some(ActiveRun { task, settings, control });
     }
 
     fn cancel_run(&mut self) {
         if let Some(a) = &self.active {
-            a.cancel.store(true, Ordering::Relaxed);
+            a.control.cancel.store(true, Ordering::Relaxed);
         }
     }
 
@@ -506,8 +485,7 @@ impl Workbench {
                 }
                 Err(e) => {
                     self.checkpoint = None;
-                    self.pending_run = false;
-                    self.message = Some(Message::Error(e));
+                    self.fail(e);
                 }
             }
         }
@@ -529,36 +507,29 @@ impl Workbench {
                                     || e.path == Path::new(w)
                             })
                         })
-                        .or(if self.episodes.is_empty() { None } else { Some(0) });
+                        .or((!self.episodes.is_empty()).then_some(0));
                     if let Some(i) = pick {
-                        let frame = self.frame;
                         self.select_episode(ctx, i);
-                        self.frame = frame;
                     }
                 }
-                Err(e) => {
-                    self.pending_run = false;
-                    self.message = Some(Message::Error(e));
-                }
+                Err(e) => self.fail(e),
             }
         }
         if let Some(r) = self.episode_task.as_mut().and_then(Task::poll) {
             self.episode_task = None;
             match r {
                 Ok(ep) => {
-                    self.frame = self.frame.min(ep.rgb.len().saturating_sub(1));
+                    self.frame = self.frame.min(ep.last_frame());
                     self.episode = Some(ep);
                 }
-                Err(e) => {
-                    self.pending_run = false;
-                    self.message = Some(Message::Error(e));
-                }
+                Err(e) => self.fail(e),
             }
         }
-        if let Some(outcome) = self.active.as_mut().and_then(|a| a.task.poll()) {
-            let active = self.active.take();
-            match (outcome, active) {
-                (RunOutcome::Done(record, secs), Some(a)) => {
+        if let Some(outcome) = self.active.as_mut().and_then(|a| a.task.poll())
+            && let Some(a) = self.active.take()
+        {
+            match outcome {
+                RunOutcome::Done(record, secs) => {
                     let id = self.next_id;
                     self.next_id += 1;
                     // Open on the result; the slider and arrow keys go back through the steps.
@@ -583,11 +554,10 @@ impl Workbench {
                         self.start_run(ctx);
                     }
                 }
-                (RunOutcome::Cancelled(at), _) => {
+                RunOutcome::Cancelled(at) => {
                     self.message = Some(Message::Info(format!("run cancelled before denoising step {at}")));
                 }
-                (RunOutcome::Failed(e), _) => self.message = Some(Message::Error(e)),
-                (RunOutcome::Done(..), None) => {}
+                RunOutcome::Failed(e) => self.message = Some(Message::Error(e)),
             }
         }
         if let Some(r) = self.handover.as_mut().and_then(Task::poll) {
@@ -597,23 +567,29 @@ impl Workbench {
                 Err(e) => Message::Error(e),
             });
         }
-        if self.pending_run
-            && self.checkpoint_task.is_none()
-            && self.folder_task.is_none()
-            && self.episode_task.is_none()
-            && self.episode.is_some()
-        {
+        if self.pending_run && !self.loading() && self.episode.is_some() {
             self.pending_run = false;
             self.start_run(ctx);
         }
     }
 
+    /// A checkpoint, folder or episode is being read.
+    fn loading(&self) -> bool {
+        self.checkpoint_task.is_some() || self.folder_task.is_some() || self.episode_task.is_some()
+    }
+
+    /// An error that also stops a run waiting to start.
+    fn fail(&mut self, e: String) {
+        self.pending_run = false;
+        self.message = Some(Message::Error(e));
+    }
+
     fn shown_run(&self) -> Option<&FinishedRun> {
-        self.shown.and_then(|id| self.runs.iter().find(|r| r.id == id))
+        find_run(&self.runs, self.shown)
     }
 
     fn compared_run(&self) -> Option<&FinishedRun> {
-        self.compare.filter(|c| Some(*c) != self.shown).and_then(|id| self.runs.iter().find(|r| r.id == id))
+        find_run(&self.runs, self.compare.filter(|c| Some(*c) != self.shown))
     }
 
     fn max_steps(&self) -> usize {
@@ -621,7 +597,7 @@ impl Workbench {
     }
 
     fn max_frame(&self) -> usize {
-        self.episode.as_ref().map_or(0, |e| e.rgb.len().saturating_sub(1))
+        self.episode.as_ref().map_or(0, LoadedEpisode::last_frame)
     }
 
     fn keys(&mut self, ctx: &egui::Context) {
@@ -690,7 +666,8 @@ impl Workbench {
             ui.heading("ModAR Workbench");
             ui.separator();
             if let Some(a) = &self.active {
-                let (done, total) = (a.progress.load(Ordering::Relaxed), a.total.load(Ordering::Relaxed).max(1));
+                let c = &a.control;
+                let (done, total) = (c.done.load(Ordering::Relaxed), c.total.load(Ordering::Relaxed).max(1));
                 ui.add(egui::Spinner::new());
                 ui.add(
                     egui::ProgressBar::new(done as f32 / total as f32).desired_width(220.0).text(format!(
@@ -701,7 +678,7 @@ impl Workbench {
                 if ui.button("Cancel").clicked() {
                     self.cancel_run();
                 }
-            } else if self.checkpoint_task.is_some() || self.folder_task.is_some() || self.episode_task.is_some() {
+            } else if self.loading() {
                 ui.add(egui::Spinner::new());
                 ui.label("loading...");
             }
@@ -761,8 +738,8 @@ impl Workbench {
                 c.formulation.name(),
                 c.step,
                 c.context_noise_beta,
-                c.observation.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(", "),
-                c.modalities.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(" > "),
+                names(&c.observation, ", "),
+                names(&c.modalities, " > "),
                 c.tasks.join(", ")
             ));
         }
@@ -798,17 +775,17 @@ impl Workbench {
             self.select_episode(&ctx, i);
         }
         if let Some(ep) = &self.episode {
-            let max = ep.rgb.len().saturating_sub(1);
+            let max = ep.last_frame();
             ui.add(egui::Slider::new(&mut self.frame, 0..=max).text("Frame"));
-            let (h, w) = ep.size;
+            let meta = &ep.episode.meta;
+            let (h, w) = meta.image_size().unwrap_or((0, 0));
             let frame = self.frame.min(max);
             let key = format!("episode/{}/{frame}", ep.path.display());
-            let task = format!("{} · {}", ep.task, if ep.labeled { "labeled" } else { "actionless" });
-            if let Some(Some(rgb)) = ep.rgb.get(frame).cloned()
+            let task = format!("{} · {}", meta.task, if meta.labeled { "labeled" } else { "actionless" });
+            if let Some(rgb) = ep.episode.frames.get(frame).and_then(|f| f.rgb.as_deref())
                 && rgb.len() == h * w * 3
             {
-                let pic = Picture { width: w, height: h, rgb };
-                let tex = self.textures.get(&ctx, key, &pic);
+                let tex = self.textures.get_with(&ctx, key, || egui::ColorImage::from_rgb([w, h], rgb));
                 ui.add(
                     egui::Image::new(&tex)
                         .fit_to_exact_size(fit(w, h, 300.0))
@@ -923,9 +900,9 @@ impl Workbench {
         });
         ui.separator();
         let view = View { step: self.step, show_x_tau: self.show_x_tau, show_occluded: self.show_occluded };
-        let shown = self.shown.and_then(|id| self.runs.iter().find(|r| r.id == id));
-        let compared =
-            self.compare.filter(|c| Some(*c) != self.shown).and_then(|id| self.runs.iter().find(|r| r.id == id));
+        // Fields, not the methods: the views borrow the textures mutably beside the runs.
+        let shown = find_run(&self.runs, self.shown);
+        let compared = find_run(&self.runs, self.compare.filter(|c| Some(*c) != self.shown));
         let Some(run) = shown else { return };
         match self.tab {
             Tab::Steps => steps_view(ui, &mut self.textures, run, view),
@@ -978,6 +955,9 @@ fn visual(
                 painter.line_segment([p(a), p(b)], egui::Stroke::new(1.5, c));
                 painter.circle_filled(p(b), 1.5, c);
             }
+        }
+        Visual::Missing => {
+            ui.label("(no picture)");
         }
         Visual::Chunk(_) => {}
     }
@@ -1245,6 +1225,15 @@ fn path_field(
 /// `path` made absolute for the recent-files list (the window may start elsewhere next time).
 fn absolute(path: &Path) -> String {
     std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()).display().to_string()
+}
+
+fn find_run(runs: &[FinishedRun], id: Option<usize>) -> Option<&FinishedRun> {
+    id.and_then(|id| runs.iter().find(|r| r.id == id))
+}
+
+/// Modality names joined by `sep`.
+fn names(modalities: &[Modality], sep: &str) -> String {
+    modalities.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(sep)
 }
 
 fn fmt_err(e: Option<f64>) -> String {
