@@ -16,7 +16,7 @@ const CHUNK_BYTES: usize = 64 << 20;
 /// softmax(q k^T * scale + mask) v over `[B, heads, N, d]` tensors; `mask` is additive `[N, N]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let d = q.dim(D::Minus1)?;
-    let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned() };
+    let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned(), chunk_bytes: CHUNK_BYTES };
     Ok(q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)?)
 }
 
@@ -24,7 +24,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> R
 pub fn probabilities(q: &Tensor, k: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let (b, h, nq, d) = q.dims4()?;
     let nk = k.dim(2)?;
-    let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned() };
+    let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned(), chunk_bytes: CHUNK_BYTES };
     let p = op.probs(&q.detach().reshape((b * h, nq, d))?, &k.detach().reshape((b * h, nk, d))?)?;
     Ok(p.reshape((b, h, nq, nk))?)
 }
@@ -32,6 +32,9 @@ pub fn probabilities(q: &Tensor, k: &Tensor, mask: Option<&Tensor>) -> Result<Te
 struct Attention {
     scale: f64,
     mask: Option<Tensor>,
+    /// Upper bound on one chunk's probabilities (CHUNK_BYTES; tests use less to chunk
+    /// small inputs).
+    chunk_bytes: usize,
 }
 
 fn as_tensor(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
@@ -43,9 +46,9 @@ fn as_tensor(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
 }
 
 impl Attention {
-    /// Rows of `[B*heads]` per chunk so a chunk's `[c, N, N]` stays under CHUNK_BYTES.
+    /// Rows of `[B*heads]` per chunk so a chunk's `[c, N, N]` stays under `chunk_bytes`.
     fn chunk(&self, bh: usize, n: usize) -> usize {
-        (CHUNK_BYTES / (n * n * 4).max(1)).clamp(1, bh.max(1))
+        (self.chunk_bytes / (n * n * 4).max(1)).clamp(1, bh.max(1))
     }
 
     /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]`.
@@ -171,16 +174,60 @@ mod tests {
         }
     }
 
-    #[test]
-    fn chunking_does_not_change_the_result() {
+    /// q, k, v `[b, h, n, d]` as variables, and an upper-triangular-ish mask.
+    fn inputs(b: usize, h: usize, n: usize, d: usize) -> (Var, Var, Var, Tensor) {
         let dev = Device::Cpu;
-        let q = Tensor::randn(0f32, 1.0, (3, 2, 5, 4), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (3, 2, 5, 4), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (3, 2, 5, 4), &dev).unwrap();
-        let whole = attention(&q, &k, &v, None).unwrap();
-        let op = Attention { scale: 0.5, mask: None };
-        assert_eq!(op.chunk(6, 5), 6);
-        assert_eq!(op.chunk(6, 10_000), 1);
-        assert!(max_diff(&whole, &reference(&q, &k, &v, None)) < 1e-5);
+        let mk = || Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap()).unwrap();
+        let mask: Vec<f32> = (0..n * n).map(|i| if (i % n) > (i / n) + 2 { -1e9 } else { 0.0 }).collect();
+        (mk(), mk(), mk(), Tensor::from_vec(mask, (n, n), &dev).unwrap())
+    }
+
+    #[test]
+    fn chunking_does_not_change_the_result_or_the_gradients() {
+        // batch x heads = 3 x 4 = 12 rows; 1,000 bytes holds 2 rows of [7, 7] f32
+        // probabilities (196 bytes each) ... 5 rows: chunks of 5, 5 and 2.
+        let (b, h, n, d) = (3, 4, 7, 8);
+        let (q, k, v, mask) = inputs(b, h, n, d);
+        let w = Tensor::randn(0f32, 1.0, (b, h, n, d), &Device::Cpu).unwrap();
+        for chunk_bytes in [1_000, 1, CHUNK_BYTES] {
+            let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: Some(mask.clone()), chunk_bytes };
+            let rows = op.chunk(b * h, n);
+            assert_eq!(
+                rows,
+                match chunk_bytes {
+                    1_000 => 5,
+                    1 => 1,
+                    _ => 12,
+                }
+            );
+            let ours = q.as_tensor().apply_op3(k.as_tensor(), v.as_tensor(), op).unwrap();
+            let theirs = reference(&q, &k, &v, Some(&mask));
+            assert!(max_diff(&ours, &theirs) < 1e-5, "{rows} rows per chunk");
+            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, x) in [("q", &q), ("k", &k), ("v", &v)] {
+                let d = max_diff(g1.get(x).unwrap(), g2.get(x).unwrap());
+                assert!(d < 1e-4, "d{name} differs by {d} with {rows} rows per chunk");
+            }
+        }
+    }
+
+    /// The paper's training sequence: 3,856 tokens (observation, context and prediction
+    /// copies of tracks, DINO, depth, RGB, and the actions), 6 heads of 64. One [N, N]
+    /// probability matrix is 59 MB, so the default budget computes one head at a time.
+    #[test]
+    fn a_paper_length_sequence_is_chunked_and_matches_the_reference() {
+        let (b, h, n, d) = (1, 6, 3_856, 64);
+        let dev = Device::Cpu;
+        let mk = || Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
+        let (q, k, v) = (mk(), mk(), mk());
+        let mask: Vec<f32> = (0..n * n).map(|i| if (i % n) / 500 > (i / n) / 500 { -1e9 } else { 0.0 }).collect();
+        let mask = Tensor::from_vec(mask, (n, n), &dev).unwrap();
+        let op = Attention { scale: 0.125, mask: Some(mask.clone()), chunk_bytes: CHUNK_BYTES };
+        assert_eq!(op.chunk(b * h, n), 1);
+        let ours = attention(&q, &k, &v, Some(&mask)).unwrap();
+        let theirs = reference(&q, &k, &v, Some(&mask));
+        let diff = max_diff(&ours, &theirs);
+        assert!(diff < 1e-4, "{diff}");
     }
 }

@@ -140,7 +140,7 @@ pub struct SamplingConfig {
     pub context_tau: f64,
 }
 
-/// The optimisation recipe (defaults: the paper's, DESIGN.md "Optimiser").
+/// The optimisation recipe (defaults: the paper's, "Implementation details", Optimization).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {

@@ -6,7 +6,9 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Tensor};
 
 use crate::error::{ModarError, Result};
+use crate::model::Wam;
 use crate::objective::Batch;
+use crate::sample::untokenize;
 use crate::stream::{Modality, Stream};
 
 /// One stream's error.
@@ -30,6 +32,19 @@ pub fn metric(stream: Stream) -> &'static str {
 
 fn scalar(t: Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+/// The data-mean predictor for `batch` samples: every stream of `model` predicted as the
+/// per-dimension mean of its training statistics (a zero token in the model's normalised
+/// space). The baseline a trained model must beat; without statistics it predicts zeros.
+pub fn data_mean_prediction(model: &Wam, batch: usize) -> Result<BTreeMap<Stream, Tensor>> {
+    let m = &model.config().model;
+    let mut out = BTreeMap::new();
+    for s in model.config().streams() {
+        let zeros = Tensor::zeros((batch, m.stream_tokens(s), m.token_dim(s)), DType::F32, model.device())?;
+        out.insert(s, untokenize(model, s, &zeros)?);
+    }
+    Ok(out)
 }
 
 /// Errors of every sampled stream that has ground truth in `batch` (actions only where
@@ -109,9 +124,11 @@ mod tests {
         off.insert(Stream::Modality(Modality::Tracks), t.broadcast_add(&shift).unwrap());
         let e = stream_errors(&off, &batch).unwrap();
         assert!((e[&Stream::Modality(Modality::Depth)].value - 0.25).abs() < 1e-5);
-        let vis = batch.targets[&Modality::Tracks].narrow(3, 2, 1).unwrap().sum_all().unwrap();
-        if vis.to_scalar::<f32>().unwrap() > 0.0 {
-            assert!((e[&Stream::Modality(Modality::Tracks)].value - 5.0).abs() < 1e-4);
-        }
+        // The synthetic batch's visibilities are Gaussian, so some points count as visible
+        // (>= 0.5) and the end-point error is measured on them.
+        let vis = batch.targets[&Modality::Tracks].narrow(3, 2, 1).unwrap().ge(0.5).unwrap();
+        let visible = vis.to_dtype(DType::F32).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(visible > 0.0, "the batch has no visible track point");
+        assert!((e[&Stream::Modality(Modality::Tracks)].value - 5.0).abs() < 1e-4);
     }
 }

@@ -1,5 +1,6 @@
 //! Formulations are data: each decides the attention mask, how training timesteps are
-//! drawn, and the sampling plan — nothing else (DESIGN.md, "Formulations are data").
+//! drawn, and the sampling plan — nothing else (docs/architecture.md, "Formulations are
+//! data"; the paper, section 4.1).
 
 use serde::{Deserialize, Serialize};
 

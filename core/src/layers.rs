@@ -2,7 +2,8 @@
 //!
 //! Layer norm and softmax are written from basic candle ops on purpose: candle's fused
 //! `softmax_last_dim`, `layer_norm` fast path, `rms_norm` and `sdpa` have no backward
-//! pass, so gradients would silently stop (DESIGN.md, pitfalls).
+//! pass, so gradients would silently stop (docs/architecture.md, "Decisions where we
+//! departed from the obvious").
 
 use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};

@@ -1,6 +1,7 @@
-//! Properties that would catch a wrong model: parameter count, no target leakage through
+//! Properties that would catch a wrong model: the exact parameter count, no target
+//! leakage through the mask, context noise only where the mask allows, gradients reaching
+//! every parameter, and overfitting a fixed batch.
 #![allow(clippy::unwrap_used)]
-//! the mask, gradients reaching every parameter, and overfitting a fixed batch.
 
 mod common;
 
@@ -18,17 +19,67 @@ fn tiny(formulation: Formulation) -> Config {
     cfg
 }
 
+/// The paper's architecture ("Architecture" and "Modality tokenization") counted by hand:
+/// a linear layer has in * out + out parameters; a DiT block at width w conditioned on the
+/// trunk width D has qkv, proj, a 4x MLP and a 6w adaLN-Zero modulation; the final layer a
+/// 2w modulation and the head; every embedded stream a projection to D and a modality
+/// embedding; tracks a query-position projection; the condition a 256-frequency timestep
+/// MLP, proprio (14) with a null embedding, and a task table.
+fn paper_parameter_count(predicted: &[Modality]) -> Vec<(String, usize)> {
+    let d = 384;
+    let lin = |i: usize, o: usize| i * o + o;
+    let block = |w: usize| lin(w, 3 * w) + lin(w, w) + lin(w, 4 * w) + lin(4 * w, w) + lin(d, 6 * w);
+    let token_dim = |s: Stream| match s {
+        Stream::Modality(Modality::Rgb) => 14 * 14 * 3,
+        Stream::Modality(Modality::Depth) => 14 * 14,
+        Stream::Modality(Modality::Dino) => 384,
+        Stream::Modality(Modality::Tracks) => 3,
+        Stream::Actions => 14,
+    };
+    // (blocks, width): two 384 blocks for dino, depth, rgb; one 128 block for tracks;
+    // two 128 blocks for actions.
+    let expert = |s: Stream| match s {
+        Stream::Modality(Modality::Tracks) => (1, 128),
+        Stream::Actions => (2, 128),
+        _ => (2, 384),
+    };
+    let streams: Vec<Stream> = predicted.iter().map(|&m| Stream::Modality(m)).chain([Stream::Actions]).collect();
+    let mut parts = vec![("trunk".to_string(), 6 * block(d))];
+    for &s in &streams {
+        let (blocks, w) = expert(s);
+        let in_proj = if w == d { 0 } else { lin(d, w) };
+        parts.push((format!("expert {s}"), in_proj + blocks * block(w)));
+        parts.push((format!("head {s}"), lin(d, 2 * w) + lin(w, token_dim(s))));
+    }
+    let mut embedded =
+        vec![Stream::Modality(Modality::Rgb), Stream::Modality(Modality::Depth), Stream::Modality(Modality::Dino)];
+    let more: Vec<Stream> = streams.iter().copied().filter(|s| !embedded.contains(s)).collect();
+    embedded.extend(more);
+    let inputs: usize = embedded.iter().map(|&s| lin(token_dim(s), d)).sum::<usize>() + lin(2, d);
+    parts.push(("input projections".into(), inputs));
+    let n_tasks = 8;
+    let cond = embedded.len() * d + lin(256, d) + lin(d, d) + lin(14, d) + d + n_tasks * d;
+    parts.push(("modality/timestep/proprio/task embeddings".into(), cond));
+    parts
+}
+
 #[test]
-fn paper_preset_with_three_modalities_is_within_5_percent_of_30_1m() {
+fn the_paper_preset_has_exactly_the_papers_parameters_part_by_part() {
     fast_alloc();
-    let cfg = Config::paper().with_modalities(vec![Modality::Tracks, Modality::Dino, Modality::Depth]).unwrap();
-    let model = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
-    let n = model.params().count() as f64;
-    let rel = (n - 30.1e6).abs() / 30.1e6;
-    assert!(rel < 0.05, "{n} parameters is {:.1}% from 30.1M", rel * 100.0);
-    // The breakdown covers every parameter exactly once.
-    let parts: usize = model.parameter_breakdown().iter().map(|(_, c)| c).sum();
-    assert_eq!(parts, model.params().count());
+    use Modality::{Depth, Dino, Rgb, Tracks};
+    for (predicted, total) in [(vec![Tracks, Dino, Depth], 29_908_309), (vec![Tracks, Dino, Depth, Rgb], 35_750_305)] {
+        let cfg = Config::paper().with_modalities(predicted.clone()).unwrap();
+        let model = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
+        assert_eq!(model.parameter_breakdown(), paper_parameter_count(&predicted), "{predicted:?}");
+        assert_eq!(model.params().count(), total, "{predicted:?}");
+        // The breakdown covers every parameter exactly once.
+        let parts: usize = model.parameter_breakdown().iter().map(|(_, c)| c).sum();
+        assert_eq!(parts, total);
+    }
+    // The paper reports 30.1M for tracks, DINO and depth; the 0.6 % gap is in the parts
+    // the paper leaves open (docs/architecture.md, "Choices the paper leaves open").
+    let rel = (29_908_309f64 - 30.1e6).abs() / 30.1e6;
+    assert!(rel < 0.01, "{rel}");
 }
 
 fn perturb_targets_from(
@@ -76,24 +127,87 @@ fn modar_predictions_never_see_later_targets_but_unified_ones_do() {
 }
 
 #[test]
-fn disjoint_and_action_only_actions_ignore_every_target() {
+fn disjoint_actions_ignore_every_target_and_targets_ignore_each_other() {
     fast_alloc();
     let dev = Device::Cpu;
-    for formulation in [Formulation::Disjoint, Formulation::ActionOnly] {
-        let cfg = tiny(formulation);
-        let model = Wam::new(&cfg, 1, &dev).unwrap();
-        randomize(&model, 0.05, 8);
-        let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
-        let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
-        let a = training_forward(&model, &batch, &noise).unwrap();
-        let b = training_forward(&model, &perturb_targets_from(&batch, &Modality::ALL, 0), &noise).unwrap();
-        let d = max_abs_diff(&a.x_hat[&Stream::Actions], &b.x_hat[&Stream::Actions]);
-        assert!(d < 1e-6, "{formulation:?}: actions saw targets ({d})");
-        if formulation == Formulation::Disjoint {
-            // ... and each target ignores the others: change only rgb, tracks stay.
-            let c = training_forward(&model, &perturb_targets_from(&batch, &Modality::ALL, 3), &noise).unwrap();
-            let s = Stream::Modality(Modality::Tracks);
-            assert!(max_abs_diff(&a.x_hat[&s], &c.x_hat[&s]) < 1e-6);
+    let cfg = tiny(Formulation::Disjoint);
+    let model = Wam::new(&cfg, 1, &dev).unwrap();
+    randomize(&model, 0.05, 8);
+    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
+    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    let a = training_forward(&model, &batch, &noise).unwrap();
+    let b = training_forward(&model, &perturb_targets_from(&batch, &Modality::ALL, 0), &noise).unwrap();
+    let d = max_abs_diff(&a.x_hat[&Stream::Actions], &b.x_hat[&Stream::Actions]);
+    assert!(d < 1e-6, "Disjoint: actions saw targets ({d})");
+    // ... and each target ignores the others: change only rgb, tracks stay, rgb moves.
+    let c = training_forward(&model, &perturb_targets_from(&batch, &Modality::ALL, 3), &noise).unwrap();
+    let s = Stream::Modality(Modality::Tracks);
+    assert!(max_abs_diff(&a.x_hat[&s], &c.x_hat[&s]) < 1e-6);
+    let s = Stream::Modality(Modality::Rgb);
+    assert!(max_abs_diff(&a.x_hat[&s], &c.x_hat[&s]) > 1e-4, "rgb must react to its own noisy copy");
+}
+
+#[test]
+fn action_only_trains_on_the_observation_and_its_actions_alone() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let cfg = tiny(Formulation::ActionOnly);
+    let model = Wam::new(&cfg, 1, &dev).unwrap();
+    randomize(&model, 0.05, 8);
+    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
+    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    let a = training_forward(&model, &batch, &noise).unwrap();
+    // Nothing but the action chunk is predicted or supervised ...
+    assert_eq!(a.x_hat.keys().copied().collect::<Vec<_>>(), vec![Stream::Actions]);
+    assert_eq!(a.target.keys().copied().collect::<Vec<_>>(), vec![Stream::Actions]);
+    // ... and the actions depend on the observation (a policy that ignored it would pass
+    // every "ignores the targets" check).
+    let mut other = batch.clone();
+    let rgb = &other.obs.frames[&Modality::Rgb];
+    other.obs.frames.insert(Modality::Rgb, (rgb + 0.5).unwrap());
+    let b = training_forward(&model, &other, &noise).unwrap();
+    let d = max_abs_diff(&a.x_hat[&Stream::Actions], &b.x_hat[&Stream::Actions]);
+    assert!(d > 1e-4, "Action-only actions ignore the observation ({d})");
+}
+
+/// ModAR's context noise enters only where the block-causal rule lets a context copy be
+/// seen: perturbing context copy k (its noise, or its noise level) must leave the
+/// predictions of modalities 1..=k unchanged (k itself included: a prediction copy that
+/// saw its own context copy would be reading the clean target) and change every later
+/// modality and the actions.
+#[test]
+fn context_noise_of_a_modality_reaches_only_later_modalities_and_the_actions() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let cfg = tiny(Formulation::ModAr);
+    let order = cfg.modalities();
+    assert_eq!(order, Modality::ALL.to_vec());
+    let model = Wam::new(&cfg, 1, &dev).unwrap();
+    randomize(&model, 0.05, 12);
+    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
+    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    let base = training_forward(&model, &batch, &noise).unwrap();
+    for (k, m) in order.iter().enumerate() {
+        for what in ["noise", "level"] {
+            let mut changed = noise.clone();
+            if what == "noise" {
+                let e = &noise.context_eps[m];
+                changed.context_eps.insert(*m, Tensor::randn(0f32, 1.0, e.shape(), &dev).unwrap());
+            } else {
+                changed.context_tau.insert(*m, Tensor::from_vec(vec![0.55f32, 0.6], 2, &dev).unwrap());
+            }
+            let out = training_forward(&model, &batch, &changed).unwrap();
+            for (j, other) in order.iter().enumerate() {
+                let s = Stream::Modality(*other);
+                let d = max_abs_diff(&base.x_hat[&s], &out.x_hat[&s]);
+                if j <= k {
+                    assert!(d < 1e-6, "context {what} of {m} reached the prediction of {other} ({d})");
+                } else {
+                    assert!(d > 1e-4, "{other} ignores the context copy of {m} ({what}: {d})");
+                }
+            }
+            let d = max_abs_diff(&base.x_hat[&Stream::Actions], &out.x_hat[&Stream::Actions]);
+            assert!(d > 1e-4, "actions ignore the context copy of {m} ({what}: {d})");
         }
     }
 }

@@ -187,13 +187,108 @@ fn attention_weights_are_distributions_over_visible_keys_only() {
         let row_sums = w.sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(row_sums.iter().all(|s| (s - 1.0).abs() < 1e-4));
         // Disjoint: the first phase token (tracks) gives no weight to the dino tokens.
-        let mut off = 0;
-        for (role, len) in keys {
-            if *role == Role::Prediction(Stream::Modality(modar_core::Modality::Dino)) {
-                let v = w.get(0).unwrap().get(0).unwrap().narrow(0, off, *len).unwrap();
-                assert!(v.sum_all().unwrap().to_scalar::<f32>().unwrap() < 1e-6, "kv_cache={kv_cache}");
+        let dino = Role::Prediction(Stream::Modality(modar_core::Modality::Dino));
+        let off: usize = keys.iter().take_while(|(role, _)| *role != dino).map(|k| k.1).sum();
+        let len = keys.iter().find(|(role, _)| *role == dino).map(|k| k.1);
+        let len = len.unwrap_or_else(|| panic!("no dino key segment among {keys:?}"));
+        let v = w.get(0).unwrap().get(0).unwrap().narrow(0, off, len).unwrap();
+        assert!(v.sum_all().unwrap().to_scalar::<f32>().unwrap() < 1e-6, "kv_cache={kv_cache}");
+        // ... while it does attend to its own (tracks) keys.
+        let tracks = Role::Prediction(Stream::Modality(modar_core::Modality::Tracks));
+        let off: usize = keys.iter().take_while(|(role, _)| *role != tracks).map(|k| k.1).sum();
+        let len = keys.iter().find(|(role, _)| *role == tracks).map(|k| k.1).unwrap();
+        let own = w.get(0).unwrap().get(0).unwrap().narrow(0, off, len).unwrap();
+        assert!(own.sum_all().unwrap().to_scalar::<f32>().unwrap() > 1e-3);
+    }
+}
+
+/// Records every stream's x_tau at every step.
+#[derive(Default)]
+struct States(BTreeMap<Stream, Vec<(f64, candle_core::Tensor)>>);
+
+impl DenoiseObserver for States {
+    fn on_step(&mut self, s: &DenoiseStep) {
+        self.0.entry(s.stream).or_default().push((s.tau, s.x_tau.clone()));
+    }
+}
+
+/// Euler integration of v = (x_hat - x_tau) / (1 - tau) on a network whose every head
+/// outputs a constant c: the state follows the straight line tau * c + (1 - tau) * x_0
+/// and the last step lands on c exactly, in every formulation's plan and step count.
+#[test]
+fn euler_on_a_constant_prediction_lands_on_it_exactly() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    for f in Formulation::ALL {
+        let m = model(f);
+        let cfg = m.config().clone();
+        let mut constant = BTreeMap::new();
+        for (name, var) in m.params().vars() {
+            let Some(rest) = name.strip_prefix("heads.") else { continue };
+            if name.ends_with(".out.weight") {
+                var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+            } else if name.ends_with(".out.bias") {
+                let n = var.elem_count();
+                let c: Vec<f32> = (0..n).map(|i| 0.25 * (i % 7) as f32 - 0.6).collect();
+                var.set(&candle_core::Tensor::from_vec(c, n, &dev).unwrap()).unwrap();
+                constant.insert(rest.trim_end_matches(".out.bias").to_string(), var.as_tensor().clone());
             }
-            off += len;
+        }
+        assert_eq!(constant.len(), cfg.streams().len(), "{f:?}: one head per stream");
+        let obs = synthetic::batch(&cfg, 2, 2, &dev).unwrap().obs;
+        for steps in [8, 5] {
+            let mut states = States::default();
+            let opts = SampleOptions { steps_per_stream: steps, ..SampleOptions::from_config(&m, 4) };
+            let out = sample(&m, &obs, opts, &mut states).unwrap();
+            for s in cfg.streams() {
+                let c = &constant[s.name()];
+                let shape = (2, cfg.model.stream_tokens(s), cfg.model.token_dim(s));
+                let c = modar_core::sample::untokenize(
+                    &m,
+                    s,
+                    &c.reshape((1, 1, shape.2)).unwrap().broadcast_as(shape).unwrap().contiguous().unwrap(),
+                )
+                .unwrap();
+                let d = max_abs_diff(&out.streams[&s], &c);
+                assert!(d < 1e-5, "{f:?} {s} ({steps} steps): the sample is {d} from the constant prediction");
+                let trajectory = &states.0[&s];
+                assert_eq!(trajectory.len(), steps);
+                let x0 = &trajectory[0].1;
+                for (tau, x) in trajectory {
+                    let line = ((&c * *tau).unwrap() + (x0 * (1.0 - tau)).unwrap()).unwrap();
+                    let d = max_abs_diff(x, &line);
+                    assert!(d < 1e-5, "{f:?} {s}: x_tau at tau {tau} is {d} off the straight line");
+                }
+            }
+        }
+    }
+}
+
+/// In the sampler, a later modality is generated from the *sampled* earlier ones: change
+/// only the tracks head and every later ModAR stream changes (same seed, same noise);
+/// under Disjoint, where targets never see each other, they stay the same.
+#[test]
+fn later_modalities_are_sampled_from_the_earlier_samples() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    for f in [Formulation::ModAr, Formulation::Disjoint] {
+        let (a, b) = (model(f), model(f));
+        for (name, var) in b.params().vars() {
+            if name.starts_with("heads.tracks.out.bias") {
+                var.set(&(var.as_tensor() + 0.5).unwrap()).unwrap();
+            }
+        }
+        let obs = synthetic::batch(a.config(), 1, 2, &dev).unwrap().obs;
+        let sa = sample(&a, &obs, SampleOptions::from_config(&a, 3), &mut NoObserver).unwrap();
+        let sb = sample(&b, &obs, SampleOptions::from_config(&b, 3), &mut NoObserver).unwrap();
+        let tracks = Stream::Modality(modar_core::Modality::Tracks);
+        assert!(max_abs_diff(&sa.streams[&tracks], &sb.streams[&tracks]) > 0.1);
+        for s in a.config().streams().into_iter().filter(|&s| s != tracks) {
+            let d = max_abs_diff(&sa.streams[&s], &sb.streams[&s]);
+            match f {
+                Formulation::ModAr => assert!(d > 1e-4, "ModAR {s} ignores the sampled tracks ({d})"),
+                _ => assert!(d < 1e-6, "Disjoint {s} saw the tracks ({d})"),
+            }
         }
     }
 }

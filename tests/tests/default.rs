@@ -1,6 +1,7 @@
 //! The embedded default (assets/default/): the README's main job works on it, and the
-//! shipped checkpoint predicts the held-out episodes better than the same network at
-//! random initialisation.
+//! shipped checkpoint predicts the held-out episodes better than the data-mean predictor
+//! (every stream predicted as its training statistics' mean), the baseline any trained
+//! model must beat.
 #![allow(clippy::unwrap_used)]
 
 use std::collections::BTreeMap;
@@ -12,40 +13,37 @@ fn asset(name: &str) -> String {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/default").join(name).display().to_string()
 }
 
-fn config() -> String {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny-sim.toml").display().to_string()
-}
-
-/// Per-stream errors printed by `modar sample --episode`.
-fn errors(out: &str) -> BTreeMap<String, f64> {
-    out.lines()
-        .skip_while(|l| !l.starts_with("error against"))
-        .skip(1)
+/// (model error, data-mean predictor's error) per stream, as `modar sample --episode`
+/// prints them for a checkpoint with statistics.
+fn errors(out: &str) -> BTreeMap<String, (f64, f64)> {
+    let mut lines = out.lines().skip_while(|l| !l.starts_with("error against"));
+    let header = lines.next().unwrap_or_else(|| panic!("no error table in: {out}"));
+    assert!(header.contains("data-mean predictor"), "{header}");
+    lines
         .filter_map(|l| {
             let mut it = l.split_whitespace();
-            Some((it.next()?.to_string(), it.next()?.parse().ok()?))
+            Some((it.next()?.to_string(), (it.next()?.parse().ok()?, it.next()?.parse().ok()?)))
         })
         .collect()
 }
 
 #[test]
-fn the_default_checkpoint_beats_random_init_on_held_out_episodes() {
+fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
     let ckpt = asset("tiny-sim.safetensors");
     for task in ["lift", "place_in_bin", "press_buttons"] {
         let ep = asset(&format!("{task}_00019.mcap"));
         let (ok, out, err) = run_modar(&["sample", "--checkpoint", &ckpt, "--episode", &ep, "--frame", "10"]);
         assert!(ok, "{err}");
-        let trained = errors(&out);
-        let (ok, out, err) = run_modar(&["sample", "--config", &config(), "--episode", &ep, "--frame", "10"]);
-        assert!(ok, "{err}");
-        let random = errors(&out);
+        let e = errors(&out);
+        assert_eq!(e.keys().map(String::as_str).collect::<Vec<_>>(), ["actions", "depth", "rgb", "tracks"], "{out}");
+        for (stream, (model, mean)) in &e {
+            assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
+        }
+        // The 400-step default beats the data mean by a margin on depth (0.51-0.63x) and
+        // actions (0.22-0.63x); its tracks and rgb do not beat it yet (docs/results.md).
         for stream in ["actions", "depth"] {
-            assert!(
-                trained[stream] < 0.5 * random[stream],
-                "{task} {stream}: trained {} vs random {}",
-                trained[stream],
-                random[stream]
-            );
+            let (model, mean) = e[stream];
+            assert!(model < 0.75 * mean, "{task} {stream}: model {model} vs data mean {mean}");
         }
     }
 }
