@@ -286,6 +286,27 @@ fn info(args: &ModelArgs) -> Result<()> {
     }
     println!("preset: {}", cfg.preset);
     println!("formulation: {}", cfg.objective.formulation.name());
+    let o = &cfg.objective;
+    let beta = if o.formulation == modar_core::Formulation::ModAr {
+        format!("context noise beta {} (tau_ctx ~ U({}, 1))", o.context_noise_beta, 1.0 - o.context_noise_beta)
+    } else {
+        "no context copies".to_string()
+    };
+    println!("objective: x-prediction, loss weight 1 / max(1 - tau, {})^2, {beta}", o.delta);
+    let taus: Vec<String> = match o.formulation.tau_sharing() {
+        modar_core::formulation::TauSharing::PerStream => cfg
+            .streams()
+            .into_iter()
+            .map(|s| {
+                let d = o.tau.get(s);
+                format!("{} ({}, {})", s.name(), d.mu, d.sigma)
+            })
+            .collect(),
+        modar_core::formulation::TauSharing::Shared => {
+            vec![format!("one shared by every stream ({}, {})", o.tau.shared.mu, o.tau.shared.sigma)]
+        }
+    };
+    println!("training timesteps: logit-normal (mu, sigma): {}", taus.join(", "));
     println!(
         "observation: {}x{} px, patch {} -> {}x{} grid ({} patches); inputs: {}",
         m.image_height,
@@ -437,9 +458,24 @@ fn sample(args: &SampleArgs) -> Result<()> {
     println!("network evaluations: {}", out.evaluations);
     println!("total: {total:.3} s");
     if args.episode.is_some() {
-        println!("error against the episode's ground truth:");
+        // Beside each error, that of predicting the training data's mean (with the
+        // checkpoint's statistics): the baseline a trained model must beat.
+        let baseline = match model.normalizer().stats() {
+            Some(_) => {
+                let mean = modar_core::eval::data_mean_prediction(&model, batch.batch_size()?)?;
+                Some(modar_core::eval::stream_errors(&mean, &batch)?)
+            }
+            None => None,
+        };
+        match baseline {
+            Some(_) => println!("error against the episode's ground truth (model, data-mean predictor):"),
+            None => println!("error against the episode's ground truth:"),
+        }
         for (s, e) in modar_core::eval::stream_errors(&out.streams, &batch)? {
-            println!("  {:<8} {:>10.4}  {}", s.name(), e.value, e.metric);
+            match baseline.as_ref().and_then(|b| b.get(&s)) {
+                Some(mean) => println!("  {:<8} {:>10.4} {:>10.4}  {}", s.name(), e.value, mean.value, e.metric),
+                None => println!("  {:<8} {:>10.4}  {}", s.name(), e.value, e.metric),
+            }
         }
     }
     Ok(())

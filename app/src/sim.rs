@@ -58,11 +58,20 @@ pub enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Closed-loop success rates: the policy replans every 16 steps.
+    /// Closed-loop success rates with 95 % Wilson intervals: the policy replans every
+    /// 16 steps (or --replan-every).
     Eval {
-        /// A checkpoint from `modar train` (omit to evaluate the scripted expert).
+        /// A checkpoint from `modar train`; repeat to evaluate several on the same seeds
+        /// (omit to evaluate the scripted expert).
         #[arg(long)]
-        checkpoint: Option<PathBuf>,
+        checkpoint: Vec<PathBuf>,
+        /// Control steps executed from each predicted chunk before the policy replans
+        /// (1 to 16; checkpoints only).
+        #[arg(long, default_value_t = modar_sim::rollout::CHUNK)]
+        replan_every: usize,
+        /// Also write the results as JSON lines (one per checkpoint and task) to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
         /// A task name or `all`.
         #[arg(long, default_value = "all")]
         task: String,
@@ -103,6 +112,16 @@ fn bar(len: u64) -> ProgressBar {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     b
+}
+
+/// One (policy, task) line of `modar sim eval`.
+struct EvalRow {
+    task: &'static str,
+    ok: usize,
+    median_cm: f64,
+    secs: f64,
+    policy: String,
+    checkpoint: Option<PathBuf>,
 }
 
 pub fn run(cmd: SimCommand) -> Result<()> {
@@ -166,38 +185,89 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             );
             Ok(())
         }
-        SimCommand::Eval { checkpoint, task, episodes, seed, urdf } => {
+        SimCommand::Eval { checkpoint, replan_every, json, task, episodes, seed, urdf } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            anyhow::ensure!(
+                (1..=modar_sim::rollout::CHUNK).contains(&replan_every),
+                "--replan-every must be 1 to {}",
+                modar_sim::rollout::CHUNK
+            );
             let urdf = urdf.unwrap_or_else(default_urdf);
+            let policies: Vec<Option<PathBuf>> =
+                if checkpoint.is_empty() { vec![None] } else { checkpoint.into_iter().map(Some).collect() };
             let mut rows = Vec::new();
-            for name in tasks_of(&task)? {
-                let mut world = World::new(name, &urdf, true)?;
-                let mut policy: Box<dyn Policy> = match &checkpoint {
-                    None => Box::new(ExpertPolicy::default()),
-                    Some(path) => Box::new(modar_sim::model_policy::ModelPolicy::load(path, name)?),
-                };
-                let pb = bar(episodes as u64);
-                pb.set_message(name);
-                let t = Instant::now();
-                let (mut ok, mut closest) = (0, Vec::with_capacity(episodes));
-                for k in 0..episodes as u64 {
-                    let o = rollout(&mut world, policy.as_mut(), seed + k)?;
-                    ok += usize::from(o.success);
-                    closest.push(o.closest_m);
-                    pb.inc(1);
+            for path in &policies {
+                for name in tasks_of(&task)? {
+                    let mut world = World::new(name, &urdf, true)?;
+                    let mut policy: Box<dyn Policy> = match path {
+                        None => Box::new(ExpertPolicy::default()),
+                        Some(path) => {
+                            let p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
+                            Box::new(p.replanning_every(replan_every))
+                        }
+                    };
+                    let pb = bar(episodes as u64);
+                    pb.set_message(name);
+                    let t = Instant::now();
+                    let (mut ok, mut closest) = (0, Vec::with_capacity(episodes));
+                    for k in 0..episodes as u64 {
+                        let o = rollout(&mut world, policy.as_mut(), seed + k)?;
+                        ok += usize::from(o.success);
+                        closest.push(o.closest_m);
+                        pb.inc(1);
+                    }
+                    pb.finish_and_clear();
+                    closest.sort_by(f64::total_cmp);
+                    let median_cm = 100.0 * closest[closest.len() / 2];
+                    rows.push(EvalRow {
+                        task: name,
+                        ok,
+                        median_cm,
+                        secs: t.elapsed().as_secs_f64(),
+                        policy: policy.name(),
+                        checkpoint: path.clone(),
+                    });
                 }
-                pb.finish_and_clear();
-                closest.sort_by(f64::total_cmp);
-                let median_cm = 100.0 * closest[closest.len() / 2];
-                rows.push((name, ok, median_cm, t.elapsed().as_secs_f64(), policy.name()));
             }
-            println!("{:<14} {:>9} {:>8} {:>12} {:>9}  policy", "task", "success", "rate", "closest cm", "wall s");
-            for (name, ok, cm, secs, policy) in &rows {
+            println!(
+                "{:<14} {:>9} {:>6} {:>13} {:>11} {:>8}  policy",
+                "task", "success", "rate", "95% interval", "closest cm", "wall s"
+            );
+            for r in &rows {
+                let (lo, hi) = modar_sim::rollout::wilson_interval(r.ok, episodes);
                 println!(
-                    "{name:<14} {:>9} {:>7.0}% {cm:>12.1} {secs:>9.1}  {policy}",
-                    format!("{ok}/{episodes}"),
-                    100.0 * *ok as f64 / episodes as f64
+                    "{:<14} {:>9} {:>5.0}% {:>13} {:>11.1} {:>8.1}  {}",
+                    r.task,
+                    format!("{}/{episodes}", r.ok),
+                    100.0 * r.ok as f64 / episodes as f64,
+                    format!("{:.0}-{:.0}%", 100.0 * lo, 100.0 * hi),
+                    r.median_cm,
+                    r.secs,
+                    r.policy
                 );
+            }
+            if let Some(out) = &json {
+                let mut text = String::new();
+                for r in &rows {
+                    let (lo, hi) = modar_sim::rollout::wilson_interval(r.ok, episodes);
+                    let line = serde_json::json!({
+                        "checkpoint": r.checkpoint.as_ref().map(|p| p.display().to_string()),
+                        "policy": r.policy,
+                        "task": r.task,
+                        "episodes": episodes,
+                        "first_seed": seed,
+                        "replan_every": replan_every,
+                        "successes": r.ok,
+                        "rate": r.ok as f64 / episodes as f64,
+                        "wilson95": [lo, hi],
+                        "closest_cm_median": r.median_cm,
+                        "wall_secs": r.secs,
+                    });
+                    text.push_str(&line.to_string());
+                    text.push('\n');
+                }
+                std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+                println!("wrote {}", out.display());
             }
             println!("closest cm: median over episodes of the closest approach of the tool centre to the object");
             Ok(())

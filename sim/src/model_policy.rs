@@ -24,6 +24,8 @@ pub struct ModelPolicy {
     label: String,
     seed: u64,
     calls: u64,
+    /// Actions executed from each chunk before the next inference.
+    execute: usize,
 }
 
 impl ModelPolicy {
@@ -41,7 +43,17 @@ impl ModelPolicy {
             )));
         }
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
-        Ok(Self { model, task: id as u32, label, seed: 0, calls: 0 })
+        Ok(Self { model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK })
+    }
+
+    /// Executes only the first `steps` actions (1 to [`CHUNK`]) of each predicted chunk
+    /// before replanning (default: the whole chunk).
+    pub fn replanning_every(mut self, steps: usize) -> Self {
+        self.execute = steps.clamp(1, CHUNK);
+        if self.execute != CHUNK {
+            self.label = format!("{}, replan every {}", self.label, self.execute);
+        }
+        self
     }
 }
 
@@ -67,7 +79,7 @@ impl Policy for ModelPolicy {
         let rows = a.squeeze(0).and_then(|t| t.to_vec2::<f32>()).map_err(modar_core::ModarError::from)?;
         Ok(rows
             .iter()
-            .take(CHUNK)
+            .take(self.execute)
             .map(|r| {
                 let mut act = [0.0; ACTION_DIM];
                 for (k, v) in r.iter().take(ACTION_DIM).enumerate() {

@@ -93,3 +93,38 @@ pub fn rollout(world: &mut World, policy: &mut dyn Policy, seed: u64) -> Result<
     }
     Ok(Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest })
 }
+
+/// The 95 % Wilson score interval (z = 1.96) of a success rate of `successes` out of
+/// `trials`: unlike the normal approximation it stays inside [0, 1] and is not empty
+/// at 0 or `trials` successes. `(0, 1)` for no trials.
+pub fn wilson_interval(successes: usize, trials: usize) -> (f64, f64) {
+    if trials == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let n = trials as f64;
+    let p = successes.min(trials) as f64 / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wilson_interval;
+
+    fn close(a: (f64, f64), b: (f64, f64)) -> bool {
+        (a.0 - b.0).abs() < 5e-4 && (a.1 - b.1).abs() < 5e-4
+    }
+
+    #[test]
+    fn wilson_intervals_match_published_values() {
+        // Reference values of the Wilson score interval at 95 %.
+        assert!(close(wilson_interval(0, 20), (0.0, 0.1611)), "{:?}", wilson_interval(0, 20));
+        assert!(close(wilson_interval(10, 20), (0.2993, 0.7007)), "{:?}", wilson_interval(10, 20));
+        assert!(close(wilson_interval(20, 20), (0.8389, 1.0)), "{:?}", wilson_interval(20, 20));
+        assert!(close(wilson_interval(40, 50), (0.6696, 0.8876)), "{:?}", wilson_interval(40, 50));
+        assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+    }
+}
