@@ -246,6 +246,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     r.policy
                 );
             }
+            println!("closest cm: median over episodes of the closest approach of the tool centre to the object");
             if let Some(out) = &json {
                 let mut text = String::new();
                 for r in &rows {
@@ -269,7 +270,6 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
                 println!("wrote {}", out.display());
             }
-            println!("closest cm: median over episodes of the closest approach of the tool centre to the object");
             Ok(())
         }
     }

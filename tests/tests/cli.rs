@@ -34,6 +34,11 @@ fn modality_subset_and_formulation_change_the_model() {
     assert!(parameters(&only) < parameters(&full));
     assert!(only.contains("training sequence: 2 segments"), "{only}");
     assert!(full.contains("training sequence: 10 segments"), "{full}");
+    // The objective tells two checkpoints apart: context noise and per-stream timesteps
+    // for ModAR, one shared timestep and no context for Action-only.
+    assert!(full.contains("context noise beta 0.5 (tau_ctx ~ U(0.5, 1))"), "{full}");
+    assert!(full.contains("tracks (0, 1), dino (-2, 1), depth (-1, 1.6), rgb (-1, 1), actions (-1, 1)"), "{full}");
+    assert!(only.contains("no context copies") && only.contains("one shared by every stream (-1, 1)"), "{only}");
 }
 
 #[test]
