@@ -8,7 +8,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use common::{fast_alloc, max_abs_diff, randomize};
-use modar_core::objective::{TrainingNoise, training_forward, training_loss};
+use modar_core::objective::{Batch, TrainingNoise, training_forward, training_loss};
 use modar_core::{Config, Formulation, Modality, Stream, Wam, synthetic};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -126,15 +126,22 @@ fn modar_predictions_never_see_later_targets_but_unified_ones_do() {
     }
 }
 
-#[test]
-fn disjoint_actions_ignore_every_target_and_targets_ignore_each_other() {
+/// A randomised tiny model of `formulation` (every zero-initialised layer active), a
+/// two-sample batch and fixed training noise.
+fn randomized(formulation: Formulation, seed: u64) -> (Config, Wam, Batch, TrainingNoise) {
     fast_alloc();
     let dev = Device::Cpu;
-    let cfg = tiny(Formulation::Disjoint);
+    let cfg = tiny(formulation);
     let model = Wam::new(&cfg, 1, &dev).unwrap();
-    randomize(&model, 0.05, 8);
+    randomize(&model, 0.05, seed);
     let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
     let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    (cfg, model, batch, noise)
+}
+
+#[test]
+fn disjoint_actions_ignore_every_target_and_targets_ignore_each_other() {
+    let (_, model, batch, noise) = randomized(Formulation::Disjoint, 8);
     let a = training_forward(&model, &batch, &noise).unwrap();
     let b = training_forward(&model, &perturb_targets_from(&batch, &Modality::ALL, 0), &noise).unwrap();
     let d = max_abs_diff(&a.x_hat[&Stream::Actions], &b.x_hat[&Stream::Actions]);
@@ -149,13 +156,7 @@ fn disjoint_actions_ignore_every_target_and_targets_ignore_each_other() {
 
 #[test]
 fn action_only_trains_on_the_observation_and_its_actions_alone() {
-    fast_alloc();
-    let dev = Device::Cpu;
-    let cfg = tiny(Formulation::ActionOnly);
-    let model = Wam::new(&cfg, 1, &dev).unwrap();
-    randomize(&model, 0.05, 8);
-    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
-    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
+    let (_, model, batch, noise) = randomized(Formulation::ActionOnly, 8);
     let a = training_forward(&model, &batch, &noise).unwrap();
     // Nothing but the action chunk is predicted or supervised ...
     assert_eq!(a.x_hat.keys().copied().collect::<Vec<_>>(), vec![Stream::Actions]);
@@ -177,15 +178,10 @@ fn action_only_trains_on_the_observation_and_its_actions_alone() {
 /// modality and the actions.
 #[test]
 fn context_noise_of_a_modality_reaches_only_later_modalities_and_the_actions() {
-    fast_alloc();
     let dev = Device::Cpu;
-    let cfg = tiny(Formulation::ModAr);
+    let (cfg, model, batch, noise) = randomized(Formulation::ModAr, 12);
     let order = cfg.modalities();
     assert_eq!(order, Modality::ALL.to_vec());
-    let model = Wam::new(&cfg, 1, &dev).unwrap();
-    randomize(&model, 0.05, 12);
-    let batch = synthetic::batch(&cfg, 2, 3, &dev).unwrap();
-    let noise = TrainingNoise::sample(&cfg, 2, &mut ChaCha8Rng::seed_from_u64(5), &dev).unwrap();
     let base = training_forward(&model, &batch, &noise).unwrap();
     for (k, m) in order.iter().enumerate() {
         for what in ["noise", "level"] {
