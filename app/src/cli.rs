@@ -96,8 +96,12 @@ enum DataCommand {
     /// Data-loading throughput: windows/s through the prefetching dataset.
     Bench {
         path: PathBuf,
-        #[arg(long, default_value = "tiny")]
+        #[arg(long, default_value = "tiny", conflicts_with = "config")]
         preset: String,
+        /// A TOML config (e.g. configs/tiny-sim.toml for simulator episodes, which have no
+        /// DINO features) instead of a preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
         #[arg(long, default_value_t = 32)]
         batch: usize,
         #[arg(long, default_value_t = 20)]
@@ -212,7 +216,13 @@ pub fn run() -> Result<()> {
         Command::Data(DataCommand::Synth { out, episodes, frames, preset, mixed }) => {
             data_synth(&out, episodes, frames, &preset, mixed)
         }
-        Command::Data(DataCommand::Bench { path, preset, batch, steps }) => data_bench(&path, &preset, batch, steps),
+        Command::Data(DataCommand::Bench { path, preset, config, batch, steps }) => {
+            let cfg = match &config {
+                Some(file) => Config::from_toml_file(file)?,
+                None => Config::preset(&preset)?,
+            };
+            data_bench(&path, &cfg, batch, steps)
+        }
     }
 }
 
@@ -646,9 +656,9 @@ pub(crate) fn data_synth(
     Ok(())
 }
 
-fn data_bench(path: &std::path::Path, preset: &str, batch: usize, steps: u64) -> Result<()> {
+fn data_bench(path: &std::path::Path, cfg: &Config, batch: usize, steps: u64) -> Result<()> {
     anyhow::ensure!(batch > 0 && steps > 0, "--batch and --steps must be at least 1");
-    let cfg = Config::preset(preset)?.model;
+    let cfg = cfg.model.clone();
     let t0 = Instant::now();
     let ds = std::sync::Arc::new(modar_core::dataset::Dataset::open(path, &cfg)?);
     let open_secs = t0.elapsed().as_secs_f64();

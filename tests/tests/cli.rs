@@ -159,6 +159,10 @@ fn synthetic_episodes_feed_the_dataset_benchmark() {
     let (ok, out, err) = run_modar(&["data", "bench", d, "--preset", "tiny", "--batch", "4", "--steps", "3"]);
     assert!(ok, "{err}");
     assert!(out.contains("(20 labeled + 20 actionless windows)") && out.contains("windows/s"), "{out}");
+    // A config instead of a preset (the simulator's config leaves DINO out).
+    let sim_config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-sim.toml");
+    let (ok, out, err) = run_modar(&["data", "bench", d, "--config", sim_config, "--batch", "4", "--steps", "2"]);
+    assert!(ok && out.contains("windows/s"), "{out}{err}");
     // Paper-grid tracks cannot feed a tiny model: the error names the file and the grid.
     let (ok, out, _) =
         run_modar(&["data", "synth", "--out", d, "--episodes", "1", "--frames", "20", "--preset", "paper"]);
