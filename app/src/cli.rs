@@ -297,7 +297,9 @@ fn info(args: &ModelArgs) -> Result<()> {
     println!("preset: {}", cfg.preset);
     println!("formulation: {}", cfg.objective.formulation.name());
     let o = &cfg.objective;
-    let beta = if o.formulation == modar_core::Formulation::ModAr {
+    let roles = o.formulation.training_segments(&cfg.modalities());
+    let has_context = roles.iter().any(|r| matches!(r, modar_core::formulation::Role::Context(_)));
+    let beta = if has_context {
         format!("context noise beta {} (tau_ctx ~ U({}, 1))", o.context_noise_beta, 1.0 - o.context_noise_beta)
     } else {
         "no context copies".to_string()
@@ -341,7 +343,6 @@ fn info(args: &ModelArgs) -> Result<()> {
             e.width
         );
     }
-    let roles = cfg.objective.formulation.training_segments(&cfg.modalities());
     let train_tokens: usize = roles
         .iter()
         .map(|r| match r {

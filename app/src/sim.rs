@@ -122,6 +122,8 @@ struct EvalRow {
     secs: f64,
     policy: String,
     checkpoint: Option<PathBuf>,
+    /// 95 % Wilson interval of the success rate.
+    interval: (f64, f64),
 }
 
 pub fn run(cmd: SimCommand) -> Result<()> {
@@ -226,6 +228,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         secs: t.elapsed().as_secs_f64(),
                         policy: policy.name(),
                         checkpoint: path.clone(),
+                        interval: modar_sim::rollout::wilson_interval(ok, episodes),
                     });
                 }
             }
@@ -234,7 +237,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 "task", "success", "rate", "95% interval", "closest cm", "wall s"
             );
             for r in &rows {
-                let (lo, hi) = modar_sim::rollout::wilson_interval(r.ok, episodes);
+                let (lo, hi) = r.interval;
                 println!(
                     "{:<14} {:>9} {:>5.0}% {:>13} {:>11.1} {:>8.1}  {}",
                     r.task,
@@ -250,7 +253,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             if let Some(out) = &json {
                 let mut text = String::new();
                 for r in &rows {
-                    let (lo, hi) = modar_sim::rollout::wilson_interval(r.ok, episodes);
+                    let (lo, hi) = r.interval;
                     let line = serde_json::json!({
                         "checkpoint": r.checkpoint.as_ref().map(|p| p.display().to_string()),
                         "policy": r.policy,

@@ -184,8 +184,9 @@ mod tests {
 
     #[test]
     fn chunking_does_not_change_the_result_or_the_gradients() {
-        // batch x heads = 3 x 4 = 12 rows; 1,000 bytes holds 2 rows of [7, 7] f32
-        // probabilities (196 bytes each) ... 5 rows: chunks of 5, 5 and 2.
+        // batch x heads = 3 x 4 = 12 rows. A row's [7, 7] f32 probabilities take 196
+        // bytes, so 1,000 bytes hold 5 rows (chunks of 5, 5 and 2), 1 byte forces one row
+        // per chunk, and the default budget takes all 12 at once.
         let (b, h, n, d) = (3, 4, 7, 8);
         let (q, k, v, mask) = inputs(b, h, n, d);
         let w = Tensor::randn(0f32, 1.0, (b, h, n, d), &Device::Cpu).unwrap();
