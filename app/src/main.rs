@@ -2,9 +2,7 @@
 
 mod cli;
 mod gui;
-mod inspect;
-mod sim;
-mod train;
+mod session;
 
 // Links Intel MKL's static libraries when built with `--features mkl`.
 #[cfg(feature = "mkl")]

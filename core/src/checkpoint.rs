@@ -21,9 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::error::{ModarError, Result};
+use crate::model::NormStats;
 use crate::model::Wam;
-use crate::params::Params;
-use crate::stats::NormStats;
+use crate::nn::params::Params;
 
 /// Version of the checkpoint layout.
 pub const CHECKPOINT_FORMAT: u32 = 1;

@@ -575,6 +575,18 @@ impl ModelConfig {
         }
     }
     /// Tokens of one copy (all future times) of `stream`.
+    ///
+    /// ```
+    /// use modar_core::{Config, Modality, Stream};
+    ///
+    /// let m = Config::paper().model; // 168x224 images in 14x14 patches, futures t+8 and t+16
+    /// assert_eq!(m.patches(), 12 * 16);
+    /// assert_eq!(m.stream_tokens(Stream::Modality(Modality::Rgb)), 2 * 192);
+    /// assert_eq!(m.token_dim(Stream::Modality(Modality::Rgb)), 3 * 14 * 14);
+    /// assert_eq!(m.token_dim(Stream::Modality(Modality::Tracks)), 3); // dx, dy, visibility
+    /// // The action chunk: 16 steps of the 14 joints of two arms, one token per step.
+    /// assert_eq!((m.stream_tokens(Stream::Actions), m.token_dim(Stream::Actions)), (16, 14));
+    /// ```
     pub fn stream_tokens(&self, stream: Stream) -> usize {
         match stream {
             Stream::Actions => self.horizon,

@@ -22,7 +22,7 @@ pub enum ModarError {
     Batch(String),
     /// An episode file is unreadable or inconsistent.
     #[error("{path}: {location}{reason}")]
-    Episode { path: PathBuf, location: crate::episode::Location, reason: String },
+    Episode { path: PathBuf, location: Location, reason: String },
     /// A checkpoint file is unreadable, incomplete or does not fit the model.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
@@ -43,5 +43,23 @@ pub type Result<T, E = ModarError> = std::result::Result<T, E>;
 impl ModarError {
     pub(crate) fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
         Self::Config { field: field.into(), reason: reason.into() }
+    }
+}
+
+/// Where in an episode file something went wrong.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Location {
+    pub channel: Option<String>,
+    pub frame: Option<usize>,
+}
+
+impl std::fmt::Display for Location {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match (&self.channel, self.frame) {
+            (Some(c), Some(i)) => write!(f, "channel {c}, frame {i}: "),
+            (Some(c), None) => write!(f, "channel {c}: "),
+            (None, Some(i)) => write!(f, "frame {i}: "),
+            (None, None) => Ok(()),
+        }
     }
 }

@@ -6,9 +6,9 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Tensor};
 
 use crate::error::{ModarError, Result};
+use crate::model::Batch;
 use crate::model::Wam;
-use crate::objective::Batch;
-use crate::sample::untokenize;
+use crate::sampling::untokenize;
 use crate::stream::{Modality, Stream};
 
 /// One stream's error.
@@ -103,7 +103,7 @@ fn check(s: Stream, pred: &Tensor, gt: &Tensor) -> Result<()> {
 mod tests {
     use super::*;
     use crate::Config;
-    use crate::synthetic;
+    use crate::data::synthetic;
     use candle_core::Device;
 
     #[test]

@@ -1,6 +1,8 @@
 //! Formulations are data: each decides the attention mask, how training timesteps are
 //! drawn, and the sampling plan — nothing else (docs/architecture.md, "Formulations are
-//! data"; the paper, section 4.1).
+//! data"). The paper defines ModAR in §3.2 ("Block-causal modality generation") and the
+//! comparison formulations (Unified, Disjoint, Independent-noise, Action-only) with its
+//! experiments (§4.1, Fig. 1).
 
 use serde::{Deserialize, Serialize};
 
@@ -110,7 +112,30 @@ impl Formulation {
     }
 
     /// May a token of segment `query` attend to a token of segment `key`?
-    /// `order` is the generation order, used for ModAR's block-causal rule.
+    /// `order` is the generation order, used for ModAR's block-causal rule (§3.2: the
+    /// prediction copy of m_k sees the observation and the context copies of m_1..m_{k-1},
+    /// the factorisation (1); actions see every context).
+    ///
+    /// ```
+    /// use modar_core::formulation::{Formulation, Role};
+    /// use modar_core::{Modality, Stream};
+    ///
+    /// let order = [Modality::Tracks, Modality::Dino, Modality::Depth, Modality::Rgb];
+    /// let predict = |m| Role::Prediction(Stream::Modality(m));
+    /// let f = Formulation::ModAr;
+    /// // Depth is predicted from tracks and DINO, never from RGB (later in the order).
+    /// assert!(f.visible(predict(Modality::Depth), Role::Context(Modality::Dino), &order));
+    /// assert!(!f.visible(predict(Modality::Depth), Role::Context(Modality::Rgb), &order));
+    /// // A prediction copy never sees its own clean context copy: no target leakage.
+    /// assert!(!f.visible(predict(Modality::Depth), Role::Context(Modality::Depth), &order));
+    /// // Actions, generated last, see every generated modality and the observation.
+    /// let act = Role::Prediction(Stream::Actions);
+    /// assert!(order.iter().all(|&m| f.visible(act, Role::Context(m), &order)));
+    /// assert!(f.visible(act, Role::Observation, &order));
+    /// // Unified denoises all streams together: predictions see each other.
+    /// assert!(Formulation::Unified.visible(act, predict(Modality::Rgb), &order));
+    /// assert!(!f.visible(act, predict(Modality::Rgb), &order));
+    /// ```
     pub fn visible(self, query: Role, key: Role, order: &[Modality]) -> bool {
         let rank = |m: Modality| order.iter().position(|&o| o == m).unwrap_or(usize::MAX);
         match (query, key) {

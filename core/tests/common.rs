@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};
-use modar_core::episode::{CameraInfo, Episode, EpisodeMeta, Frame};
+use modar_core::data::episode::{CameraInfo, Episode, EpisodeMeta, Frame};
 
 // Same allocator setup as the `modar` binary (see app/src/main.rs): without it candle's
 // per-op buffers page-fault and the CPU tests run several times slower.
@@ -71,7 +71,8 @@ pub fn write_folder(dir: &std::path::Path, cfg: &modar_core::config::ModelConfig
     for (i, &(n, labeled, task)) in spec.iter().enumerate() {
         let mut ep = episode(n, labeled, cfg);
         ep.meta.task = task.into();
-        let mut w = modar_core::episode::EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &ep.meta).unwrap();
+        let mut w =
+            modar_core::data::episode::EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &ep.meta).unwrap();
         for f in &ep.frames {
             w.write_frame(f).unwrap();
         }

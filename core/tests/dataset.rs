@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use common::{fast_alloc, write_folder};
 use modar_core::Config;
-use modar_core::dataset::{Dataset, Prefetcher};
+use modar_core::data::{Dataset, Prefetcher};
 
 fn folder(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("modar-dataset-{}-{name}", std::process::id()));

@@ -8,8 +8,10 @@ mod common;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use common::{fast_alloc, max_abs_diff, randomize};
-use modar_core::objective::{Batch, TrainingNoise, training_forward, training_loss};
-use modar_core::{Config, Formulation, Modality, Stream, Wam, synthetic};
+use modar_core::Batch;
+use modar_core::data::synthetic;
+use modar_core::train::objective::{TrainingNoise, training_forward, training_loss};
+use modar_core::{Config, Formulation, Modality, Stream, Wam};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -82,11 +84,7 @@ fn the_paper_preset_has_exactly_the_papers_parameters_part_by_part() {
     assert!(rel < 0.01, "{rel}");
 }
 
-fn perturb_targets_from(
-    batch: &modar_core::objective::Batch,
-    order: &[Modality],
-    k: usize,
-) -> modar_core::objective::Batch {
+fn perturb_targets_from(batch: &modar_core::Batch, order: &[Modality], k: usize) -> modar_core::Batch {
     let mut b = batch.clone();
     for m in &order[k..] {
         let t = &b.targets[m];

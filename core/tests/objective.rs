@@ -10,11 +10,12 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor};
 use common::{fast_alloc, max_abs_diff, randomize};
 use modar_core::config::LogitNormal;
-use modar_core::objective::{
+use modar_core::data::synthetic;
+use modar_core::sampling::{DenoiseObserver, DenoiseStep, SampleOptions, sample, untokenize};
+use modar_core::train::objective::{
     TrainingNoise, TrainingOutput, interpolate, loss_from_output, loss_weight, training_forward,
 };
-use modar_core::sample::{DenoiseObserver, DenoiseStep, SampleOptions, sample, untokenize};
-use modar_core::{Config, Formulation, Modality, Stream, Wam, synthetic};
+use modar_core::{Config, Formulation, Modality, Stream, Wam};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -254,7 +255,7 @@ fn hand_built(
     cfg: &Config,
     taus: &[f32],
     diff: impl Fn(Stream, usize) -> f32,
-) -> (modar_core::objective::Batch, TrainingNoise, TrainingOutput) {
+) -> (modar_core::Batch, TrainingNoise, TrainingOutput) {
     let dev = Device::Cpu;
     let b = taus.len();
     let batch = synthetic::batch(cfg, b, 1, &dev).unwrap();

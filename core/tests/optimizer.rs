@@ -10,9 +10,10 @@ use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
 use common::{fast_alloc, micro, randomize};
+use modar_core::Batch;
 use modar_core::Config;
-use modar_core::objective::{Batch, TrainingNoise, training_loss};
-use modar_core::synthetic;
+use modar_core::data::synthetic;
+use modar_core::train::objective::{TrainingNoise, training_loss};
 use modar_core::train::{Trainer, step_rng};
 
 const BETA1: f64 = 0.9;

@@ -7,8 +7,9 @@ use std::collections::BTreeMap;
 
 use candle_core::Device;
 use common::{fast_alloc, max_abs_diff, randomize};
-use modar_core::sample::{DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, sample};
-use modar_core::{Config, Formulation, Stream, Wam, synthetic};
+use modar_core::data::synthetic;
+use modar_core::sampling::{DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, sample};
+use modar_core::{Config, Formulation, Stream, Wam};
 
 /// (step, global step, tau, x_hat dims) of one event.
 type Event = (usize, usize, f64, Vec<usize>);
@@ -163,7 +164,7 @@ impl DenoiseObserver for AttentionRecorder {
     fn wants_attention(&self, _phase: usize, _step: usize, _steps: usize) -> bool {
         true
     }
-    fn on_attention(&mut self, a: &modar_core::sample::AttentionEvent) {
+    fn on_attention(&mut self, a: &modar_core::sampling::AttentionEvent) {
         self.events.push((a.phase, a.layer, a.weights.dims().to_vec(), a.keys.to_vec(), a.weights.clone()));
     }
 }
@@ -243,7 +244,7 @@ fn euler_on_a_constant_prediction_lands_on_it_exactly() {
             for s in cfg.streams() {
                 let c = &constant[s.name()];
                 let shape = (2, cfg.model.stream_tokens(s), cfg.model.token_dim(s));
-                let c = modar_core::sample::untokenize(
+                let c = modar_core::sampling::untokenize(
                     &m,
                     s,
                     &c.reshape((1, 1, shape.2)).unwrap().broadcast_as(shape).unwrap().contiguous().unwrap(),

@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use common::{fast_alloc, max_abs_diff, micro, write_folder};
 use modar_core::checkpoint::{Checkpoint, TensorSet, WeightSet};
-use modar_core::dataset::Dataset;
-use modar_core::sample::{NoObserver, SampleOptions, sample};
-use modar_core::stats::NormStats;
+use modar_core::data::Dataset;
+use modar_core::model::NormStats;
+use modar_core::sampling::{NoObserver, SampleOptions, sample};
 use modar_core::train::Trainer;
 use modar_core::{Config, ModarError, Stream};
 

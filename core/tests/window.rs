@@ -7,8 +7,8 @@ use std::path::Path;
 
 use candle_core::Device;
 use common::{episode, fast_alloc};
-use modar_core::objective::{TrainingNoise, training_loss};
-use modar_core::window::{collate, window};
+use modar_core::data::{collate, window};
+use modar_core::train::objective::{TrainingNoise, training_loss};
 use modar_core::{Config, Modality, Wam};
 use rand::SeedableRng;
 

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use modar_core::episode::CameraInfo;
+use modar_core::data::episode::CameraInfo;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 

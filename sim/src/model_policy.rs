@@ -6,9 +6,9 @@ use std::path::Path;
 use candle_core::Device;
 use modar_core::Wam;
 use modar_core::checkpoint::{Checkpoint, WeightSet};
-use modar_core::sample::{NoObserver, SampleOptions, sample};
+use modar_core::data::live_observation;
+use modar_core::sampling::{NoObserver, SampleOptions, sample};
 use modar_core::stream::Stream;
-use modar_core::window::live_observation;
 
 use crate::env::Action;
 use crate::error::{Result, SimError};

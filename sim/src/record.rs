@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use modar_core::episode::{
+use modar_core::data::episode::{
     EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame, TOPIC_ACTION, TOPIC_DEPTH, TOPIC_PROPRIO,
 };
 

@@ -3,7 +3,7 @@
 
 use std::fmt::Write as _;
 
-use modar_core::episode::CameraInfo;
+use modar_core::data::episode::CameraInfo;
 
 use crate::math::{V3, cross, normalize, sub};
 use crate::robot::RobotDescription;

@@ -3,7 +3,7 @@
 //! body and re-projected at t + offset; visible when in the image and not occluded in the
 //! depth rendered then.
 
-use modar_core::episode::CameraInfo;
+use modar_core::data::episode::CameraInfo;
 
 use crate::math::{M3, V3, add, mat_t_vec, mat_vec, sub};
 

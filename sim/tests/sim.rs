@@ -6,8 +6,8 @@
 use std::path::Path;
 
 use modar_core::Config;
-use modar_core::episode::read_episode;
-use modar_core::window::window;
+use modar_core::data::episode::read_episode;
+use modar_core::data::window;
 use modar_sim::record::{RecordOptions, record_episode};
 use modar_sim::robot::{RobotDescription, default_urdf};
 use modar_sim::rollout::{ExpertPolicy, Policy, PolicyInput, rollout};

@@ -101,7 +101,7 @@ fn sample_runs_every_phase_of_the_plan() {
 
 #[test]
 fn data_inspect_summarises_episodes_and_names_bad_files() {
-    use modar_core::episode::{EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
+    use modar_core::data::episode::{EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
     let dir = std::env::temp_dir().join(format!("modar-data-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     for (i, labeled) in [true, false, true].into_iter().enumerate() {

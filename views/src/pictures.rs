@@ -5,10 +5,10 @@
 use std::collections::BTreeMap;
 
 use candle_core::Tensor;
+use modar_core::Batch;
 use modar_core::Wam;
 use modar_core::eval::stream_errors;
 use modar_core::formulation::Role;
-use modar_core::objective::Batch;
 use modar_core::stream::{Modality, Stream};
 
 use crate::error::{Result, ViewError};

@@ -12,9 +12,9 @@
 use std::collections::BTreeMap;
 
 use candle_core::Tensor;
+use modar_core::Batch;
 use modar_core::Wam;
-use modar_core::objective::Batch;
-use modar_core::sample::{AttentionEvent, DenoiseObserver, DenoiseStep};
+use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep};
 use modar_core::stream::{Modality, Stream};
 use rerun::RecordingStream;
 

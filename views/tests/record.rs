@@ -7,14 +7,15 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::Device;
+use modar_core::data::synthetic;
 use modar_core::eval::stream_errors;
-use modar_core::sample::{SampleOptions, sample};
-use modar_core::{Config, Modality, ModarError, Stream, Wam, synthetic};
+use modar_core::sampling::{SampleOptions, sample};
+use modar_core::{Config, Modality, ModarError, Stream, Wam};
 use modar_views::pictures::Painter;
 use modar_views::record::{RunControl, StepRecorder, Visual};
 use modar_views::rerun_log::AttentionSteps;
 
-fn setup() -> (Wam, modar_core::objective::Batch) {
+fn setup() -> (Wam, modar_core::Batch) {
     let cfg = Config::tiny();
     let model = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
     // Off the zero-initialised output layers, so x_hat depends on x_tau and tau.

@@ -251,7 +251,7 @@ fn save_rrd_hands_the_shown_run_to_a_rerun_file() {
 #[test]
 fn without_a_checkpoint_a_random_tiny_model_shows_dino_and_actionless_episodes() {
     let dir = scratch("dino").join("episodes");
-    crate::cli::data_synth(&dir, 2, 20, "tiny", true).unwrap();
+    crate::session::synthetic::write_episodes(&dir, 2, 20, "tiny", true).unwrap();
     let startup = Startup {
         episodes: Some(dir),
         recent_file: Some(scratch("dino-recent").join("recent.json")),

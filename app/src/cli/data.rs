@@ -1,0 +1,175 @@
+//! `modar data`: summarise, generate, benchmark and compute statistics of episode files.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use modar_core::Config;
+
+use crate::session::synthetic::write_episodes;
+
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// Summarise an episode file or a folder of them: tasks, episodes, frames, channels,
+    /// labeled vs actionless. Every file is fully read and validated.
+    Inspect {
+        /// An `.mcap` episode or a folder holding them.
+        path: PathBuf,
+    },
+    /// Write generated episodes (noise images, smooth joint trajectories) in the episode
+    /// format: for exercising pipelines and benchmarks before real recordings exist.
+    Synth {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        /// Image size and grids follow this preset's model (tracks for its grid).
+        #[arg(long, default_value = "paper")]
+        preset: String,
+        /// Every other episode actionless (no proprio, no actions).
+        #[arg(long)]
+        mixed: bool,
+    },
+    /// Data-loading throughput: windows/s through the prefetching dataset.
+    Bench {
+        path: PathBuf,
+        #[arg(long, default_value = "tiny", conflicts_with = "config")]
+        preset: String,
+        /// A TOML config (e.g. configs/tiny-sim.toml for simulator episodes, which have no
+        /// DINO features) instead of a preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: u64,
+    },
+    /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
+    /// episodes and write them as JSON.
+    Stats {
+        /// A folder of `.mcap` episodes (or one file).
+        path: PathBuf,
+        /// Output file (default: PATH/stats.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+pub fn run(cmd: DataCommand) -> Result<()> {
+    match cmd {
+        DataCommand::Inspect { path } => data_inspect(&path),
+        DataCommand::Stats { path, out } => data_stats(&path, out),
+        DataCommand::Synth { out, episodes, frames, preset, mixed } => {
+            let (h, w) = write_episodes(&out, episodes, frames, &preset, mixed)?;
+            println!("wrote {episodes} episodes of {frames} frames ({h}x{w}) to {}", out.display());
+            Ok(())
+        }
+        DataCommand::Bench { path, preset, config, batch, steps } => {
+            let cfg = match &config {
+                Some(file) => Config::from_toml_file(file)?,
+                None => Config::preset(&preset)?,
+            };
+            data_bench(&path, &cfg, batch, steps)
+        }
+    }
+}
+
+/// `.mcap` files under `path` (or `path` itself), sorted.
+fn episode_files(path: &std::path::Path) -> Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let entries =
+        std::fs::read_dir(path).with_context(|| format!("{}: not a file or readable folder", path.display()))?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let p = entry.with_context(|| format!("reading {}", path.display()))?.path();
+        if p.extension().is_some_and(|e| e == "mcap") {
+            files.push(p);
+        }
+    }
+    files.sort();
+    anyhow::ensure!(!files.is_empty(), "{}: no .mcap episode files", path.display());
+    Ok(files)
+}
+
+fn data_inspect(path: &std::path::Path) -> Result<()> {
+    let files = episode_files(path)?;
+    let mut tasks: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
+    let (mut labeled, mut actionless, mut frames) = (0, 0, 0);
+    for file in &files {
+        let ep = modar_core::data::episode::read_episode(file)?;
+        let m = &ep.meta;
+        let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        println!(
+            "{name}: task {}, {}, {} frames at {} Hz, channels: {}",
+            m.task,
+            if m.labeled { "labeled" } else { "actionless" },
+            ep.frames.len(),
+            m.control_rate_hz,
+            m.topics().join(" ")
+        );
+        let t = tasks.entry(m.task.clone()).or_default();
+        t.0 += 1;
+        t.1 += ep.frames.len();
+        frames += ep.frames.len();
+        if m.labeled {
+            labeled += 1;
+        } else {
+            actionless += 1;
+        }
+    }
+    println!("tasks:");
+    for (task, (episodes, n)) in &tasks {
+        println!("  {task:<24} {episodes:>5} episodes {n:>8} frames");
+    }
+    println!("episodes: {} ({labeled} labeled, {actionless} actionless), frames: {frames}", files.len());
+    Ok(())
+}
+
+fn data_stats(path: &std::path::Path, out: Option<PathBuf>) -> Result<()> {
+    let files = episode_files(path)?;
+    let stats = modar_core::model::NormStats::compute(&files)?;
+    let out =
+        out.unwrap_or_else(|| if path.is_dir() { path.join("stats.json") } else { path.with_extension("stats.json") });
+    stats.save(&out)?;
+    let dims = |m: &Option<modar_core::model::Moments>| {
+        m.as_ref().map_or("absent".to_string(), |m| format!("{} dims", m.mean.len()))
+    };
+    println!(
+        "{} episodes, {} frames: actions {}, proprio {}, depth {}, dino {}",
+        stats.episodes,
+        stats.frames,
+        dims(&stats.actions),
+        dims(&stats.proprio),
+        dims(&stats.depth),
+        dims(&stats.dino)
+    );
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+fn data_bench(path: &std::path::Path, cfg: &Config, batch: usize, steps: u64) -> Result<()> {
+    anyhow::ensure!(batch > 0 && steps > 0, "--batch and --steps must be at least 1");
+    let cfg = cfg.model.clone();
+    let t0 = Instant::now();
+    let ds = std::sync::Arc::new(modar_core::data::Dataset::open(path, &cfg)?);
+    let open_secs = t0.elapsed().as_secs_f64();
+    let (lab, act) = ds.pool_sizes();
+    let pre = modar_core::data::Prefetcher::spawn(ds.clone(), batch, 0, 0, 2);
+    let t = Instant::now();
+    for _ in 0..steps {
+        pre.next_batch()?;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "{} episodes indexed in {open_secs:.3} s ({lab} labeled + {act} actionless windows); {steps} batches of {batch}: {:.1} windows/s",
+        ds.episodes().len(),
+        (steps as f64 * batch as f64) / secs
+    );
+    Ok(())
+}

@@ -1,0 +1,261 @@
+//! `modar inspect` and `modar compare`: one observation through the sampler with every
+//! denoising step streamed to Rerun (a `.rrd` file, a spawned viewer, or a running one).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use clap::Args;
+use modar_core::data::episode_batch;
+use modar_core::eval::metric;
+use modar_core::sampling::{NoObserver, SampleOptions, sample};
+use modar_core::{Formulation, Stream};
+use modar_views::rerun_log::{AttentionSteps, blueprint};
+
+use super::ModelArgs;
+use crate::session::rerun::{finish, inspection, log_inference, recording, robot};
+use crate::session::{ModelSpec, ObservationSpec, Sink, load_model};
+
+/// Where the log goes.
+#[derive(Debug, Args)]
+pub struct SinkArgs {
+    /// Write a .rrd file (headless: no display or viewer needed).
+    #[arg(long)]
+    save: Option<PathBuf>,
+    /// Start a Rerun viewer (`pip install rerun-sdk==0.36.3`) and stream to it.
+    #[arg(long)]
+    spawn: bool,
+    /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long)]
+    connect: Option<String>,
+}
+
+/// What to sample and how.
+#[derive(Debug, Args)]
+pub struct ObservationArgs {
+    /// An episode file (`.mcap`) giving the observation and ground truth.
+    #[arg(long)]
+    episode: PathBuf,
+    /// Frame of the episode.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+    /// Skip x_tau images (halves the file).
+    #[arg(long)]
+    no_x_tau: bool,
+    /// Denoising steps whose attention weights are logged.
+    #[arg(long, value_enum, default_value = "last")]
+    attention: AttentionSteps,
+    /// The robot drawn in 3D (default: assets/urdf/bimanual.urdf).
+    #[arg(long)]
+    urdf: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    obs: ObservationArgs,
+    /// Euler steps per stream (default: the config's).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed of the initial noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also time plain sampling (no observer) to report the logging overhead.
+    #[arg(long)]
+    time_baseline: bool,
+    #[command(flatten)]
+    sink: SinkArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// Checkpoints to compare (one run each); none: --preset/--config with random init.
+    #[arg(long = "checkpoint")]
+    checkpoints: Vec<PathBuf>,
+    /// Built-in preset for runs without checkpoints.
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    /// Comma-separated Euler steps per stream, one run each (e.g. 4,8,16).
+    #[arg(long)]
+    steps: Option<String>,
+    /// Comma-separated sampling seeds, one run each.
+    #[arg(long)]
+    seeds: Option<String>,
+    /// Comma-separated formulations, one run each (weights must fit).
+    #[arg(long)]
+    formulations: Option<String>,
+    #[command(flatten)]
+    obs: ObservationArgs,
+    #[command(flatten)]
+    sink: SinkArgs,
+}
+
+impl SinkArgs {
+    /// The service layer's sink; at least one destination must be given.
+    fn sink(&self) -> Result<Sink> {
+        if self.save.is_none() && !self.spawn && self.connect.is_none() {
+            bail!("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL");
+        }
+        Ok(Sink { save: self.save.clone(), spawn: self.spawn, connect: self.connect.clone() })
+    }
+}
+
+impl ObservationArgs {
+    fn spec(&self) -> ObservationSpec {
+        ObservationSpec {
+            episode: self.episode.clone(),
+            frame: self.frame,
+            x_tau: !self.no_x_tau,
+            attention: self.attention,
+            urdf: self.urdf.clone(),
+        }
+    }
+}
+
+/// Closes the recording and says where the file went.
+fn close(rec: rerun::RecordingStream, sink: &Sink) -> Result<()> {
+    if let (Some(size), Some(path)) = (finish(rec, sink)?, &sink.save) {
+        println!(
+            "wrote {} ({:.1} MB); open it with `rerun {}` (pip install rerun-sdk==0.36.3)",
+            path.display(),
+            size as f64 / 1e6,
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+pub fn inspect(args: &InspectArgs) -> Result<()> {
+    let (model, tasks) = load_model(&args.model.spec()?)?;
+    let obs = args.obs.spec();
+    let robot = robot(obs.urdf.as_deref())?;
+    let cfg = model.config().clone();
+    let sink = args.sink.sink()?;
+    let rec = inspection(&sink, &model)?;
+    // With --time-baseline: a warm-up inference, then plain sampling timed, then the
+    // logged one, so both see the same warm caches.
+    let baseline = if args.time_baseline {
+        let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, &tasks, &Device::Cpu)?;
+        let mut opts = SampleOptions::from_config(&model, args.seed);
+        if let Some(s) = args.steps {
+            opts.steps_per_stream = s;
+        }
+        sample(&model, &batch.obs, opts, &mut NoObserver)?;
+        let t = Instant::now();
+        sample(&model, &batch.obs, opts, &mut NoObserver)?;
+        Some(t.elapsed().as_secs_f64())
+    } else {
+        None
+    };
+    let logged = log_inference(&rec, "", &model, &tasks, &obs, args.steps, args.seed, &robot)?;
+    let (errors, secs) = (logged.errors, logged.secs);
+    println!(
+        "{} preset, {} formulation; {} frame {}; sampling with logging {secs:.3} s",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        args.obs.episode.display(),
+        args.obs.frame
+    );
+    if let Some(plain) = baseline {
+        println!("plain sampling {plain:.3} s: logging adds {:.0} %", 100.0 * (secs - plain) / plain);
+    }
+    println!("error against ground truth:");
+    for (s, e) in &errors {
+        println!("  {:<8} {e:>10.4}  {}", s.name(), metric(*s));
+    }
+    close(rec, &sink)
+}
+
+fn list<T: std::str::FromStr>(text: &Option<String>, flag: &str) -> Result<Vec<Option<T>>>
+where
+    T::Err: std::fmt::Display,
+{
+    match text {
+        None => Ok(vec![None]),
+        Some(t) => t
+            .split(',')
+            .map(|v| v.trim().parse::<T>().map(Some).map_err(|e| anyhow::anyhow!("{flag}: `{v}`: {e}")))
+            .collect(),
+    }
+}
+
+pub fn compare(args: &CompareArgs) -> Result<()> {
+    let obs = args.obs.spec();
+    let robot = robot(obs.urdf.as_deref())?;
+    let steps: Vec<Option<usize>> = list(&args.steps, "--steps")?;
+    let seeds: Vec<Option<u64>> = list(&args.seeds, "--seeds")?;
+    let formulations: Vec<Option<Formulation>> = match &args.formulations {
+        None => vec![None],
+        Some(t) => t.split(',').map(|f| Formulation::parse(f.trim()).map(Some)).collect::<modar_core::Result<_>>()?,
+    };
+    let sources: Vec<Option<PathBuf>> =
+        if args.checkpoints.is_empty() { vec![None] } else { args.checkpoints.iter().cloned().map(Some).collect() };
+    let mut runs = Vec::new();
+    for src in &sources {
+        for f in &formulations {
+            for s in &steps {
+                for seed in &seeds {
+                    runs.push((src.clone(), *f, *s, seed.unwrap_or(0)));
+                }
+            }
+        }
+    }
+    anyhow::ensure!(
+        runs.len() >= 2,
+        "nothing to compare: give two or more --checkpoint, or lists in --steps/--seeds/--formulations"
+    );
+    let sink = args.sink.sink()?;
+    let rec = recording(&sink, "modar_compare")?;
+    let mut rows = Vec::new();
+    let mut roots = Vec::new();
+    let mut shape = None;
+    for (i, (src, f, steps, seed)) in runs.iter().enumerate() {
+        let (model, tasks) = load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f))?;
+        let cfg = model.config();
+        shape.get_or_insert((cfg.modalities(), cfg.model.future_times.clone()));
+        let mut label = match src {
+            Some(p) => p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+            None => cfg.preset.clone(),
+        };
+        label.push_str(&format!(
+            " {} steps={} seed={seed}",
+            cfg.objective.formulation.name(),
+            steps.unwrap_or(cfg.sampling.steps_per_stream)
+        ));
+        let root = format!("run_{i}");
+        let logged = log_inference(&rec, &root, &model, &tasks, &obs, *steps, *seed, &robot)?;
+        rows.push((root.clone(), label, logged.errors, logged.secs));
+        roots.push(root);
+    }
+    if let Some((modalities, futures)) = shape {
+        blueprint(&roots, &modalities, &futures)
+            .send(&rec, rerun::blueprint::BlueprintActivation::default())
+            .context("sending the blueprint")?;
+    }
+    let mut streams: Vec<Stream> = rows.iter().flat_map(|r| r.2.keys().copied()).collect();
+    streams.sort();
+    streams.dedup();
+    print!("{:<7} {:<44}", "root", "run");
+    for s in &streams {
+        print!(" {:>9}", s.name());
+    }
+    println!(" {:>8}", "secs");
+    for (root, label, errors, secs) in &rows {
+        print!("{root:<7} {label:<44}");
+        for s in &streams {
+            match errors.get(s) {
+                Some(e) => print!(" {e:>9.4}"),
+                None => print!(" {:>9}", "-"),
+            }
+        }
+        println!(" {secs:>8.2}");
+    }
+    println!(
+        "errors: {}",
+        streams.iter().map(|s| format!("{} = {}", s.name(), metric(*s))).collect::<Vec<_>>().join("; ")
+    );
+    close(rec, &sink)
+}

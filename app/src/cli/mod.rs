@@ -1,0 +1,126 @@
+//! The `modar` command line: one module per command. Each converts its clap arguments
+//! into the service layer's plain types ([`crate::session`]) and prints the result.
+
+mod bench;
+mod data;
+mod export;
+mod gui;
+mod info;
+mod inspect;
+mod loss;
+mod sample;
+mod sim;
+mod train;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use modar_core::{Formulation, Modality};
+
+use crate::session::ModelSpec;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "modar",
+    version,
+    about = "ModAR Workbench: train, sample and inspect modality-autoregressive world-action models"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print a model's streams, token counts and parameter count.
+    Info(ModelArgs),
+    /// Run the training objective on a generated batch: per-stream losses and timings;
+    /// with --train-steps, AdamW steps on that fixed batch (the loss must fall).
+    Loss(loss::LossArgs),
+    /// One inference (a checkpoint's EMA weights, or random init for a preset) on an
+    /// episode frame or a generated observation: each stream's wall time and evaluations.
+    Sample(sample::SampleArgs),
+    /// Inference latency: median over repetitions (after one warm-up) with and without
+    /// the KV cache, on a generated observation at batch 1.
+    Bench(bench::BenchArgs),
+    /// Stream one inference on an episode frame to Rerun: every denoising step of every
+    /// stream, attention, errors against ground truth, the action chunk on the robot.
+    Inspect(inspect::InspectArgs),
+    /// The same observation through several checkpoints or settings, side by side in
+    /// Rerun, with a table of per-stream errors.
+    Compare(inspect::CompareArgs),
+    /// The workbench window: pick checkpoints and an episode frame, run an inference
+    /// off the UI thread, step through every stream's denoising with ground truth,
+    /// tracks, attention and the action chunk; compare runs; hand a run to Rerun.
+    Gui(gui::GuiArgs),
+    /// Train a model on a folder of episodes with the paper's recipe (the config's
+    /// [train] table): checkpoints, JSONL metrics, validation, exact --resume.
+    Train(train::TrainArgs),
+    /// Write an inference-only copy of a training checkpoint (EMA weights, config,
+    /// statistics and tasks; no optimizer state): a quarter of the size, for shipping.
+    Export {
+        /// A checkpoint from `modar train`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
+    /// Demonstration episodes (MCAP files, see docs/data-format.md).
+    #[command(subcommand)]
+    Data(data::DataCommand),
+}
+
+/// Which model: a checkpoint, a preset or a TOML config, optionally overriding
+/// formulation and modalities.
+#[derive(Debug, Args)]
+pub struct ModelArgs {
+    /// A checkpoint from `modar train` (its config, EMA weights and statistics).
+    #[arg(long, conflicts_with_all = ["preset", "config"])]
+    pub checkpoint: Option<PathBuf>,
+    /// Built-in preset (random-init weights): paper or tiny.
+    #[arg(long, default_value = "paper", conflicts_with = "config")]
+    pub preset: String,
+    /// A TOML config file (keys not given take the file's `preset`, default paper).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Predicted modalities in generation order, e.g. tracks,dino,depth.
+    #[arg(long)]
+    pub modalities: Option<String>,
+    /// modar, unified, independent-noise, disjoint or action-only.
+    #[arg(long)]
+    pub formulation: Option<String>,
+}
+
+impl ModelArgs {
+    /// The service layer's model spec: the lists parsed, nothing loaded yet.
+    pub fn spec(&self) -> Result<ModelSpec> {
+        let modalities = self.modalities.as_deref().map(Modality::parse_list).transpose()?;
+        let formulation = self.formulation.as_deref().map(Formulation::parse).transpose()?;
+        let mut spec = ModelSpec::new(self.checkpoint.clone(), &self.preset)
+            .with_modalities(modalities)
+            .with_formulation(formulation);
+        spec.config = self.config.clone();
+        Ok(spec)
+    }
+}
+
+pub fn run() -> Result<()> {
+    match Cli::parse().command {
+        Command::Info(args) => info::run(&args),
+        Command::Loss(args) => loss::run(&args),
+        Command::Sample(args) => sample::run(&args),
+        Command::Bench(args) => bench::run(&args),
+        Command::Train(args) => train::train(&args),
+        Command::Inspect(args) => inspect::inspect(&args),
+        Command::Compare(args) => inspect::compare(&args),
+        Command::Gui(args) => gui::run(&args),
+        Command::Sim(cmd) => sim::run(cmd),
+        Command::Export { checkpoint, out } => export::run(&checkpoint, &out),
+        Command::Data(cmd) => data::run(cmd),
+    }
+}

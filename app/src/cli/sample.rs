@@ -1,0 +1,123 @@
+//! `modar sample`: one inference on an episode frame or a generated observation, each
+//! sampling phase's wall time, and the errors against ground truth beside the data-mean
+//! predictor's.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::Args;
+use modar_core::Stream;
+use modar_core::data::synthetic;
+
+use super::ModelArgs;
+use crate::session::load_model;
+
+#[derive(Debug, Args)]
+pub struct SampleArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Euler steps per stream (default: the config's, 8).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed of the initial noise (weights and observation use seed 0).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Observations sampled together (generated observations only).
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Sample for a frame of this episode (`.mcap`) instead of a generated observation,
+    /// and report each stream's error against its ground truth.
+    #[arg(long)]
+    episode: Option<PathBuf>,
+    /// Frame of --episode.
+    #[arg(long, default_value_t = 0, requires = "episode")]
+    frame: usize,
+    /// Recompute the observation and finished streams at every step instead of caching
+    /// their keys and values (same result, slower; for checking and benchmarking).
+    #[arg(long)]
+    no_kv_cache: bool,
+}
+
+/// Wall time per sampling phase (streams denoised together share their phase's time).
+struct PhaseTimer {
+    last: Instant,
+    /// phase -> (streams, seconds, steps)
+    phases: std::collections::BTreeMap<usize, (Vec<Stream>, f64, usize)>,
+}
+
+impl modar_core::sampling::DenoiseObserver for PhaseTimer {
+    fn on_step(&mut self, step: &modar_core::sampling::DenoiseStep) {
+        let now = Instant::now();
+        let e = self.phases.entry(step.phase).or_insert((Vec::new(), 0.0, 0));
+        if !e.0.contains(&step.stream) {
+            e.0.push(step.stream);
+        }
+        if e.0[0] == step.stream {
+            e.2 += 1;
+        }
+        e.1 += (now - self.last).as_secs_f64();
+        self.last = now;
+    }
+}
+
+pub fn run(args: &SampleArgs) -> Result<()> {
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    let (model, tasks) = load_model(&args.model.spec()?)?;
+    let cfg = model.config().clone();
+    let dev = Device::Cpu;
+    let batch = match &args.episode {
+        Some(path) => {
+            anyhow::ensure!(args.batch == 1, "--batch applies to generated observations, not --episode");
+            modar_core::data::episode_batch(path, args.frame, &cfg.model, &tasks, &dev)?
+        }
+        None => synthetic::batch(&cfg, args.batch, 1, &dev)?,
+    };
+    let obs = batch.obs.clone();
+    let mut opts = modar_core::sampling::SampleOptions::from_config(&model, args.seed);
+    if let Some(steps) = args.steps {
+        opts.steps_per_stream = steps;
+    }
+    opts.kv_cache = !args.no_kv_cache;
+    let mut timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
+    let t = Instant::now();
+    let out = modar_core::sampling::sample(&model, &obs, opts, &mut timer)?;
+    let total = t.elapsed().as_secs_f64();
+    println!(
+        "{} preset, {} formulation, batch {}, {} steps per stream, KV cache {}",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        args.batch,
+        opts.steps_per_stream,
+        if opts.kv_cache { "on" } else { "off" }
+    );
+    for (streams, secs, steps) in timer.phases.values() {
+        let names: Vec<&str> = streams.iter().map(|s| s.name()).collect();
+        println!("  {:<36} {:>3} steps  {:>8.3} s", names.join(" + "), steps, secs);
+    }
+    println!("network evaluations: {}", out.evaluations);
+    println!("total: {total:.3} s");
+    if args.episode.is_some() {
+        // Beside each error, that of predicting the training data's mean (with the
+        // checkpoint's statistics): the baseline a trained model must beat.
+        let baseline = match model.normalizer().stats() {
+            Some(_) => {
+                let mean = modar_core::eval::data_mean_prediction(&model, batch.batch_size()?)?;
+                Some(modar_core::eval::stream_errors(&mean, &batch)?)
+            }
+            None => None,
+        };
+        match baseline {
+            Some(_) => println!("error against the episode's ground truth (model, data-mean predictor):"),
+            None => println!("error against the episode's ground truth:"),
+        }
+        for (s, e) in modar_core::eval::stream_errors(&out.streams, &batch)? {
+            match baseline.as_ref().and_then(|b| b.get(&s)) {
+                Some(mean) => println!("  {:<8} {:>10.4} {:>10.4}  {}", s.name(), e.value, mean.value, e.metric),
+                None => println!("  {:<8} {:>10.4}  {}", s.name(), e.value, e.metric),
+            }
+        }
+    }
+    Ok(())
+}

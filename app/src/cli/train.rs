@@ -1,0 +1,338 @@
+//! `modar train`: the training loop around `modar_core::train::Trainer` — data, progress,
+//! JSONL metrics, validation, checkpoints and resume.
+
+use std::fs::OpenOptions;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use modar_core::Batch;
+use modar_core::checkpoint::{Checkpoint, write_atomic};
+use modar_core::data::{Dataset, Prefetcher, index_dir, task_names};
+use modar_core::model::NormStats;
+use modar_core::train::{RunDir, StepReport, Trainer, evaluate, split_validation};
+use modar_core::{Config, Formulation, Modality, ModarError, Stream};
+use serde_json::json;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Built-in preset to start from: paper or tiny.
+    #[arg(long, conflicts_with = "config")]
+    preset: Option<String>,
+    /// A TOML config file (its [train] table holds the recipe).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// modar, unified, independent-noise, disjoint or action-only.
+    #[arg(long)]
+    formulation: Option<String>,
+    /// Predicted modalities in generation order, e.g. tracks,dino,depth.
+    #[arg(long)]
+    modalities: Option<String>,
+    /// A folder of `.mcap` episodes.
+    #[arg(long)]
+    data: PathBuf,
+    /// Run folder: checkpoints/, metrics.jsonl, config.toml, stats.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Train until this many optimizer steps in total (a resumed run continues to it).
+    #[arg(long)]
+    steps: u64,
+    /// Continue from the newest checkpoint in --out (its config, unless --config is given).
+    #[arg(long, conflicts_with_all = ["preset", "seed", "formulation", "modalities"])]
+    resume: bool,
+    /// Samples per step (overrides train.batch_size).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Peak learning rate (overrides train.lr).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of weights, data order and noise (overrides train.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Context-noise beta: context copies at tau ~ U(1 - beta, 1) (overrides the config).
+    #[arg(long)]
+    context_noise_beta: Option<f64>,
+    /// Checkpoint every N steps (overrides train.checkpoint_every_steps).
+    #[arg(long)]
+    checkpoint_every_steps: Option<u64>,
+    /// Checkpoint every M minutes of wall time (overrides train.checkpoint_every_secs).
+    #[arg(long)]
+    checkpoint_every_mins: Option<f64>,
+    /// Validate every N steps (overrides train.val_every_steps; 0 = at checkpoints only).
+    #[arg(long)]
+    val_every_steps: Option<u64>,
+}
+
+fn base_config(args: &TrainArgs) -> Result<Option<Config>> {
+    let mut cfg = match (&args.config, &args.preset) {
+        (Some(path), _) => Config::from_toml_file(path)?,
+        (None, Some(p)) => Config::preset(p)?,
+        (None, None) => return Ok(None),
+    };
+    if let Some(list) = &args.modalities {
+        cfg = cfg.with_modalities(Modality::parse_list(list)?).context("--modalities")?;
+    }
+    if let Some(f) = &args.formulation {
+        cfg.objective.formulation = Formulation::parse(f)?;
+    }
+    Ok(Some(cfg))
+}
+
+fn apply_overrides(cfg: &mut Config, args: &TrainArgs) -> Result<()> {
+    let t = &mut cfg.train;
+    if let Some(b) = args.batch {
+        t.batch_size = b;
+    }
+    if let Some(lr) = args.lr {
+        t.lr = lr;
+    }
+    if let Some(s) = args.seed {
+        t.seed = s;
+    }
+    if let Some(n) = args.checkpoint_every_steps {
+        t.checkpoint_every_steps = n;
+    }
+    if let Some(m) = args.checkpoint_every_mins {
+        t.checkpoint_every_secs = m * 60.0;
+    }
+    if let Some(n) = args.val_every_steps {
+        t.val_every_steps = n;
+    }
+    if let Some(b) = args.context_noise_beta {
+        cfg.objective.context_noise_beta = b;
+    }
+    cfg.validate().context("the training config (after command-line overrides)")?;
+    Ok(())
+}
+
+/// Appends one JSON object per line, flushed at once (a killed run keeps every line).
+struct Metrics {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl Metrics {
+    /// Opens `path` for appending, first dropping lines of steps after `keep_until` (the
+    /// steps a resumed run repeats).
+    fn open(path: &Path, keep_until: u64) -> Result<Self> {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            let kept: Vec<&str> = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                        .is_some_and(|s| s <= keep_until)
+                })
+                .collect();
+            let mut body = kept.join("\n");
+            if !body.is_empty() {
+                body.push('\n');
+            }
+            write_atomic(path, body.as_bytes())?;
+        }
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        Ok(Self { file, path: path.to_path_buf() })
+    }
+
+    fn write(&mut self, value: serde_json::Value) -> Result<()> {
+        writeln!(self.file, "{value}").with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+fn streams_json(per_stream: &std::collections::BTreeMap<Stream, f32>) -> serde_json::Value {
+    per_stream.iter().map(|(s, v)| (s.name().to_string(), json!(v))).collect::<serde_json::Map<_, _>>().into()
+}
+
+fn streams_text(per_stream: &std::collections::BTreeMap<Stream, f32>) -> String {
+    per_stream.iter().map(|(s, v)| format!("{s} {v:.3}")).collect::<Vec<_>>().join(" ")
+}
+
+/// Everything a run needs besides the trainer.
+struct Run {
+    dir: RunDir,
+    train: Arc<Dataset>,
+    val: Vec<Batch>,
+}
+
+fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<(Arc<Dataset>, Vec<Batch>, usize)> {
+    let entries = index_dir(data)?;
+    let (train, val) = split_validation(entries, cfg.train.val_fraction);
+    anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
+    let n_val = val.len();
+    let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
+    let mut batches = Vec::new();
+    if n_val > 0 {
+        let val = Dataset::from_entries(val, tasks.to_vec(), &cfg.model)?;
+        for k in 0..cfg.train.val_batches as u64 {
+            batches.push(val.batch(cfg.train.batch_size, cfg.train.seed ^ 0x7661_6c69_6400, k, &Device::Cpu)?);
+        }
+    }
+    Ok((train, batches, n_val))
+}
+
+pub fn train(args: &TrainArgs) -> Result<()> {
+    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    let dev = Device::Cpu;
+    let dir = RunDir::new(&args.out);
+    std::fs::create_dir_all(dir.checkpoints()).with_context(|| format!("creating {}", dir.checkpoints().display()))?;
+    let partials = dir.remove_partials()?;
+    if partials > 0 {
+        eprintln!("removed {partials} partial checkpoint file(s) left by an interrupted run");
+    }
+    let latest = dir.latest()?;
+    let mut trainer = if args.resume {
+        let path = latest.with_context(|| format!("--resume: {} holds no checkpoint", dir.checkpoints().display()))?;
+        let ckpt = Checkpoint::load(&path)?;
+        let mut cfg = base_config(args)?.unwrap_or_else(|| ckpt.config.clone());
+        apply_overrides(&mut cfg, args)?;
+        let trainer = Trainer::resume(&ckpt, Some(&cfg), &path, &dev)?;
+        eprintln!("resuming {} at step {}", path.display(), trainer.state().step);
+        trainer
+    } else {
+        if let Some(p) = latest {
+            bail!(
+                "{} already holds a run (newest checkpoint {}); pass --resume to continue it or choose another --out",
+                args.out.display(),
+                p.display()
+            );
+        }
+        let mut cfg = base_config(args)?.context("give --preset or --config (or --resume)")?;
+        apply_overrides(&mut cfg, args)?;
+        let entries = index_dir(&args.data)?;
+        let tasks = task_names(&entries);
+        let (train_entries, _) = split_validation(entries, cfg.train.val_fraction);
+        let files: Vec<PathBuf> = train_entries.iter().map(|e| e.path.clone()).collect();
+        let stats = NormStats::compute(&files)?;
+        stats.save(&args.out.join("stats.json"))?;
+        write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
+        Trainer::new(&cfg, Some(stats), tasks, &dev)?
+    };
+    if trainer.state().step >= args.steps {
+        println!("already at step {} (--steps {}); nothing to do", trainer.state().step, args.steps);
+        return Ok(());
+    }
+    let cfg = trainer.config().clone();
+    let (train_ds, val, n_val) = open_data(&args.data, &cfg, trainer.tasks())?;
+    let (lab, act) = train_ds.pool_sizes();
+    println!(
+        "{} preset, {} formulation, {} parameters; {} training episodes ({lab} labeled + {act} actionless windows), {n_val} validation episodes; batch {}",
+        cfg.preset,
+        cfg.objective.formulation.name(),
+        trainer.model().params().count(),
+        train_ds.episodes().len(),
+        cfg.train.batch_size,
+    );
+    let run = Run { dir, train: train_ds, val };
+    run_loop(&mut trainer, &run, args.steps)
+}
+
+fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
+    let t = trainer.config().train.clone();
+    let mut metrics = Metrics::open(&run.dir.metrics(), trainer.state().step)?;
+    let prefetch = Prefetcher::spawn(run.train.clone(), t.batch_size, t.seed, trainer.state().step, 2);
+    let interactive = std::io::stderr().is_terminal();
+    let bar = ProgressBar::new(steps).with_position(trainer.state().step);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    if !interactive {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let log_every = (steps / 20).max(1);
+    let mut last_ckpt = Instant::now();
+    let mut samples_per_sec = 0.0;
+    while trainer.state().step < steps {
+        let t0 = Instant::now();
+        let batch = prefetch.next_batch()?;
+        let report = match trainer.step(&batch) {
+            Ok(r) => r,
+            Err(e @ ModarError::NonFinite { .. }) => {
+                bar.abandon();
+                let last = run.dir.latest()?.map_or("none yet".to_string(), |p| p.display().to_string());
+                bail!("{e}. The last good checkpoint ({last}) is untouched; lower --lr or check the data.");
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let secs = t0.elapsed().as_secs_f64();
+        trainer.state_mut().train_secs += secs;
+        let rate = t.batch_size as f64 / secs;
+        samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
+        log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
+        let msg =
+            format!("loss {:.4} ({}) {:.2} samples/s", report.loss, streams_text(&report.per_stream), samples_per_sec);
+        bar.set_position(report.step);
+        bar.set_message(msg.clone());
+        if !interactive && (report.step % log_every == 0 || report.step == steps) {
+            println!("step {}/{steps}: {msg}", report.step);
+        }
+        let step = report.step;
+        let due_ckpt = (t.checkpoint_every_steps > 0 && step.is_multiple_of(t.checkpoint_every_steps))
+            || (t.checkpoint_every_secs > 0.0 && last_ckpt.elapsed().as_secs_f64() >= t.checkpoint_every_secs)
+            || step == steps;
+        let due_val =
+            !run.val.is_empty() && (due_ckpt || (t.val_every_steps > 0 && step.is_multiple_of(t.val_every_steps)));
+        let mut improved = false;
+        if due_val {
+            let (loss, per_stream) = evaluate(trainer.ema_model(), &run.val, t.seed)?;
+            metrics.write(json!({"kind": "val", "step": step, "loss": loss, "streams": streams_json(&per_stream)}))?;
+            let line = format!("validation at step {step}: loss {loss:.4} ({})", streams_text(&per_stream));
+            if interactive {
+                bar.println(&line)
+            } else {
+                println!("{line}")
+            }
+            let best = trainer.state().best_val_loss;
+            if best.is_none_or(|b| (loss as f64) < b) {
+                trainer.state_mut().best_val_loss = Some(loss as f64);
+                improved = true;
+            }
+        }
+        if due_ckpt || improved {
+            let bytes = trainer.checkpoint()?.to_bytes()?;
+            if due_ckpt {
+                let path = run.dir.at_step(step);
+                write_atomic(&path, &bytes)?;
+                run.dir.prune(t.keep_last)?;
+                metrics.write(json!({"kind": "checkpoint", "step": step, "path": path}))?;
+                last_ckpt = Instant::now();
+            }
+            if improved {
+                write_atomic(&run.dir.best(), &bytes)?;
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let s = trainer.state();
+    println!(
+        "done: step {}, {:.0} s of training, best validation loss {}; checkpoints in {}",
+        s.step,
+        s.train_secs,
+        s.best_val_loss.map_or("n/a".to_string(), |b| format!("{b:.4}")),
+        run.dir.checkpoints().display()
+    );
+    Ok(())
+}
+
+fn log_step(metrics: &mut Metrics, r: &StepReport, samples_per_sec: f64, train_secs: f64) -> Result<()> {
+    metrics.write(json!({
+        "kind": "train",
+        "step": r.step,
+        "loss": r.loss,
+        "streams": streams_json(&r.per_stream),
+        "grad_norm": r.grad_norm,
+        "lr": r.lr,
+        "samples_per_sec": samples_per_sec,
+        "train_secs": train_secs,
+    }))
+}

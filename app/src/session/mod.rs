@@ -1,0 +1,86 @@
+//! The app's service layer: what the command line and the workbench both do, with plain
+//! types and no clap. The CLI's argument structs convert into these ([`ModelSpec`],
+//! [`RunSpec`], [`Sink`]); the workbench builds them directly.
+//!
+//! - [`load_model`]: a checkpoint's EMA weights, or a preset/config at random init.
+//! - [`rerun`]: Rerun recordings (file, spawned viewer, running viewer), one inspection
+//!   logged into one, and the workbench's hand-over of a run.
+//! - [`synthetic`]: generated episode files for pipelines and tests.
+
+pub mod rerun;
+pub mod synthetic;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use modar_core::checkpoint::{Checkpoint, WeightSet};
+use modar_core::{Config, Formulation, Modality, Wam};
+
+pub use self::rerun::{ObservationSpec, RunSpec, Sink};
+
+/// Which model: a checkpoint, a preset or a TOML config, optionally with another
+/// formulation or another list of predicted modalities.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSpec {
+    /// A checkpoint from `modar train` (its config, EMA weights and statistics).
+    pub checkpoint: Option<PathBuf>,
+    /// Built-in preset when there is neither checkpoint nor config: paper or tiny.
+    pub preset: String,
+    /// A TOML config file (keys not given take the file's `preset`).
+    pub config: Option<PathBuf>,
+    /// Predicted modalities in generation order (`None`: the model's own).
+    pub modalities: Option<Vec<Modality>>,
+    /// `None`: the model's own.
+    pub formulation: Option<Formulation>,
+}
+
+impl ModelSpec {
+    /// A checkpoint (or, without one, random init of `preset`).
+    pub fn new(checkpoint: Option<PathBuf>, preset: &str) -> Self {
+        Self { checkpoint, preset: preset.to_string(), config: None, modalities: None, formulation: None }
+    }
+
+    pub fn with_formulation(mut self, formulation: Option<Formulation>) -> Self {
+        self.formulation = formulation;
+        self
+    }
+
+    pub fn with_modalities(mut self, modalities: Option<Vec<Modality>>) -> Self {
+        self.modalities = modalities;
+        self
+    }
+
+    /// The config without weights: the config file's or the preset's, with the overrides.
+    pub fn config(&self) -> Result<Config> {
+        let cfg = match &self.config {
+            Some(path) => Config::from_toml_file(path)?,
+            None => Config::preset(&self.preset)?,
+        };
+        self.overrides(cfg)
+    }
+
+    fn overrides(&self, mut cfg: Config) -> Result<Config> {
+        if let Some(list) = &self.modalities {
+            cfg = cfg.with_modalities(list.clone()).context("the modalities asked for")?;
+        }
+        if let Some(f) = self.formulation {
+            cfg.objective.formulation = f;
+            cfg.validate().context("the formulation asked for")?;
+        }
+        Ok(cfg)
+    }
+}
+
+/// A model and its task names: the checkpoint's EMA weights, else random init (seed 0).
+pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
+    let dev = Device::Cpu;
+    match &spec.checkpoint {
+        Some(path) => {
+            let ckpt = Checkpoint::load(path)?;
+            let cfg = spec.overrides(ckpt.config.clone())?;
+            Ok((ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?, ckpt.tasks.clone()))
+        }
+        None => Ok((Wam::new(&spec.config()?, 0, &dev)?, Vec::new())),
+    }
+}

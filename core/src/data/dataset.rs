@@ -1,0 +1,263 @@
+//! A folder of episodes as training data: two pools (action-labeled and actionless) of
+//! windows, sampled in equal halves per batch, shuffled deterministically by seed, with
+//! episodes decoded lazily (a small cache) and batches prepared on a worker thread.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, mpsc};
+
+use candle_core::Device;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::ModelConfig;
+use crate::data::episode::{Episode, EpisodeMeta, Location, METADATA_NAME, read_episode};
+use crate::data::{Window, collate, window};
+use crate::error::{ModarError, Result};
+use crate::model::Batch;
+
+/// What the index knows of one episode without decoding it.
+#[derive(Debug, Clone)]
+pub struct EpisodeEntry {
+    pub path: PathBuf,
+    pub task: String,
+    pub labeled: bool,
+    pub frames: usize,
+}
+
+/// Decoded episodes kept in memory at once.
+const CACHE_EPISODES: usize = 8;
+
+/// The training data of one folder.
+#[derive(Debug)]
+pub struct Dataset {
+    cfg: ModelConfig,
+    episodes: Vec<EpisodeEntry>,
+    tasks: Vec<String>,
+    /// (episode, frame) of every window, per pool.
+    labeled: Vec<(usize, usize)>,
+    actionless: Vec<(usize, usize)>,
+    cache: Mutex<VecDeque<(usize, Arc<Episode>)>>,
+}
+
+fn bad(path: &Path, reason: impl std::fmt::Display) -> ModarError {
+    ModarError::Episode { path: path.to_path_buf(), location: Location::default(), reason: reason.to_string() }
+}
+
+/// Reads an episode's metadata and frame count from the MCAP summary (no decompression).
+fn index_episode(path: &Path) -> Result<EpisodeEntry> {
+    let bytes = std::fs::read(path).map_err(|e| bad(path, e))?;
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(|e| bad(path, format!("corrupt MCAP summary: {e}")))?
+        .ok_or_else(|| bad(path, "no MCAP summary (an unfinished recording?)"))?;
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == METADATA_NAME)
+        .ok_or_else(|| bad(path, format!("no `{METADATA_NAME}` metadata")))?;
+    let record = mcap::read::metadata(&bytes, index).map_err(|e| bad(path, format!("metadata: {e}")))?;
+    let json = record.metadata.get("episode").ok_or_else(|| bad(path, "metadata has no `episode` key"))?;
+    let meta: EpisodeMeta = serde_json::from_str(json).map_err(|e| bad(path, format!("episode metadata: {e}")))?;
+    let stats = summary.stats.ok_or_else(|| bad(path, "no MCAP statistics"))?;
+    let channels = stats.channel_message_counts.len().max(1) as u64;
+    let frames = (stats.message_count / channels) as usize;
+    Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames })
+}
+
+/// Indexes every `.mcap` file in `dir` (sorted by name) from the MCAP summaries.
+pub fn index_dir(dir: &Path) -> Result<Vec<EpisodeEntry>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| bad(dir, e))?;
+    let mut files: Vec<PathBuf> = Vec::new();
+    for entry in entries {
+        let p = entry.map_err(|e| bad(dir, e))?.path();
+        if p.extension().is_some_and(|e| e == "mcap") {
+            files.push(p);
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(bad(dir, "no .mcap episode files"));
+    }
+    files.iter().map(|f| index_episode(f)).collect()
+}
+
+/// Sorted, distinct task names of `entries`.
+pub fn task_names(entries: &[EpisodeEntry]) -> Vec<String> {
+    let mut tasks: Vec<String> = entries.iter().map(|e| e.task.clone()).collect();
+    tasks.sort();
+    tasks.dedup();
+    tasks
+}
+
+impl Dataset {
+    /// Indexes every `.mcap` file in `dir` for a model of shape `cfg`; task ids follow the
+    /// sorted task names.
+    pub fn open(dir: &Path, cfg: &ModelConfig) -> Result<Self> {
+        let entries = index_dir(dir)?;
+        let tasks = task_names(&entries);
+        Self::from_entries(entries, tasks, cfg)
+    }
+
+    /// A dataset of the given episodes with the task list `tasks` (a task's id is its
+    /// index), e.g. a training/validation split sharing one list.
+    pub fn from_entries(episodes: Vec<EpisodeEntry>, tasks: Vec<String>, cfg: &ModelConfig) -> Result<Self> {
+        if tasks.len() > cfg.n_tasks {
+            let dir = episodes.first().map(|e| e.path.clone()).unwrap_or_default();
+            return Err(bad(&dir, format!("{} tasks but the model has {} task embeddings", tasks.len(), cfg.n_tasks)));
+        }
+        for e in &episodes {
+            if !tasks.contains(&e.task) {
+                return Err(bad(&e.path, format!("task `{}` is not one of the model's tasks {tasks:?}", e.task)));
+            }
+        }
+        let (mut labeled, mut actionless) = (Vec::new(), Vec::new());
+        for (i, e) in episodes.iter().enumerate() {
+            let pool = if e.labeled { &mut labeled } else { &mut actionless };
+            pool.extend((0..e.frames).map(|t| (i, t)));
+        }
+        Ok(Self { cfg: cfg.clone(), episodes, tasks, labeled, actionless, cache: Mutex::new(VecDeque::new()) })
+    }
+
+    pub fn episodes(&self) -> &[EpisodeEntry] {
+        &self.episodes
+    }
+    /// Task names; a task's id is its index here.
+    pub fn tasks(&self) -> &[String] {
+        &self.tasks
+    }
+    /// Windows in the (labeled, actionless) pools.
+    pub fn pool_sizes(&self) -> (usize, usize) {
+        (self.labeled.len(), self.actionless.len())
+    }
+
+    fn episode(&self, i: usize) -> Result<Arc<Episode>> {
+        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(pos) = cache.iter().position(|(j, _)| *j == i) {
+            let hit = cache.remove(pos).ok_or_else(|| ModarError::Batch("cache".into()))?;
+            let ep = hit.1.clone();
+            cache.push_front(hit);
+            return Ok(ep);
+        }
+        drop(cache);
+        let ep = Arc::new(read_episode(&self.episodes[i].path)?);
+        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+        cache.push_front((i, ep.clone()));
+        cache.truncate(CACHE_EPISODES);
+        Ok(ep)
+    }
+
+    /// The window of episode `i` at frame `t`.
+    pub fn window(&self, i: usize, t: usize) -> Result<Window> {
+        let ep = self.episode(i)?;
+        let task = self.tasks.iter().position(|name| *name == ep.meta.task).unwrap_or(0) as u32;
+        window(&ep, &self.episodes[i].path, t, &self.cfg, task)
+    }
+
+    /// The (episode, frame) pairs of training step `step`: half from each pool (all from
+    /// the labeled pool when there is no actionless data, and vice versa). Each pool is
+    /// walked in a permutation fixed by (seed, epoch), so runs are reproducible and every
+    /// window is seen once per epoch.
+    pub fn step_indices(&self, batch: usize, seed: u64, step: u64) -> Vec<(usize, usize)> {
+        let (n_lab, n_act) = match (self.labeled.is_empty(), self.actionless.is_empty()) {
+            (false, false) => (batch.div_ceil(2), batch / 2),
+            (false, true) => (batch, 0),
+            (true, _) => (0, batch),
+        };
+        let mut out = pick(&self.labeled, n_lab, seed, step);
+        out.extend(pick(&self.actionless, n_act, seed ^ 0x5eed_ac71_0000_0001, step));
+        out
+    }
+
+    /// The collated batch of training step `step`.
+    pub fn batch(&self, batch: usize, seed: u64, step: u64, device: &Device) -> Result<Batch> {
+        let windows = self
+            .step_indices(batch, seed, step)
+            .into_iter()
+            .map(|(i, t)| self.window(i, t))
+            .collect::<Result<Vec<_>>>()?;
+        collate(&windows, &self.cfg, device)
+    }
+}
+
+/// `n` items for `step` from `pool`, walking per-epoch permutations.
+fn pick(pool: &[(usize, usize)], n: usize, seed: u64, step: u64) -> Vec<(usize, usize)> {
+    if pool.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    let len = pool.len() as u64;
+    let mut out = Vec::with_capacity(n);
+    let mut perm: Option<(u64, Vec<usize>)> = None;
+    for k in 0..n as u64 {
+        let global = step * n as u64 + k;
+        let (epoch, pos) = (global / len, (global % len) as usize);
+        if perm.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut p: Vec<usize> = (0..pool.len()).collect();
+            p.shuffle(&mut ChaCha8Rng::seed_from_u64(seed.wrapping_add(epoch.wrapping_mul(0x9e37_79b9_7f4a_7c15))));
+            perm = Some((epoch, p));
+        }
+        if let Some((_, p)) = &perm {
+            out.push(pool[p[pos]]);
+        }
+    }
+    out
+}
+
+/// Batches prepared on a worker thread, `depth` ahead of the trainer.
+#[derive(Debug)]
+pub struct Prefetcher {
+    rx: mpsc::Receiver<Result<Batch>>,
+    _worker: std::thread::JoinHandle<()>,
+}
+
+impl Prefetcher {
+    /// Steps `first_step`, `first_step + 1`, ... of `dataset`.
+    pub fn spawn(dataset: Arc<Dataset>, batch: usize, seed: u64, first_step: u64, depth: usize) -> Self {
+        let (tx, rx) = mpsc::sync_channel(depth.max(1));
+        let worker = std::thread::spawn(move || {
+            let mut step = first_step;
+            loop {
+                let b = dataset.batch(batch, seed, step, &Device::Cpu);
+                let failed = b.is_err();
+                if tx.send(b).is_err() || failed {
+                    return;
+                }
+                step += 1;
+            }
+        });
+        Self { rx, _worker: worker }
+    }
+
+    /// The next batch (an error if the worker failed or stopped).
+    pub fn next_batch(&self) -> Result<Batch> {
+        self.rx.recv().map_err(|_| ModarError::Batch("the data worker stopped".into()))?
+    }
+}
+
+/// The one-window batch of frame `t` of the episode at `path`, its task looked up in
+/// `tasks` (a checkpoint's list; an empty list means task 0).
+pub fn episode_batch(path: &Path, t: usize, cfg: &ModelConfig, tasks: &[String], device: &Device) -> Result<Batch> {
+    frame_batch(&read_episode(path)?, path, t, cfg, tasks, device)
+}
+
+/// [`episode_batch`] of an episode already in memory (`path` names it in errors).
+pub fn frame_batch(
+    ep: &Episode,
+    path: &Path,
+    t: usize,
+    cfg: &ModelConfig,
+    tasks: &[String],
+    device: &Device,
+) -> Result<Batch> {
+    let task = if tasks.is_empty() {
+        0
+    } else {
+        tasks.iter().position(|n| *n == ep.meta.task).ok_or_else(|| {
+            bad(path, format!("task `{}` is not one the model was trained on ({})", ep.meta.task, tasks.join(", ")))
+        })? as u32
+    };
+    if t >= ep.frames.len() {
+        return Err(bad(path, format!("frame {t} is past the episode's end ({} frames)", ep.frames.len())));
+    }
+    collate(&[window(ep, path, t, cfg, task)?], cfg, device)
+}

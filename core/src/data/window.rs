@@ -1,0 +1,285 @@
+//! Training windows cut from an episode: the observation at t, proprio at t, targets at
+//! t + each future time, and the action chunk t..t+H with end-of-episode padding.
+//!
+//! Images and feature maps are resized to the model's observation size and patch grid;
+//! track displacements are rescaled from the episode camera's pixels to the model's.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use image::{ImageBuffer, Rgb, imageops};
+
+use crate::config::ModelConfig;
+use crate::data::episode::{Episode, Location};
+use crate::error::{ModarError, Result};
+use crate::model::Batch;
+use crate::model::Observation;
+use crate::stream::Modality;
+
+/// One training sample in modality space (unbatched, f32).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Window {
+    /// Frame index of the observation.
+    pub t: usize,
+    pub task: u32,
+    pub labeled: bool,
+    /// rgb `[3,H,W]` in [0, 1], depth `[1,H,W]` in metres, dino `[C,rows,cols]`.
+    pub obs: BTreeMap<Modality, Vec<f32>>,
+    /// `[proprio_dim]`, None for episodes without proprio.
+    pub proprio: Option<Vec<f32>>,
+    /// Per modality, the targets at each future time, concatenated: `[J, ..frame]`.
+    pub targets: BTreeMap<Modality, Vec<f32>>,
+    /// `[H, A]`; zeros for actionless episodes.
+    pub actions: Vec<f32>,
+    /// `[H]`: 1 for real steps, 0 for padding past the episode's end (or no labels).
+    pub action_valid: Vec<f32>,
+}
+
+fn err(path: &Path, channel: &str, frame: usize, reason: impl std::fmt::Display) -> ModarError {
+    ModarError::Episode {
+        path: path.to_path_buf(),
+        location: Location { channel: Some(channel.into()), frame: Some(frame) },
+        reason: reason.to_string(),
+    }
+}
+
+fn resize_rgb(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
+    let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_raw(w as u32, h as u32, rgb.to_vec())?;
+    let img = if (h, w) == (oh, ow) { img } else { imageops::resize(&img, ow as u32, oh as u32, imageops::Triangle) };
+    let mut out = vec![0f32; 3 * oh * ow];
+    for (i, p) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * oh * ow + i] = p.0[c] as f32 / 255.0;
+        }
+    }
+    Some(out)
+}
+
+/// Area (box) resampling of one f32 plane, separable: each output pixel is the
+/// overlap-weighted mean of the input pixels under its footprint. Exact on constants and
+/// unclamped — image's own resize clamps f32 pixels to [0, 1], which would flatten depth
+/// in metres (caught by the window tests).
+fn resize_plane(v: &[f32], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
+    if v.len() != h * w || h == 0 || w == 0 {
+        return None;
+    }
+    if (h, w) == (oh, ow) {
+        return Some(v.to_vec());
+    }
+    let rows = area_weights(h, oh);
+    let cols = area_weights(w, ow);
+    let mut tmp = vec![0f32; h * ow];
+    for y in 0..h {
+        for (x, taps) in cols.iter().enumerate() {
+            tmp[y * ow + x] = taps.iter().map(|&(i, wt)| v[y * w + i] * wt).sum();
+        }
+    }
+    let mut out = vec![0f32; oh * ow];
+    for (y, taps) in rows.iter().enumerate() {
+        for x in 0..ow {
+            out[y * ow + x] = taps.iter().map(|&(i, wt)| tmp[i * ow + x] * wt).sum();
+        }
+    }
+    Some(out)
+}
+
+/// For each of `n_out` output cells over `n_in` input cells: (input index, weight), weights
+/// summing to 1.
+fn area_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = n_in as f64 / n_out as f64;
+    (0..n_out)
+        .map(|o| {
+            let (a, b) = (o as f64 * scale, (o + 1) as f64 * scale);
+            let mut taps = Vec::new();
+            let mut i = a.floor() as usize;
+            while (i as f64) < b && i < n_in {
+                let overlap = (b.min(i as f64 + 1.0) - a.max(i as f64)).max(0.0);
+                if overlap > 0.0 {
+                    taps.push((i, (overlap / (b - a)) as f32));
+                }
+                i += 1;
+            }
+            taps
+        })
+        .collect()
+}
+
+/// The window at frame `t` of `ep` for a model of shape `cfg`; `path` names the episode in errors.
+pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32) -> Result<Window> {
+    let n = ep.frames.len();
+    if t >= n {
+        return Err(err(path, "frames", t, format!("window start past the episode's {n} frames")));
+    }
+    let m = &ep.meta;
+    let cam = m.image_size().unwrap_or((0, 0));
+    let (oh, ow) = (cfg.image_height, cfg.image_width);
+    let grid = (cfg.grid_rows(), cfg.grid_cols());
+    let at = |offset: usize| (t + offset).min(n - 1);
+    let frame_of = |modality: Modality, i: usize| -> Result<Vec<f32>> {
+        let f = &ep.frames[i];
+        let bad = |what: &str| err(path, what, i, "cannot be resized to the model's size");
+        match modality {
+            Modality::Rgb => {
+                f.rgb.as_deref().and_then(|v| resize_rgb(v, cam, (oh, ow))).ok_or_else(|| bad("/camera/rgb"))
+            }
+            Modality::Depth => {
+                f.depth.as_deref().and_then(|v| resize_plane(v, cam, (oh, ow))).ok_or_else(|| bad("/camera/depth"))
+            }
+            Modality::Dino => {
+                let [c, r, cc] = m.dino_shape.ok_or_else(|| {
+                    err(path, "/features/dino", i, "the episode has no DINO features but the model uses them (leave dino out of model.modalities and model.observation)")
+                })?;
+                let v = f.dino.as_deref().ok_or_else(|| bad("/features/dino"))?;
+                let mut out = Vec::with_capacity(c * grid.0 * grid.1);
+                for plane in v.chunks_exact(r * cc) {
+                    out.extend(resize_plane(plane, (r, cc), grid).ok_or_else(|| bad("/features/dino"))?);
+                }
+                Ok(out)
+            }
+            Modality::Tracks => Err(bad("/tracks")),
+        }
+    };
+    let mut obs = BTreeMap::new();
+    for &modality in &cfg.observation {
+        obs.insert(modality, frame_of(modality, t)?);
+    }
+    let mut targets = BTreeMap::new();
+    for &modality in &cfg.modalities {
+        let mut all = Vec::new();
+        if modality == Modality::Tracks {
+            let g = m.track_grids.iter().position(|g| *g == [grid.0, grid.1]).ok_or_else(|| {
+                err(path, "/tracks", t, format!("no tracks recorded for the model's {}x{} grid", grid.0, grid.1))
+            })?;
+            if m.track_offsets != cfg.future_times {
+                return Err(err(
+                    path,
+                    "/tracks",
+                    t,
+                    format!(
+                        "tracks recorded at offsets {:?}, the model predicts {:?}",
+                        m.track_offsets, cfg.future_times
+                    ),
+                ));
+            }
+            let (sx, sy) = (ow as f32 / cam.1.max(1) as f32, oh as f32 / cam.0.max(1) as f32);
+            for p in ep.frames[t].tracks[g].chunks_exact(3) {
+                all.extend([p[0] * sx, p[1] * sy, p[2]]);
+            }
+        } else {
+            for &offset in &cfg.future_times {
+                all.extend(frame_of(modality, at(offset))?);
+            }
+        }
+        targets.insert(modality, all);
+    }
+    let (h, a) = (cfg.horizon, cfg.action_dim);
+    let mut actions = vec![0f32; h * a];
+    let mut action_valid = vec![0f32; h];
+    if m.labeled {
+        for step in 0..h {
+            let i = (t + step).min(n - 1);
+            let act = ep.frames[i].action.as_deref().ok_or_else(|| err(path, "/robot/action", i, "missing"))?;
+            if act.len() != a {
+                return Err(err(path, "/robot/action", i, format!("{} values, the model expects {a}", act.len())));
+            }
+            actions[step * a..(step + 1) * a].copy_from_slice(act);
+            action_valid[step] = if t + step < n { 1.0 } else { 0.0 };
+        }
+    }
+    let proprio = ep.frames[t].proprio.clone();
+    Ok(Window { t, task, labeled: m.labeled, obs, proprio, targets, actions, action_valid })
+}
+
+/// Stacks windows into a batch for `cfg` (missing proprio uses the null embedding).
+pub fn collate(windows: &[Window], cfg: &ModelConfig, device: &Device) -> Result<Batch> {
+    let b = windows.len();
+    if b == 0 {
+        return Err(ModarError::Batch("no windows to collate".into()));
+    }
+    let stack = |get: &dyn Fn(&Window) -> Option<&Vec<f32>>, shape: Vec<usize>, name: &str| -> Result<Tensor> {
+        let mut data = Vec::new();
+        for w in windows {
+            data.extend_from_slice(get(w).ok_or_else(|| ModarError::Batch(format!("window t={} has no {name}", w.t)))?);
+        }
+        Ok(Tensor::from_vec(data, shape, device)?)
+    };
+    let mut frames = BTreeMap::new();
+    for &modality in &cfg.observation {
+        let mut shape = vec![b];
+        shape.extend(crate::model::tokens::frame_shape(cfg, modality));
+        frames.insert(modality, stack(&|w| w.obs.get(&modality), shape, modality.name())?);
+    }
+    let mut targets = BTreeMap::new();
+    for &modality in &cfg.modalities {
+        let mut shape = vec![b, cfg.future_times.len()];
+        shape.extend(crate::model::tokens::frame_shape(cfg, modality));
+        targets.insert(modality, stack(&|w| w.targets.get(&modality), shape, modality.name())?);
+    }
+    let zeros = vec![0f32; cfg.proprio_dim];
+    let proprio: Vec<f32> = windows.iter().flat_map(|w| w.proprio.clone().unwrap_or_else(|| zeros.clone())).collect();
+    let has: Vec<f32> = windows.iter().map(|w| if w.proprio.is_some() { 1.0 } else { 0.0 }).collect();
+    let obs = Observation {
+        frames,
+        proprio: Tensor::from_vec(proprio, (b, cfg.proprio_dim), device)?,
+        has_proprio: Tensor::from_vec(has, b, device)?,
+        task: Tensor::from_vec(windows.iter().map(|w| w.task).collect::<Vec<_>>(), b, device)?,
+    };
+    Ok(Batch {
+        obs,
+        targets,
+        actions: stack(&|w| Some(&w.actions), vec![b, cfg.horizon, cfg.action_dim], "actions")?,
+        action_valid: stack(&|w| Some(&w.action_valid), vec![b, cfg.horizon], "action_valid")?,
+        labeled: Tensor::from_vec(
+            windows.iter().map(|w| if w.labeled { 1f32 } else { 0.0 }).collect::<Vec<_>>(),
+            b,
+            device,
+        )?,
+    })
+}
+
+/// The model's observation of one live camera frame (closed-loop control): `rgb`
+/// `[H, W, 3]` bytes and planar `depth` `[H, W]` in metres at `size` = (H, W), resized to
+/// the model's size; `proprio` in action order (None: the null embedding).
+pub fn live_observation(
+    cfg: &ModelConfig,
+    rgb: &[u8],
+    depth: &[f32],
+    size: (usize, usize),
+    proprio: Option<&[f32]>,
+    task: u32,
+    device: &Device,
+) -> Result<Observation> {
+    let (oh, ow) = (cfg.image_height, cfg.image_width);
+    let bad = |what: &str| ModarError::Batch(format!("live {what} of size {size:?} cannot be resized to the model's"));
+    let mut frames = BTreeMap::new();
+    for &m in &cfg.observation {
+        let (values, c) = match m {
+            Modality::Rgb => (resize_rgb(rgb, size, (oh, ow)).ok_or_else(|| bad("rgb"))?, 3),
+            Modality::Depth => (resize_plane(depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1),
+            other => {
+                return Err(ModarError::Batch(format!(
+                    "the model observes `{other}`, which a live camera frame does not carry (train on rgb and depth)"
+                )));
+            }
+        };
+        frames.insert(m, Tensor::from_vec(values, (1, c, oh, ow), device)?);
+    }
+    let (q, has) = match proprio {
+        Some(q) if q.len() == cfg.proprio_dim => (q.to_vec(), 1f32),
+        Some(q) => {
+            return Err(ModarError::Batch(format!(
+                "proprio has {} values, the model expects {}",
+                q.len(),
+                cfg.proprio_dim
+            )));
+        }
+        None => (vec![0.0; cfg.proprio_dim], 0.0),
+    };
+    Ok(Observation {
+        frames,
+        proprio: Tensor::from_vec(q, (1, cfg.proprio_dim), device)?,
+        has_proprio: Tensor::from_vec(vec![has], 1, device)?,
+        task: Tensor::from_vec(vec![task], 1, device)?,
+    })
+}

@@ -1,0 +1,65 @@
+//! A batch in modality space: the observation, the future targets and the action chunk
+//! with its masks. Data loading (`crate::data`) produces it; the objective and the
+//! evaluation consume it.
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+
+use crate::config::Config;
+use crate::error::{ModarError, Result};
+use crate::model::{Observation, tokens};
+use crate::stream::{Modality, Stream};
+
+/// One batch in modality space (training, validation or an evaluation frame).
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub obs: Observation,
+    /// Future targets per modality: rgb `[B,J,3,H,W]`, depth `[B,J,1,H,W]`,
+    /// dino `[B,J,C,rows,cols]`, tracks `[B,J,Q,3]` (dx, dy, visibility).
+    pub targets: BTreeMap<Modality, Tensor>,
+    /// Action chunk `[B, H, A]`.
+    pub actions: Tensor,
+    /// 1.0 for real action steps, 0.0 for end-of-episode padding. `[B, H]`
+    pub action_valid: Tensor,
+    /// 1.0 for action-labeled samples. `[B]`
+    pub labeled: Tensor,
+}
+
+impl Batch {
+    pub fn batch_size(&self) -> Result<usize> {
+        self.obs.batch_size()
+    }
+
+    /// Target tokens of every stream of `cfg`, checking shapes. `[B, L, token_dim]`
+    pub fn target_tokens(&self, cfg: &Config) -> Result<BTreeMap<Stream, Tensor>> {
+        let b = self.batch_size()?;
+        let m = &cfg.model;
+        let j = m.future_times.len();
+        let mut out = BTreeMap::new();
+        for modality in cfg.modalities() {
+            let x = self
+                .targets
+                .get(&modality)
+                .ok_or_else(|| ModarError::Batch(format!("targets.{modality} is missing (the model predicts it)")))?;
+            let name = format!("targets.{modality}");
+            if tokens::check_frames(m, modality, &name, x, j)? != b {
+                return Err(ModarError::Batch(format!("{name} has batch {} but proprio has {b}", x.dim(0)?)));
+            }
+            out.insert(Stream::Modality(modality), tokens::to_tokens(m, modality, x)?);
+        }
+        if tokens::check_actions(m, "actions", &self.actions)? != b {
+            return Err(ModarError::Batch(format!("actions has batch {} but proprio has {b}", self.actions.dim(0)?)));
+        }
+        if self.action_valid.dims() != [b, m.horizon] || self.labeled.dims() != [b] {
+            return Err(ModarError::Batch(format!(
+                "action_valid must be [{b}, {}] and labeled [{b}], got {:?} and {:?}",
+                m.horizon,
+                self.action_valid.dims(),
+                self.labeled.dims()
+            )));
+        }
+        out.insert(Stream::Actions, self.actions.clone());
+        Ok(out)
+    }
+}

@@ -1,0 +1,113 @@
+//! GELU (tanh approximation) as one fused op with a fused backward.
+//!
+//! candle's `gelu` is differentiable, but its backward is built from a dozen tensor ops
+//! (two `powf`, a `tanh`, several full-size temporaries); on the tiny preset that was ~18 %
+//! of a training step. Here forward and backward are single elementwise passes.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+
+use crate::error::Result;
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const COEFF: f32 = 0.044_715;
+
+/// gelu(x) = 0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3))), differentiable.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1(Gelu)?)
+}
+
+// 0.5 (1 + tanh(z)) = sigmoid(2 z): one exp per element instead of a tanh (and expm1).
+fn gelu_scalar(x: f32) -> f32 {
+    let z2 = 2.0 * SQRT_2_OVER_PI * (x + COEFF * x * x * x);
+    x / (1.0 + crate::nn::fastmath::exp(-z2))
+}
+
+fn gelu_derivative(x: f32) -> f32 {
+    let x2 = x * x;
+    let s = 1.0 / (1.0 + crate::nn::fastmath::exp(-2.0 * SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)));
+    s + x * s * (1.0 - s) * 2.0 * SQRT_2_OVER_PI * (1.0 + 3.0 * COEFF * x2)
+}
+
+/// Elements per parallel chunk: large enough to amortise a task, small enough to balance.
+const PAR_CHUNK: usize = 1 << 14;
+
+fn par_map(x: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).enumerate().for_each(|(c, (o, xs))| {
+        for (i, (o, &v)) in o.iter_mut().zip(xs).enumerate() {
+            *o = f(c * PAR_CHUNK + i, v);
+        }
+    });
+    out
+}
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
+        None => candle_core::bail!("gelu expects a contiguous f32 tensor"),
+    }
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "modar-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l)?;
+        Ok((CpuStorage::F32(par_map(x, |_, v| gelu_scalar(v))), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(arg.detach().apply_op2_no_bwd(&grad_res.detach().contiguous()?, &GeluGrad)?))
+    }
+}
+
+/// (x, upstream gradient) -> upstream * gelu'(x).
+struct GeluGrad;
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "modar-gelu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
+        if x.len() != g.len() {
+            candle_core::bail!("gelu backward: {} values vs {} gradients", x.len(), g.len());
+        }
+        let out = par_map(x, |i, x| g[i] * gelu_derivative(x));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn matches_candle_gelu_and_its_gradient() {
+        let x = Var::from_tensor(&Tensor::randn(0f32, 2.0, (3, 50), &Device::Cpu).unwrap()).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (3, 50), &Device::Cpu).unwrap();
+        let ours = gelu(&x).unwrap();
+        let theirs = x.gelu().unwrap();
+        let d = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-5, "{d}");
+        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, b) = (g1.get(&x).unwrap(), g2.get(&x).unwrap());
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-4, "{d}");
+    }
+}

@@ -1,0 +1,264 @@
+//! Transformer building blocks: adaLN-Zero DiT block, final layer, timestep embedder.
+//!
+//! Layer norm and softmax are written from basic candle ops on purpose: candle's fused
+//! `softmax_last_dim`, `layer_norm` fast path, `rms_norm` and `sdpa` have no backward
+//! pass, so gradients would silently stop (docs/architecture.md, "Decisions where we
+//! departed from the obvious").
+
+use candle_core::{D, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::error::Result;
+use crate::nn::rope::RopeTables;
+
+const LN_EPS: f64 = 1e-6;
+
+/// y = x W^T + b over the last dim of any-rank x.
+///
+/// Unlike `candle_nn::Linear`, which broadcasts W over the batch and runs one small GEMM
+/// per sample, this folds all leading dims into the rows of a single GEMM — several times
+/// faster for `[B, N, in]` inputs on the CPU.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `[out, in]`
+    weight: Tensor,
+    /// `[out]`
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Tensor) -> Self {
+        Self { weight, bias }
+    }
+
+    /// Initialised with `init` weights and zero bias.
+    pub fn with_init(in_dim: usize, out_dim: usize, init: Init, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+        let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim.max(1);
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let mut out_dims = dims.to_vec();
+        let last = out_dims.len() - 1;
+        out_dims[last] = self.weight.dim(0)?;
+        Ok(y.reshape(out_dims)?)
+    }
+}
+
+/// A linear layer with Xavier-uniform weights and zero bias (the DiT initialisation).
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let bound = (6.0 / (in_dim + out_dim) as f64).sqrt();
+    Linear::with_init(in_dim, out_dim, Init::Uniform { lo: -bound, up: bound }, vb)
+}
+
+/// A zero-initialised linear layer (adaLN-Zero modulation and output heads).
+pub fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    Linear::with_init(in_dim, out_dim, Init::Const(0.0), vb)
+}
+
+/// Layer norm over the last dim without affine parameters (adaLN supplies them).
+/// Outside autograd it uses candle's fused kernel, which has no backward pass.
+pub fn layer_norm(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() && x.is_contiguous() {
+        let d = x.dim(D::Minus1)?;
+        let ones = Tensor::ones(d, x.dtype(), x.device())?;
+        let zeros = Tensor::zeros(d, x.dtype(), x.device())?;
+        return Ok(candle_nn::ops::layer_norm(x, &ones, &zeros, LN_EPS as f32)?);
+    }
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    Ok(centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)?)
+}
+
+/// Softmax over the last dim; the max shift is detached (it cancels mathematically).
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(D::Minus1)?;
+    Ok(e.broadcast_div(&s)?)
+}
+
+/// x * (1 + scale) + shift, all broadcastable to x.
+pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    Ok(x.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(shift)?)
+}
+
+/// Per-segment conditioning broadcast to tokens.
+///
+/// adaLN is evaluated once per (sample, segment) — every token of a segment shares its
+/// stream's flow time, proprio and task — and then expanded to the segment's tokens.
+#[derive(Debug, Clone)]
+pub struct SegmentCond {
+    /// SiLU(c): `[B, S, cond_dim]`.
+    pub silu_c: Tensor,
+    /// Segment index of each token, `[N]` (u32), or `None` when S = 1.
+    pub token_segment: Option<Tensor>,
+}
+
+impl SegmentCond {
+    /// Applies a modulation layer per segment and expands it to `[B, N or 1, out]`.
+    fn per_token(&self, ada: &Linear) -> Result<Tensor> {
+        let m = ada.forward(&self.silu_c)?;
+        Ok(match &self.token_segment {
+            Some(idx) => m.index_select(idx, 1)?,
+            None => m,
+        })
+    }
+}
+
+/// A DiT block: adaLN-Zero modulated self-attention (with axial RoPE) and MLP.
+#[derive(Debug, Clone)]
+pub struct Block {
+    qkv: Linear,
+    proj: Linear,
+    fc1: Linear,
+    fc2: Linear,
+    ada: Linear,
+    heads: usize,
+}
+
+impl Block {
+    pub fn new(width: usize, heads: usize, cond_dim: usize, mlp_ratio: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            qkv: linear(width, 3 * width, vb.pp("qkv"))?,
+            proj: linear(width, width, vb.pp("proj"))?,
+            fc1: linear(width, mlp_ratio * width, vb.pp("fc1"))?,
+            fc2: linear(mlp_ratio * width, width, vb.pp("fc2"))?,
+            ada: zero_linear(cond_dim, 6 * width, vb.pp("ada"))?,
+            heads,
+        })
+    }
+
+    /// x `[B, N, width]`; `mask` additive `[N, N]` (0 or -inf-like) or None for full attention.
+    pub fn forward(&self, x: &Tensor, cond: &SegmentCond, rope: &RopeTables, mask: Option<&Tensor>) -> Result<Tensor> {
+        Ok(self.forward_with_prefix(x, cond, rope, mask, None, None)?.0)
+    }
+
+    /// As [`Block::forward`], with the keys and values of earlier tokens prepended
+    /// (`prefix`: post-RoPE k, v `[B, heads, P, head_dim]`), so only x's tokens are
+    /// computed. `mask` is then `[N, P + N]`. Returns the output and x's own post-RoPE
+    /// k, v (to extend a cache). With `weights`, pushes the head-averaged attention
+    /// probabilities `[B, N, P + N]`.
+    pub fn forward_with_prefix(
+        &self,
+        x: &Tensor,
+        cond: &SegmentCond,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        prefix: Option<(&Tensor, &Tensor)>,
+        weights: Option<&mut Vec<Tensor>>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let m = cond.per_token(&self.ada)?.chunk(6, D::Minus1)?;
+        let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
+        let y = modulate(&layer_norm(x)?, shift1, scale1)?;
+        let (a, k, v) = self.attention(&y, rope, mask, prefix, weights)?;
+        let x = (x + self.proj.forward(&a)?.broadcast_mul(gate1)?)?;
+        let y = modulate(&layer_norm(&x)?, shift2, scale2)?;
+        let mlp = self.fc2.forward(&crate::nn::gelu::gelu(&self.fc1.forward(&y)?)?)?;
+        Ok(((x + mlp.broadcast_mul(gate2)?)?, k, v))
+    }
+
+    fn attention(
+        &self,
+        y: &Tensor,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        prefix: Option<(&Tensor, &Tensor)>,
+        weights: Option<&mut Vec<Tensor>>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (b, n, width) = y.dims3()?;
+        let head_dim = width / self.heads;
+        let qkv = self.qkv.forward(y)?.reshape((b, n, 3, self.heads, head_dim))?.permute((2, 0, 3, 1, 4))?;
+        let q = rope.apply(&qkv.get(0)?.contiguous()?)?;
+        let k = rope.apply(&qkv.get(1)?.contiguous()?)?;
+        let v = qkv.get(2)?.contiguous()?;
+        let (k_all, v_all) = match prefix {
+            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+            None => (k.clone(), v.clone()),
+        };
+        if let Some(w) = weights {
+            w.push(crate::nn::attention::probabilities(&q, &k_all, mask)?.mean(1)?);
+        }
+        let a = crate::nn::attention::attention(&q, &k_all, &v_all, mask)?;
+        Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))
+    }
+}
+
+/// The DiT final layer: layer norm, adaLN shift/scale, linear to the token dim; zero init.
+#[derive(Debug, Clone)]
+pub struct FinalLayer {
+    ada: Linear,
+    out: Linear,
+}
+
+impl FinalLayer {
+    pub fn new(width: usize, cond_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            ada: zero_linear(cond_dim, 2 * width, vb.pp("ada"))?,
+            out: zero_linear(width, out_dim, vb.pp("out"))?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, cond: &SegmentCond) -> Result<Tensor> {
+        let m = cond.per_token(&self.ada)?.chunk(2, D::Minus1)?;
+        self.out.forward(&modulate(&layer_norm(x)?, &m[0], &m[1])?)
+    }
+}
+
+/// Sinusoidal embedding of 1000 * tau followed by an MLP (the DiT timestep embedder).
+#[derive(Debug, Clone)]
+pub struct TimestepEmbedder {
+    fc1: Linear,
+    fc2: Linear,
+    freqs: usize,
+}
+
+impl TimestepEmbedder {
+    pub const FREQUENCIES: usize = 256;
+
+    pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
+        let freqs = Self::FREQUENCIES;
+        let init = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let fc1 = Linear::with_init(freqs, width, init, vb.pp("fc1"))?;
+        let fc2 = Linear::with_init(width, width, init, vb.pp("fc2"))?;
+        Ok(Self { fc1, fc2, freqs })
+    }
+
+    /// tau `[..]` in [0, 1] -> `[.., width]`.
+    pub fn forward(&self, tau: &Tensor) -> Result<Tensor> {
+        let half = self.freqs / 2;
+        let freqs: Vec<f32> = (0..half).map(|i| (-(1e4f64.ln()) * i as f64 / half as f64).exp() as f32).collect();
+        let freqs = Tensor::from_vec(freqs, half, tau.device())?;
+        let angle = (tau.unsqueeze(D::Minus1)? * 1000.0)?.broadcast_mul(&freqs)?;
+        let emb = Tensor::cat(&[angle.cos()?, angle.sin()?], D::Minus1)?;
+        self.fc2.forward(&self.fc1.forward(&emb)?.silu()?)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn differentiable_norm_and_softmax_match_candle_fused_ops() {
+        let x = Tensor::randn(0f32, 3.0, (2, 5, 16), &Device::Cpu).unwrap();
+        let ours = softmax_last_dim(&x).unwrap();
+        let fused = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        let d = (ours - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{d}");
+        let ones = Tensor::ones(16, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let zeros = Tensor::zeros(16, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let fused = candle_nn::ops::layer_norm(&x, &ones, &zeros, LN_EPS as f32).unwrap();
+        let d =
+            (layer_norm(&x).unwrap() - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-4, "{d}");
+    }
+}

@@ -1,0 +1,10 @@
+//! Neural-network layers on candle, with the fused kernels the profile asked for: linear
+//! layers, the adaLN-modulated DiT block and final layer ("Architecture" in the paper),
+//! attention with an additive mask, rotary position embeddings, GELU, the parameter store.
+
+pub mod attention;
+pub mod fastmath;
+pub mod gelu;
+pub mod layers;
+pub mod params;
+pub mod rope;

@@ -1,0 +1,259 @@
+//! Step-by-step sampling, the paper's §3.2 "Inference": each formulation's plan of phases
+//! (ModAR: one modality at a time in the generation order, then actions), Euler
+//! integration of the flow from tau = 0 to 1 with v = (x_hat - x_tau) / (1 - tau), each
+//! finished stream re-embedded as clean context, and the observer seam.
+//!
+//! With the KV cache (the default) the observation and every finished stream run through
+//! the trunk once and each step computes only the phase's own tokens; without it the
+//! whole prefix is recomputed at every step (the reference the cache is tested against).
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::error::{ModarError, Result};
+use crate::formulation::Role;
+use crate::model::cache::KvCache;
+use crate::model::sequence::{Segment, Sequence, attention_mask};
+use crate::model::tokens;
+use crate::model::{Observation, Wam};
+use crate::nn::rope::RopeTables;
+use crate::stream::Stream;
+
+mod observer;
+
+pub use observer::{AttentionEvent, DenoiseObserver, DenoiseStep, NoObserver};
+
+/// Sampling settings.
+#[derive(Debug, Clone, Copy)]
+pub struct SampleOptions {
+    pub steps_per_stream: usize,
+    /// Seed of the initial noise.
+    pub seed: u64,
+    /// Flow time a finished stream is re-embedded at as context (1 = clean).
+    pub context_tau: f64,
+    /// Cache the trunk's keys and values of the observation and finished streams
+    /// (false recomputes the whole prefix at every step; same result, slower).
+    pub kv_cache: bool,
+}
+
+impl SampleOptions {
+    /// The model config's sampling defaults with `seed`, KV cache on.
+    pub fn from_config(model: &Wam, seed: u64) -> Self {
+        let s = &model.config().sampling;
+        Self { steps_per_stream: s.steps_per_stream, seed, context_tau: s.context_tau, kv_cache: true }
+    }
+}
+
+/// The result of one inference.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Final sample of every stream, modality space.
+    pub streams: BTreeMap<Stream, Tensor>,
+    /// Network evaluations (trunk passes over a phase's tokens).
+    pub evaluations: usize,
+}
+
+/// Converts a stream's network-space tokens to modality space (physical units).
+pub fn untokenize(model: &Wam, stream: Stream, x: &Tensor) -> Result<Tensor> {
+    let x = model.normalizer().denormalize(stream, x)?;
+    match stream {
+        Stream::Modality(m) => tokens::from_tokens(&model.config().model, m, &x),
+        Stream::Actions => Ok(x),
+    }
+}
+
+/// A segment kept before the phase being denoised.
+struct PrefixSegment {
+    role: Role,
+    tokens: Tensor,
+    tau: Tensor,
+    stream: Option<Stream>,
+}
+
+/// What earlier tokens the phase attends to: cached keys/values, or segments recomputed
+/// at every step.
+struct Prefix {
+    cache: Option<KvCache>,
+    segments: Vec<PrefixSegment>,
+}
+
+fn rope_of(model: &Wam, stream: Option<Stream>) -> Result<&RopeTables> {
+    match stream {
+        Some(s) => model.rope_stream(s),
+        None => Ok(model.rope_observation()),
+    }
+}
+
+impl Prefix {
+    fn new(kv_cache: bool) -> Self {
+        Self { cache: kv_cache.then(KvCache::new), segments: Vec::new() }
+    }
+
+    /// Adds a finished segment: cached models run it through the trunk once now.
+    fn push(&mut self, model: &Wam, base: &Tensor, seg: PrefixSegment) -> Result<()> {
+        if let Some(cache) = &mut self.cache {
+            let cfg = model.config();
+            let (f, order) = (cfg.objective.formulation, cfg.modalities());
+            let rope = rope_of(model, seg.stream)?;
+            let one = [Segment { role: seg.role, tokens: seg.tokens.clone(), tau: seg.tau.clone(), rope }];
+            let seq = Sequence::assemble(model, base, &one, f, &order)?;
+            let q = [(seg.role, seg.tokens.dim(1)?)];
+            let keys: Vec<(Role, usize)> = cache.segments().iter().copied().chain(q).collect();
+            let mask = attention_mask(model, f, &order, &q, &keys)?;
+            let (_, kv) = model.run_trunk_cached(&seq.x, &seq.cond, &seq.rope, mask.as_ref(), cache, None)?;
+            cache.append(seg.role, kv.into_iter().map(|(k, v)| (k.detach(), v.detach())).collect())?;
+        }
+        self.segments.push(seg);
+        Ok(())
+    }
+
+    fn key_segments(&self) -> Result<Vec<(Role, usize)>> {
+        self.segments.iter().map(|s| Ok((s.role, s.tokens.dim(1)?))).collect()
+    }
+}
+
+/// Draws one inference for `obs` following the model's formulation.
+pub fn sample(
+    model: &Wam,
+    obs: &Observation,
+    opts: SampleOptions,
+    observer: &mut dyn DenoiseObserver,
+) -> Result<Sample> {
+    if opts.steps_per_stream == 0 {
+        return Err(ModarError::config("sampling.steps_per_stream", "must be at least 1"));
+    }
+    let model = &model.inference()?;
+    let cfg = model.config();
+    let m = &cfg.model;
+    let formulation = cfg.objective.formulation;
+    let order = cfg.modalities();
+    let b = obs.batch_size()?;
+    let device = model.device();
+    let base = model.base_condition(obs)?;
+    let n = opts.steps_per_stream;
+    let events = observer.enabled();
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let full = |v: f64| Tensor::full(v as f32, b, device);
+    let mut prefix = Prefix::new(opts.kv_cache);
+    let obs_tokens = model.embed_observation(obs)?.detach();
+    prefix.push(
+        model,
+        &base,
+        PrefixSegment { role: Role::Observation, tokens: obs_tokens, tau: full(1.0)?, stream: None },
+    )?;
+    let mut streams = BTreeMap::new();
+    let mut evaluations = 0;
+    let mut global_step = 0;
+    for (phase, members) in formulation.sampling_phases(&order).into_iter().enumerate() {
+        let mut x: BTreeMap<Stream, Tensor> = BTreeMap::new();
+        for &s in &members {
+            let shape = (b, m.stream_tokens(s), m.token_dim(s));
+            let v: Vec<f32> = (0..shape.0 * shape.1 * shape.2).map(|_| StandardNormal.sample(&mut rng)).collect();
+            x.insert(s, Tensor::from_vec(v, shape, device)?);
+        }
+        for i in 0..n {
+            if observer.cancelled() {
+                return Err(ModarError::Cancelled { global_step });
+            }
+            let tau = i as f64 / n as f64;
+            let mut segments = Vec::new();
+            if prefix.cache.is_none() {
+                for p in &prefix.segments {
+                    let rope = rope_of(model, p.stream)?;
+                    segments.push(Segment { role: p.role, tokens: p.tokens.clone(), tau: p.tau.clone(), rope });
+                }
+            }
+            let first_member = segments.len();
+            for &s in &members {
+                segments.push(Segment {
+                    role: Role::Prediction(s),
+                    tokens: model.embed(s, &x[&s])?,
+                    tau: full(tau)?,
+                    rope: model.rope_stream(s)?,
+                });
+            }
+            let seq = Sequence::assemble(model, &base, &segments, formulation, &order)?;
+            let mut weights = (events && observer.wants_attention(phase, i, n)).then(Vec::new);
+            let h = match &prefix.cache {
+                Some(cache) => {
+                    let queries: Vec<(Role, usize)> = seq.spans.iter().map(|s| (s.0, s.2)).collect();
+                    let keys: Vec<(Role, usize)> =
+                        cache.segments().iter().copied().chain(queries.iter().copied()).collect();
+                    let mask = attention_mask(model, formulation, &order, &queries, &keys)?;
+                    model.run_trunk_cached(&seq.x, &seq.cond, &seq.rope, mask.as_ref(), cache, weights.as_mut())?.0
+                }
+                None => {
+                    model
+                        .run_trunk_cached(
+                            &seq.x,
+                            &seq.cond,
+                            &seq.rope,
+                            seq.mask.as_ref(),
+                            &KvCache::new(),
+                            weights.as_mut(),
+                        )?
+                        .0
+                }
+            };
+            evaluations += 1;
+            if let Some(weights) = weights {
+                let phase_start = seq.spans[first_member].1;
+                let keys: Vec<(Role, usize)> = prefix
+                    .key_segments()?
+                    .into_iter()
+                    .chain(seq.spans[first_member..].iter().map(|s| (s.0, s.2)))
+                    .collect();
+                for (layer, w) in weights.iter().enumerate() {
+                    let rows = w.dim(1)? - phase_start;
+                    let w = if prefix.cache.is_none() { w.narrow(1, phase_start, rows)? } else { w.clone() };
+                    observer.on_attention(&AttentionEvent { phase, global_step, layer, keys: &keys, weights: &w });
+                }
+            }
+            for (idx, &(role, start, len)) in seq.spans.iter().enumerate().skip(first_member) {
+                let Role::Prediction(s) = role else { continue };
+                let x_hat = model.run_expert(s, &h.narrow(1, start, len)?, &seq.cond.silu_c.narrow(1, idx, 1)?)?;
+                let x_tau = &x[&s];
+                if events {
+                    observer.on_step(&DenoiseStep {
+                        stream: s,
+                        phase,
+                        step: i,
+                        steps: n,
+                        global_step,
+                        tau,
+                        x_tau: &untokenize(model, s, x_tau)?,
+                        x_hat: &untokenize(model, s, &x_hat)?,
+                    });
+                }
+                // §3.2 "Inference": the velocity implied by the clean prediction, one Euler step.
+                let v = ((&x_hat - x_tau)? / (1.0 - tau))?;
+                // Detached: otherwise every step's state keeps the autograd graph of all
+                // earlier steps alive (11.5 GB for one paper-preset inference).
+                let next = (x_tau + (v / n as f64)?)?.detach();
+                x.insert(s, next);
+            }
+            global_step += 1;
+        }
+        for &s in &members {
+            let clean = untokenize(model, s, &x[&s])?;
+            if events {
+                observer.on_stream_done(s, &clean);
+            }
+            streams.insert(s, clean);
+            if let Stream::Modality(modality) = s {
+                let seg = PrefixSegment {
+                    role: Role::Context(modality),
+                    tokens: model.embed(s, &x[&s])?.detach(),
+                    tau: full(opts.context_tau)?,
+                    stream: Some(s),
+                };
+                prefix.push(model, &base, seg)?;
+            }
+        }
+    }
+    Ok(Sample { streams, evaluations })
+}

@@ -1,0 +1,412 @@
+//! The training recipe: AdamW with decoupled weight decay on matrices, global-norm
+//! gradient clipping, linear warmup then a constant rate, and an EMA of the weights.
+//!
+//! AdamW is written here rather than taken from candle-nn because candle-nn's `AdamW`
+//! keeps its moments private: a checkpoint could not save them and a resumed run would
+//! restart the moments from zero. The update is the same as candle-nn's (bias-corrected
+//! moments, `theta -= lr * (m_hat / (sqrt(v_hat) + eps) + wd * theta)`), except that
+//! decay skips vectors (biases, gains, embeddings of one row).
+//!
+//! Every random draw of step `n` (flow times, noise) comes from a ChaCha stream fixed by
+//! (seed, n), and the data order is fixed by (seed, n) too, so training from a checkpoint
+//! at step n continues exactly as the uninterrupted run.
+
+pub mod objective;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use self::objective::{TrainingNoise, training_loss};
+use crate::checkpoint::{Checkpoint, TensorSet, TrainState, load_params};
+use crate::config::{Config, TrainConfig};
+use crate::data::EpisodeEntry;
+use crate::error::{ModarError, Result};
+use crate::model::Batch;
+use crate::model::NormStats;
+use crate::model::Wam;
+use crate::stream::Stream;
+
+/// Salt of the per-step noise stream (kept apart from the data order's).
+const NOISE_SALT: u64 = 0x6e6f_6973_6500_0001;
+
+/// What one optimizer step did.
+#[derive(Debug, Clone)]
+pub struct StepReport {
+    /// The step just taken (1-based).
+    pub step: u64,
+    pub loss: f32,
+    pub per_stream: BTreeMap<Stream, f32>,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    pub lr: f64,
+}
+
+/// A model being trained, with its EMA copy and optimizer state.
+#[derive(Debug)]
+pub struct Trainer {
+    model: Wam,
+    ema: Wam,
+    names: Vec<String>,
+    vars: Vec<Var>,
+    ema_vars: Vec<Var>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    decay: Vec<bool>,
+    tasks: Vec<String>,
+    state: TrainState,
+}
+
+/// Learning rate after `samples` training samples: linear warmup, then constant.
+pub fn learning_rate(t: &TrainConfig, samples: u64) -> f64 {
+    if t.warmup_samples == 0 {
+        return t.lr;
+    }
+    t.lr * (samples as f64 / t.warmup_samples as f64).min(1.0)
+}
+
+/// EMA decay at update `n` (0-based).
+pub fn ema_decay(t: &TrainConfig, n: u64) -> f64 {
+    if t.ema_warmup { t.ema_decay.min((1.0 + n as f64) / (10.0 + n as f64)) } else { t.ema_decay }
+}
+
+/// The noise RNG of step `step` of a run seeded `seed`.
+pub fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ NOISE_SALT);
+    rng.set_stream(step);
+    rng
+}
+
+impl Trainer {
+    /// A fresh run of `cfg` (weights from `cfg.train.seed`).
+    pub fn new(cfg: &Config, stats: Option<NormStats>, tasks: Vec<String>, device: &Device) -> Result<Self> {
+        let seed = cfg.train.seed;
+        let mut model = Wam::new(cfg, seed, device)?;
+        model.set_stats(stats.as_ref())?;
+        let mut ema = Wam::new(cfg, seed, device)?;
+        ema.set_stats(stats.as_ref())?;
+        let state = TrainState { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0 };
+        Self::assemble(model, ema, None, tasks, state)
+    }
+
+    /// Continues a run from a training checkpoint; `config` replaces the checkpoint's
+    /// (e.g. a different learning rate) where given and must have the same shapes.
+    pub fn resume(ckpt: &Checkpoint, config: Option<&Config>, path: &Path, device: &Device) -> Result<Self> {
+        let bad = |reason: &str| ModarError::Checkpoint { path: path.to_path_buf(), reason: reason.into() };
+        let cfg = config.unwrap_or(&ckpt.config);
+        let seed = ckpt.state.seed;
+        let ema_set = ckpt.ema.as_ref().ok_or_else(|| bad("has no EMA weights (an inference-only export?)"))?;
+        let adam = ckpt.adam.as_ref().ok_or_else(|| bad("has no optimizer state (an inference-only export?)"))?;
+        let mut model = Wam::new(cfg, seed, device)?;
+        load_params(model.params(), &ckpt.weights, path, "weights")?;
+        model.set_stats(ckpt.stats.as_ref())?;
+        let mut ema = Wam::new(cfg, seed, device)?;
+        load_params(ema.params(), ema_set, path, "ema")?;
+        ema.set_stats(ckpt.stats.as_ref())?;
+        let mut state = ckpt.state.clone();
+        state.seed = seed;
+        Self::assemble(model, ema, Some((adam, path)), ckpt.tasks.clone(), state)
+    }
+
+    fn assemble(
+        model: Wam,
+        ema: Wam,
+        adam: Option<(&(TensorSet, TensorSet), &Path)>,
+        tasks: Vec<String>,
+        state: TrainState,
+    ) -> Result<Self> {
+        let (names, vars): (Vec<String>, Vec<Var>) = model.params().vars().into_iter().unzip();
+        let ema_vars: Vec<Var> = ema.params().vars().into_iter().map(|(_, v)| v).collect();
+        let decay = vars.iter().map(|v| v.rank() >= 2).collect();
+        let (mut m, mut v) = (Vec::with_capacity(vars.len()), Vec::with_capacity(vars.len()));
+        for (name, var) in names.iter().zip(&vars) {
+            match adam {
+                Some(((ms, vs), path)) => {
+                    for (set, what, out) in [(ms, "adam_m", &mut m), (vs, "adam_v", &mut v)] {
+                        let t = set.get(name).ok_or_else(|| ModarError::Checkpoint {
+                            path: path.to_path_buf(),
+                            reason: format!("has no tensor `{what}/{name}`"),
+                        })?;
+                        if t.dims() != var.dims() {
+                            return Err(ModarError::Checkpoint {
+                                path: path.to_path_buf(),
+                                reason: format!(
+                                    "tensor `{what}/{name}` has shape {:?} in the file but {:?} in the model",
+                                    t.dims(),
+                                    var.dims()
+                                ),
+                            });
+                        }
+                        out.push(t.to_device(var.device())?);
+                    }
+                }
+                None => {
+                    m.push(var.zeros_like()?);
+                    v.push(var.zeros_like()?);
+                }
+            }
+        }
+        Ok(Self { model, ema, names, vars, ema_vars, m, v, decay, tasks, state })
+    }
+
+    pub fn config(&self) -> &Config {
+        self.model.config()
+    }
+    /// The model being trained (raw weights).
+    pub fn model(&self) -> &Wam {
+        &self.model
+    }
+    /// The EMA model (what sampling uses by default).
+    pub fn ema_model(&self) -> &Wam {
+        &self.ema
+    }
+    pub fn state(&self) -> &TrainState {
+        &self.state
+    }
+    pub fn state_mut(&mut self) -> &mut TrainState {
+        &mut self.state
+    }
+    pub fn tasks(&self) -> &[String] {
+        &self.tasks
+    }
+
+    /// One optimizer step on `batch`. A non-finite loss or gradient returns
+    /// [`ModarError::NonFinite`] and leaves weights, EMA and moments untouched.
+    pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
+        let t = self.config().train.clone();
+        let step = self.state.step + 1;
+        let b = batch.batch_size()?;
+        let mut rng = step_rng(self.state.seed, self.state.step);
+        let noise = TrainingNoise::sample(self.config(), b, &mut rng, self.model.device())?;
+        let loss = training_loss(&self.model, batch, &noise)?;
+        let value = loss.total.to_scalar::<f32>()?;
+        if !value.is_finite() {
+            return Err(ModarError::NonFinite { step, what: "the loss".into(), value: value as f64 });
+        }
+        let grads = loss.total.backward()?;
+        let mut sq = 0f64;
+        let mut g = Vec::with_capacity(self.vars.len());
+        for var in &self.vars {
+            let gi = grads.get(var.as_tensor()).cloned();
+            if let Some(gi) = &gi {
+                sq += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+            g.push(gi);
+        }
+        let grad_norm = sq.sqrt();
+        if !grad_norm.is_finite() {
+            return Err(ModarError::NonFinite { step, what: "the gradient norm".into(), value: grad_norm });
+        }
+        let clip = if t.grad_clip > 0.0 && grad_norm > t.grad_clip { t.grad_clip / grad_norm } else { 1.0 };
+        let lr = learning_rate(&t, self.state.samples_seen + b as u64);
+        self.state.adam_step += 1;
+        let n = self.state.adam_step as i32;
+        let (scale_m, scale_v) = (1.0 / (1.0 - t.beta1.powi(n)), 1.0 / (1.0 - t.beta2.powi(n)));
+        let d = ema_decay(&t, self.state.adam_step - 1);
+        for (i, gi) in g.iter().enumerate() {
+            let theta = self.vars[i].as_tensor();
+            if let Some(gi) = gi {
+                let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
+                let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
+                let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
+                let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
+                let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
+                let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
+                self.vars[i].set(&next)?;
+                self.m[i] = m;
+                self.v[i] = v;
+            }
+            let e = self.ema_vars[i].as_tensor();
+            let next_ema = ((e * d)? + (self.vars[i].as_tensor() * (1.0 - d))?)?;
+            self.ema_vars[i].set(&next_ema)?;
+        }
+        self.state.step = step;
+        self.state.samples_seen += b as u64;
+        Ok(StepReport { step, loss: value, per_stream: loss.per_stream, grad_norm, lr })
+    }
+
+    /// The full training checkpoint of the current state.
+    pub fn checkpoint(&self) -> Result<Checkpoint> {
+        let named = |ts: Vec<Tensor>| -> Result<TensorSet> {
+            self.names.iter().cloned().zip(ts).map(|(n, t)| Ok((n, t.copy()?))).collect()
+        };
+        let weights = named(self.vars.iter().map(|v| v.as_tensor().clone()).collect())?;
+        let ema = named(self.ema_vars.iter().map(|v| v.as_tensor().clone()).collect())?;
+        let m = named(self.m.clone())?;
+        let v = named(self.v.clone())?;
+        Ok(Checkpoint {
+            config: self.config().clone(),
+            stats: self.model.normalizer().stats().cloned(),
+            tasks: self.tasks.clone(),
+            state: self.state.clone(),
+            weights,
+            ema: Some(ema),
+            adam: Some((m, v)),
+        })
+    }
+}
+
+/// Mean loss of `model` over `batches` with noise fixed by `seed` (the same draws at every
+/// validation, so numbers are comparable across steps).
+pub fn evaluate(model: &Wam, batches: &[Batch], seed: u64) -> Result<(f32, BTreeMap<Stream, f32>)> {
+    let frozen = model.inference()?;
+    let mut total = 0f32;
+    let mut per_stream: BTreeMap<Stream, f32> = BTreeMap::new();
+    for (k, batch) in batches.iter().enumerate() {
+        let mut rng = step_rng(seed ^ 0x7661_6c00, k as u64);
+        let noise = TrainingNoise::sample(model.config(), batch.batch_size()?, &mut rng, model.device())?;
+        let loss = training_loss(&frozen, batch, &noise)?;
+        total += loss.total.to_scalar::<f32>()?;
+        for (s, v) in loss.per_stream {
+            *per_stream.entry(s).or_default() += v;
+        }
+    }
+    let n = batches.len().max(1) as f32;
+    per_stream.values_mut().for_each(|v| *v /= n);
+    Ok((total / n, per_stream))
+}
+
+/// Splits episodes into training and validation sets: of each task with two or more
+/// episodes, the last `ceil(fraction * n)` (at least 1, at most n - 1) by file name are
+/// held out.
+pub fn split_validation(entries: Vec<EpisodeEntry>, fraction: f64) -> (Vec<EpisodeEntry>, Vec<EpisodeEntry>) {
+    if fraction <= 0.0 {
+        return (entries, Vec::new());
+    }
+    let mut by_task: BTreeMap<String, Vec<EpisodeEntry>> = BTreeMap::new();
+    for e in entries {
+        by_task.entry(e.task.clone()).or_default().push(e);
+    }
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (_, mut eps) in by_task {
+        eps.sort_by(|a, b| a.path.cmp(&b.path));
+        let n = eps.len();
+        let k = if n < 2 { 0 } else { ((fraction * n as f64).ceil() as usize).clamp(1, n - 1) };
+        val.extend(eps.split_off(n - k));
+        train.extend(eps);
+    }
+    train.sort_by(|a, b| a.path.cmp(&b.path));
+    val.sort_by(|a, b| a.path.cmp(&b.path));
+    (train, val)
+}
+
+/// Paths of a run folder.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    pub fn new(root: &Path) -> Self {
+        Self { root: root.to_path_buf() }
+    }
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.jsonl")
+    }
+    pub fn best(&self) -> PathBuf {
+        self.checkpoints().join("best.safetensors")
+    }
+    /// The file of the periodic checkpoint at `step`.
+    pub fn at_step(&self, step: u64) -> PathBuf {
+        self.checkpoints().join(format!("step-{step:08}.safetensors"))
+    }
+
+    /// Periodic checkpoints on disk, oldest first, as (step, path); temp files are ignored.
+    pub fn periodic(&self) -> Result<Vec<(u64, PathBuf)>> {
+        let dir = self.checkpoints();
+        let mut out = Vec::new();
+        let entries = match std::fs::read_dir(&dir) {
+            Ok(e) => e,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(ModarError::Checkpoint { path: dir, reason: e.to_string() }),
+        };
+        for entry in entries {
+            let p = entry.map_err(|e| ModarError::Checkpoint { path: dir.clone(), reason: e.to_string() })?.path();
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            let step = name.strip_prefix("step-").and_then(|r| r.strip_suffix(".safetensors"));
+            if let Some(Ok(step)) = step.map(str::parse::<u64>) {
+                out.push((step, p));
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// The newest periodic checkpoint.
+    pub fn latest(&self) -> Result<Option<PathBuf>> {
+        Ok(self.periodic()?.pop().map(|(_, p)| p))
+    }
+
+    /// Removes temp files a killed run left behind.
+    pub fn remove_partials(&self) -> Result<usize> {
+        let dir = self.checkpoints();
+        let mut n = 0;
+        if let Ok(entries) = std::fs::read_dir(&dir) {
+            for entry in entries.flatten() {
+                let p = entry.path();
+                if p.extension().is_some_and(|e| e == "tmp") {
+                    std::fs::remove_file(&p)
+                        .map_err(|e| ModarError::Checkpoint { path: p.clone(), reason: e.to_string() })?;
+                    n += 1;
+                }
+            }
+        }
+        Ok(n)
+    }
+
+    /// Deletes periodic checkpoints beyond the newest `keep`.
+    pub fn prune(&self, keep: usize) -> Result<()> {
+        let all = self.periodic()?;
+        for (_, p) in all.iter().take(all.len().saturating_sub(keep)) {
+            std::fs::remove_file(p).map_err(|e| ModarError::Checkpoint { path: p.clone(), reason: e.to_string() })?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warmup_is_linear_then_constant_and_ema_ramps() {
+        let t = TrainConfig { lr: 1e-3, warmup_samples: 100, ..TrainConfig::default() };
+        assert_eq!(learning_rate(&t, 0), 0.0);
+        assert!((learning_rate(&t, 50) - 5e-4).abs() < 1e-12);
+        assert_eq!(learning_rate(&t, 100), 1e-3);
+        assert_eq!(learning_rate(&t, 10_000), 1e-3);
+        assert!((ema_decay(&t, 0) - 0.1).abs() < 1e-12);
+        assert_eq!(ema_decay(&t, 1_000_000), 0.999);
+        assert_eq!(ema_decay(&TrainConfig { ema_warmup: false, ..t }, 0), 0.999);
+    }
+
+    fn entry(task: &str, i: usize) -> EpisodeEntry {
+        EpisodeEntry {
+            path: PathBuf::from(format!("{task}-{i:03}.mcap")),
+            task: task.into(),
+            labeled: true,
+            frames: 10,
+        }
+    }
+
+    #[test]
+    fn validation_split_holds_out_episodes_of_every_task_and_keeps_training_data() {
+        let mut entries: Vec<EpisodeEntry> = (0..10).map(|i| entry("lift", i)).collect();
+        entries.extend((0..3).map(|i| entry("stack", i)));
+        entries.push(entry("press", 0));
+        let (train, val) = split_validation(entries, 0.1);
+        let names = |v: &[EpisodeEntry]| v.iter().map(|e| e.path.display().to_string()).collect::<Vec<_>>();
+        assert_eq!(names(&val), ["lift-009.mcap", "stack-002.mcap"]);
+        assert_eq!(train.len(), 12);
+        assert!(train.iter().any(|e| e.task == "press"));
+        let (train, val) = split_validation(train, 0.0);
+        assert_eq!((train.len(), val.len()), (12, 0));
+    }
+}
