@@ -1,6 +1,7 @@
 //! A folder of episodes as training data: two pools (action-labeled and actionless) of
 //! windows, sampled in equal halves per batch, shuffled deterministically by seed, with
-//! episodes decoded lazily (a small cache) and batches prepared on a worker thread.
+//! episodes decoded lazily (kept in a cache of bounded size) and batches prepared on a
+//! worker thread.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -26,8 +27,66 @@ pub struct EpisodeEntry {
     pub frames: usize,
 }
 
-/// Decoded episodes kept in memory at once.
-const CACHE_EPISODES: usize = 8;
+/// Bytes of decoded episodes kept in memory (least recently used go first), unless
+/// `MODAR_EPISODE_CACHE_MB` says otherwise. A few hundred simulator episodes fit, so
+/// after the first epoch windows come from memory instead of decompressing an episode per
+/// window (26 windows/s from 300 episodes with an 8-episode cache).
+const CACHE_BYTES: usize = 4 << 30;
+
+fn cache_budget() -> usize {
+    std::env::var("MODAR_EPISODE_CACHE_MB")
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+        .map_or(CACHE_BYTES, |mb| mb << 20)
+}
+
+/// Decoded episodes, most recently used first, within a byte budget.
+#[derive(Debug, Default)]
+struct EpisodeCache {
+    entries: VecDeque<(usize, Arc<Episode>, usize)>,
+    bytes: usize,
+}
+
+impl EpisodeCache {
+    fn get(&mut self, i: usize) -> Option<Arc<Episode>> {
+        let pos = self.entries.iter().position(|e| e.0 == i)?;
+        let hit = self.entries.remove(pos)?;
+        let ep = hit.1.clone();
+        self.entries.push_front(hit);
+        Some(ep)
+    }
+
+    /// Keeps `ep`, dropping the least recently used beyond `budget` (the newest stays).
+    fn put(&mut self, i: usize, ep: Arc<Episode>, budget: usize) {
+        if self.entries.iter().any(|e| e.0 == i) {
+            return;
+        }
+        let size = episode_bytes(&ep);
+        self.entries.push_front((i, ep, size));
+        self.bytes += size;
+        while self.bytes > budget && self.entries.len() > 1 {
+            if let Some((_, _, gone)) = self.entries.pop_back() {
+                self.bytes -= gone;
+            }
+        }
+    }
+}
+
+/// Memory held by a decoded episode's frames.
+fn episode_bytes(ep: &Episode) -> usize {
+    let f32s = |v: &Option<Vec<f32>>| v.as_ref().map_or(0, |v| v.len() * 4);
+    ep.frames
+        .iter()
+        .map(|f| {
+            f.rgb.as_ref().map_or(0, Vec::len)
+                + f32s(&f.depth)
+                + f32s(&f.proprio)
+                + f32s(&f.action)
+                + f32s(&f.dino)
+                + f.tracks.iter().map(|t| t.len() * 4).sum::<usize>()
+        })
+        .sum()
+}
 
 /// The training data of one folder.
 #[derive(Debug)]
@@ -38,7 +97,8 @@ pub struct Dataset {
     /// (episode, frame) of every window, per pool.
     labeled: Vec<(usize, usize)>,
     actionless: Vec<(usize, usize)>,
-    cache: Mutex<VecDeque<(usize, Arc<Episode>)>>,
+    cache: Mutex<EpisodeCache>,
+    cache_budget: usize,
 }
 
 fn bad(path: &Path, reason: impl std::fmt::Display) -> ModarError {
@@ -116,7 +176,15 @@ impl Dataset {
             let pool = if e.labeled { &mut labeled } else { &mut actionless };
             pool.extend((0..e.frames).map(|t| (i, t)));
         }
-        Ok(Self { cfg: cfg.clone(), episodes, tasks, labeled, actionless, cache: Mutex::new(VecDeque::new()) })
+        Ok(Self {
+            cfg: cfg.clone(),
+            episodes,
+            tasks,
+            labeled,
+            actionless,
+            cache: Mutex::default(),
+            cache_budget: cache_budget(),
+        })
     }
 
     pub fn episodes(&self) -> &[EpisodeEntry] {
@@ -132,18 +200,12 @@ impl Dataset {
     }
 
     fn episode(&self, i: usize) -> Result<Arc<Episode>> {
-        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(pos) = cache.iter().position(|(j, _)| *j == i) {
-            let hit = cache.remove(pos).ok_or_else(|| ModarError::Batch("cache".into()))?;
-            let ep = hit.1.clone();
-            cache.push_front(hit);
+        if let Some(ep) = self.cache.lock().unwrap_or_else(|e| e.into_inner()).get(i) {
             return Ok(ep);
         }
-        drop(cache);
+        // Decoded outside the lock, so the prefetch thread and a validation pass overlap.
         let ep = Arc::new(read_episode(&self.episodes[i].path)?);
-        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
-        cache.push_front((i, ep.clone()));
-        cache.truncate(CACHE_EPISODES);
+        self.cache.lock().unwrap_or_else(|e| e.into_inner()).put(i, ep.clone(), self.cache_budget);
         Ok(ep)
     }
 
@@ -260,4 +322,46 @@ pub fn frame_batch(
         return Err(bad(path, format!("frame {t} is past the episode's end ({} frames)", ep.frames.len())));
     }
     collate(&[window(ep, path, t, cfg, task)?], cfg, device)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::data::episode::{FORMAT_VERSION, Frame};
+
+    fn episode(bytes: usize) -> Arc<Episode> {
+        let meta = EpisodeMeta {
+            format_version: FORMAT_VERSION,
+            task: "t".into(),
+            labeled: true,
+            joint_names: vec![],
+            control_rate_hz: 10.0,
+            camera: None,
+            has_rgb: true,
+            has_depth: false,
+            has_proprio: false,
+            dino_shape: None,
+            track_grids: vec![],
+            track_offsets: vec![],
+            units: Default::default(),
+        };
+        Arc::new(Episode { meta, frames: vec![Frame { rgb: Some(vec![0; bytes]), ..Default::default() }] })
+    }
+
+    #[test]
+    fn the_cache_keeps_the_most_recently_used_episodes_within_its_budget() {
+        let mut c = EpisodeCache::default();
+        c.put(0, episode(100), 250);
+        c.put(1, episode(100), 250);
+        assert!(c.get(0).is_some()); // 0 is now the most recent
+        c.put(2, episode(100), 250);
+        assert_eq!(c.bytes, 200);
+        assert!(c.get(1).is_none(), "the least recently used goes first");
+        assert!(c.get(0).is_some() && c.get(2).is_some());
+        // One episode larger than the budget is still kept (the one being used).
+        c.put(3, episode(1000), 250);
+        assert_eq!(c.entries.len(), 1);
+        assert!(c.get(3).is_some());
+    }
 }

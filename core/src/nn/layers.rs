@@ -9,9 +9,11 @@ use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
+use crate::nn::adaln::{gated_residual, ln_modulate};
+use crate::nn::bias::add_bias;
 use crate::nn::rope::RopeTables;
 
-const LN_EPS: f64 = 1e-6;
+const LN_EPS: f64 = crate::nn::adaln::LN_EPS as f64;
 
 /// y = x W^T + b over the last dim of any-rank x.
 ///
@@ -42,7 +44,7 @@ impl Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let y = add_bias(&x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?, &self.bias)?;
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.weight.dim(0)?;
@@ -84,11 +86,6 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     Ok(e.broadcast_div(&s)?)
 }
 
-/// x * (1 + scale) + shift, all broadcastable to x.
-pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    Ok(x.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(shift)?)
-}
-
 /// Per-segment conditioning broadcast to tokens.
 ///
 /// adaLN is evaluated once per (sample, segment) — every token of a segment shares its
@@ -102,13 +99,19 @@ pub struct SegmentCond {
 }
 
 impl SegmentCond {
-    /// Applies a modulation layer per segment and expands it to `[B, N or 1, out]`.
-    fn per_token(&self, ada: &Linear) -> Result<Tensor> {
+    /// Applies a modulation layer per segment, splits it into `parts` and expands each to
+    /// `[B, N or 1, out / parts]`. Split before expanding: the backward pass of a split
+    /// then runs over segments, not over every token (a narrow's gradient is a full-size
+    /// concatenation with zeros).
+    fn per_token(&self, ada: &Linear, parts: usize) -> Result<Vec<Tensor>> {
         let m = ada.forward(&self.silu_c)?;
-        Ok(match &self.token_segment {
-            Some(idx) => m.index_select(idx, 1)?,
-            None => m,
-        })
+        m.chunk(parts, D::Minus1)?
+            .into_iter()
+            .map(|c| match &self.token_segment {
+                Some(idx) => Ok(c.contiguous()?.index_select(idx, 1)?),
+                None => Ok(c.contiguous()?),
+            })
+            .collect()
     }
 }
 
@@ -154,14 +157,14 @@ impl Block {
         prefix: Option<(&Tensor, &Tensor)>,
         weights: Option<&mut Vec<Tensor>>,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let m = cond.per_token(&self.ada)?.chunk(6, D::Minus1)?;
+        let m = cond.per_token(&self.ada, 6)?;
         let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
-        let y = modulate(&layer_norm(x)?, shift1, scale1)?;
+        let y = ln_modulate(x, shift1, scale1)?;
         let (a, k, v) = self.attention(&y, rope, mask, prefix, weights)?;
-        let x = (x + self.proj.forward(&a)?.broadcast_mul(gate1)?)?;
-        let y = modulate(&layer_norm(&x)?, shift2, scale2)?;
+        let x = gated_residual(x, &self.proj.forward(&a)?, gate1)?;
+        let y = ln_modulate(&x, shift2, scale2)?;
         let mlp = self.fc2.forward(&crate::nn::gelu::gelu(&self.fc1.forward(&y)?)?)?;
-        Ok(((x + mlp.broadcast_mul(gate2)?)?, k, v))
+        Ok((gated_residual(&x, &mlp, gate2)?, k, v))
     }
 
     fn attention(
@@ -206,8 +209,8 @@ impl FinalLayer {
     }
 
     pub fn forward(&self, x: &Tensor, cond: &SegmentCond) -> Result<Tensor> {
-        let m = cond.per_token(&self.ada)?.chunk(2, D::Minus1)?;
-        self.out.forward(&modulate(&layer_norm(x)?, &m[0], &m[1])?)
+        let m = cond.per_token(&self.ada, 2)?;
+        self.out.forward(&ln_modulate(x, &m[0], &m[1])?)
     }
 }
 

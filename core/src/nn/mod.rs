@@ -2,7 +2,9 @@
 //! layers, the adaLN-modulated DiT block and final layer ("Architecture" in the paper),
 //! attention with an additive mask, rotary position embeddings, GELU, the parameter store.
 
+pub mod adaln;
 pub mod attention;
+pub mod bias;
 pub mod fastmath;
 pub mod gelu;
 pub mod layers;

@@ -1,0 +1,311 @@
+//! adaLN as fused ops with hand-written backward passes: layer norm (no affine) followed
+//! by the modulation `(1 + scale) * n + shift`, and the gated residual `x + gate * y`
+//! (the DiT block of the paper's §3.2 "Shared world-action backbone").
+//!
+//! Written from candle ops, layer norm + modulate is ten tensor ops forward and about
+//! twenty backward, each allocating a full-size temporary; in a tiny-preset training step
+//! those passes, not the GEMMs, were most of the time. Here each is one pass over the rows
+//! forward and one backward. Both are checked against the op-by-op versions (values and
+//! every gradient) in the tests below.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::error::Result;
+
+/// Variance epsilon of the layer norm.
+pub const LN_EPS: f32 = 1e-6;
+
+/// `layer_norm(x) * (1 + scale) + shift` over the last dim: x `[B, N, D]`, shift and scale
+/// `[B, N, D]` or `[B, 1, D]` (one modulation for every token). Differentiable in all three.
+pub fn ln_modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let (x, shift, scale) = (x.contiguous()?, shift.contiguous()?, scale.contiguous()?);
+    Ok(x.apply_op3(&shift, &scale, LnModulate)?)
+}
+
+/// `x + gate * y`: x and y `[B, N, D]`, gate `[B, N, D]` or `[B, 1, D]`. Differentiable.
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    let (x, y, gate) = (x.contiguous()?, y.contiguous()?, gate.contiguous()?);
+    Ok(x.apply_op3(&y, &gate, GatedResidual)?)
+}
+
+/// Rows of `[B, N, D]` and whether the modulation is per token (`[B, N, D]`) or per
+/// sample (`[B, 1, D]`).
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    n: usize,
+    d: usize,
+    per_token: bool,
+}
+
+impl Dims {
+    fn of(op: &str, x: &Shape, m: &[&Shape]) -> candle_core::Result<Self> {
+        let Ok((b, n, d)) = x.dims3() else { candle_core::bail!("{op}: x must be [B, N, D], got {x:?}") };
+        let per_token = m[0].dims() == [b, n, d];
+        for s in m {
+            let ok = if per_token { s.dims() == [b, n, d] } else { s.dims() == [b, 1, d] };
+            if !ok {
+                candle_core::bail!(
+                    "{op}: x is {x:?}, so modulations must be [{b}, {n}, {d}] or [{b}, 1, {d}], got {s:?}"
+                );
+            }
+        }
+        Ok(Self { b, n, d, per_token })
+    }
+
+    /// Offset of row `r`'s modulation.
+    fn m_row(&self, r: usize) -> usize {
+        if self.per_token { r * self.d } else { (r / self.n) * self.d }
+    }
+
+    fn m_shape(&self) -> (usize, usize, usize) {
+        (self.b, if self.per_token { self.n } else { 1 }, self.d)
+    }
+}
+
+fn f32s<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
+        None => candle_core::bail!("{op} expects contiguous f32 tensors"),
+    }
+}
+
+/// A tensor's values (contiguous f32) — for the backward passes, which run outside autograd.
+fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Mean and 1 / sqrt(var + eps) of one row (two passes: exact enough at any offset).
+fn moments(row: &[f32]) -> (f32, f32) {
+    let d = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / d;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    (mean, 1.0 / (var + LN_EPS).sqrt())
+}
+
+/// Sums `[B, N, D]` over N when the modulation was per sample.
+fn reduce_tokens(v: Vec<f32>, dims: Dims, dev: &candle_core::Device) -> candle_core::Result<Tensor> {
+    let t = Tensor::from_vec(v, (dims.b, dims.n, dims.d), dev)?;
+    if dims.per_token { Ok(t) } else { t.sum_keepdim(1) }
+}
+
+struct LnModulate;
+
+impl CustomOp3 for LnModulate {
+    fn name(&self) -> &'static str {
+        "modar-ln-modulate"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let dims = Dims::of(op, l1.shape(), &[l2.shape(), l3.shape()])?;
+        let (x, shift, scale) = (f32s(op, s1, l1)?, f32s(op, s2, l2)?, f32s(op, s3, l3)?);
+        let d = dims.d;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d).zip(x.par_chunks(d)).enumerate().for_each(|(r, (o, xr))| {
+            let (mean, inv) = moments(xr);
+            let m = dims.m_row(r);
+            let (sh, sc) = (&shift[m..m + d], &scale[m..m + d]);
+            for i in 0..d {
+                o[i] = (xr[i] - mean) * inv * (1.0 + sc[i]) + sh[i];
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        shift: &Tensor,
+        scale: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dims = Dims::of(self.name(), x.shape(), &[shift.shape(), scale.shape()])?;
+        let (xv, sc, g) = (values(x)?, values(scale)?, values(&grad.contiguous()?)?);
+        let d = dims.d;
+        // Per row: n = (x - mean) * inv, dn = g (1 + scale);
+        // dx = inv (dn - mean(dn) - n mean(dn n)), dshift = g, dscale = g n.
+        let mut dx = vec![0f32; xv.len()];
+        let mut dscale = vec![0f32; xv.len()];
+        dx.par_chunks_mut(d).zip(dscale.par_chunks_mut(d)).enumerate().for_each(|(r, (dxr, dsr))| {
+            let xr = &xv[r * d..(r + 1) * d];
+            let gr = &g[r * d..(r + 1) * d];
+            let m = dims.m_row(r);
+            let scr = &sc[m..m + d];
+            let (mean, inv) = moments(xr);
+            let (mut sum_dn, mut sum_dn_n) = (0f32, 0f32);
+            for i in 0..d {
+                let n = (xr[i] - mean) * inv;
+                let dn = gr[i] * (1.0 + scr[i]);
+                sum_dn += dn;
+                sum_dn_n += dn * n;
+                dsr[i] = gr[i] * n;
+            }
+            let (mean_dn, mean_dn_n) = (sum_dn / d as f32, sum_dn_n / d as f32);
+            for i in 0..d {
+                let n = (xr[i] - mean) * inv;
+                let dn = gr[i] * (1.0 + scr[i]);
+                dxr[i] = inv * (dn - mean_dn - n * mean_dn_n);
+            }
+        });
+        let dev = x.device();
+        let dx = Tensor::from_vec(dx, x.shape(), dev)?;
+        let dshift = reduce_tokens(g, dims, dev)?;
+        let dscale = reduce_tokens(dscale, dims, dev)?;
+        debug_assert_eq!(dshift.dims3()?, dims.m_shape());
+        Ok((Some(dx), Some(dshift), Some(dscale)))
+    }
+}
+
+struct GatedResidual;
+
+impl CustomOp3 for GatedResidual {
+    fn name(&self) -> &'static str {
+        "modar-gated-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{op}: x is {:?} but y is {:?}", l1.shape(), l2.shape());
+        }
+        let dims = Dims::of(op, l1.shape(), &[l3.shape()])?;
+        let (x, y, gate) = (f32s(op, s1, l1)?, f32s(op, s2, l2)?, f32s(op, s3, l3)?);
+        let d = dims.d;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
+            let (xr, yr) = (&x[r * d..(r + 1) * d], &y[r * d..(r + 1) * d]);
+            let m = dims.m_row(r);
+            let gr = &gate[m..m + d];
+            for i in 0..d {
+                o[i] = xr[i] + gr[i] * yr[i];
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        y: &Tensor,
+        gate: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dims = Dims::of(self.name(), y.shape(), &[gate.shape()])?;
+        let (yv, gv, g) = (values(y)?, values(gate)?, values(&grad.contiguous()?)?);
+        let d = dims.d;
+        let mut dy = vec![0f32; yv.len()];
+        let mut dgate = vec![0f32; yv.len()];
+        dy.par_chunks_mut(d).zip(dgate.par_chunks_mut(d)).enumerate().for_each(|(r, (dyr, dgr))| {
+            let m = dims.m_row(r);
+            for i in 0..d {
+                let gi = g[r * d + i];
+                dyr[i] = gi * gv[m + i];
+                dgr[i] = gi * yv[r * d + i];
+            }
+        });
+        let dev = y.device();
+        let dy = Tensor::from_vec(dy, y.shape(), dev)?;
+        let dgate = reduce_tokens(dgate, dims, dev)?;
+        Ok((Some(grad.clone()), Some(dy), Some(dgate)))
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::{D, Device, Var};
+
+    /// layer_norm + modulate from candle ops (the definition).
+    fn ln_modulate_ref(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Tensor {
+        let mean = x.mean_keepdim(D::Minus1).unwrap();
+        let c = x.broadcast_sub(&mean).unwrap();
+        let var = c.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+        let n = c.broadcast_div(&(var + LN_EPS as f64).unwrap().sqrt().unwrap()).unwrap();
+        n.broadcast_mul(&(scale + 1.0).unwrap()).unwrap().broadcast_add(shift).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let m = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+        d / m
+    }
+
+    fn var(shape: (usize, usize, usize), std: f32, mean: f32) -> Var {
+        Var::from_tensor(&(Tensor::randn(0f32, std, shape, &Device::Cpu).unwrap() + mean as f64).unwrap()).unwrap()
+    }
+
+    /// Forward and every gradient of `ours` and `reference` under a random upstream
+    /// gradient, within 1e-4 relative.
+    fn check(
+        (b, n, d): (usize, usize, usize),
+        per_token: bool,
+        ours: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        reference: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        same_shape_second: bool,
+    ) {
+        let mn = if per_token { n } else { 1 };
+        // An offset mean: the norm must not lose precision on it.
+        let x = var((b, n, d), 2.0, 3.0);
+        let second = if same_shape_second { var((b, n, d), 1.0, 0.0) } else { var((b, mn, d), 0.5, 0.1) };
+        let third = var((b, mn, d), 0.5, -0.2);
+        let w = Tensor::randn(0f32, 1.0, (b, n, d), &Device::Cpu).unwrap();
+        let y1 = ours(&x, &second, &third);
+        let y2 = reference(&x, &second, &third);
+        assert!(max_rel(&y1, &y2) < 1e-4, "forward {}", max_rel(&y1, &y2));
+        let g1 = (y1 * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (y2 * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("x", &x), ("second", &second), ("third", &third)] {
+            let (a, r) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+            assert_eq!(a.dims(), r.dims(), "{name}");
+            assert!(max_rel(a, r) < 1e-4, "grad {name} ({b},{n},{d}) per_token {per_token}: {}", max_rel(a, r));
+        }
+    }
+
+    #[test]
+    fn ln_modulate_matches_the_op_by_op_version_and_its_gradients() {
+        // Odd shapes, per-token and per-sample modulation, and the paper's width.
+        for (shape, per_token) in [((2, 7, 13), true), ((3, 5, 9), false), ((1, 40, 384), true), ((2, 17, 384), false)]
+        {
+            check(shape, per_token, |x, s, c| ln_modulate(x, s, c).unwrap(), ln_modulate_ref, false);
+        }
+    }
+
+    #[test]
+    fn gated_residual_matches_the_op_by_op_version_and_its_gradients() {
+        let reference = |x: &Tensor, y: &Tensor, g: &Tensor| (x + y.broadcast_mul(g).unwrap()).unwrap();
+        for (shape, per_token) in [((2, 7, 13), true), ((3, 5, 9), false), ((1, 40, 384), true), ((2, 17, 384), false)]
+        {
+            check(shape, per_token, |x, y, g| gated_residual(x, y, g).unwrap(), reference, true);
+        }
+    }
+
+    #[test]
+    fn mismatched_modulation_shapes_are_errors() {
+        let x = Tensor::zeros((2, 3, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let bad = Tensor::zeros((2, 2, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let e = ln_modulate(&x, &bad, &bad).unwrap_err().to_string();
+        assert!(e.contains("[2, 3, 4] or [2, 1, 4]"), "{e}");
+        assert!(gated_residual(&x, &x, &bad).is_err());
+    }
+}
