@@ -6,7 +6,10 @@
 //! column. Time is in control steps (observation 0, futures 8 and 16, action step h at h);
 //! action tokens sit at row = col = 0, so only their time channels rotate.
 
-use candle_core::{Device, Tensor};
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, Device, Layout, Shape, Tensor};
+use rayon::prelude::*;
 
 use crate::error::Result;
 
@@ -46,20 +49,69 @@ impl RopeTables {
         Ok(Self { cos: Tensor::cat(&cos, 0)?, sin: Tensor::cat(&sin, 0)? })
     }
 
-    /// Rotates `x` `[B, heads, N, head_dim]`: a differentiable composition of basic ops
-    /// under autograd, candle's fused interleaved kernel (no backward) outside it.
+    /// Rotates `x` `[B, heads, N, head_dim]` (differentiable): one pass forward, and
+    /// backward the inverse rotation of the upstream gradient, instead of the dozen
+    /// full-size ops (and the narrows' zero-padded gradients) of the op-by-op version.
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
-        if !x.track_op() && x.is_contiguous() {
-            return Ok(candle_nn::rotary_emb::rope_i(x, &self.cos, &self.sin)?);
+        let (_, _, n, d) = x.dims4()?;
+        let (tn, half) = self.cos.dims2()?;
+        if tn != n || 2 * half != d {
+            return Err(crate::error::ModarError::Shape {
+                name: "rope input".into(),
+                got: x.dims().to_vec(),
+                expected: format!("[B, heads, {tn}, {}]", 2 * half),
+            });
         }
-        let (b, h, n, d) = x.dims4()?;
-        let pairs = x.reshape((b, h, n, d / 2, 2))?;
-        let x0 = pairs.narrow(4, 0, 1)?.squeeze(4)?;
-        let x1 = pairs.narrow(4, 1, 1)?.squeeze(4)?;
-        let (cos, sin) = (&self.cos, &self.sin);
-        let r0 = (x0.broadcast_mul(cos)? - x1.broadcast_mul(sin)?)?;
-        let r1 = (x0.broadcast_mul(sin)? + x1.broadcast_mul(cos)?)?;
-        Ok(Tensor::stack(&[r0, r1], 4)?.reshape((b, h, n, d))?)
+        let op = Rotate {
+            cos: Arc::new(self.cos.flatten_all()?.to_vec1::<f32>()?),
+            sin: Arc::new(self.sin.flatten_all()?.to_vec1::<f32>()?),
+            n,
+            half,
+            inverse: false,
+        };
+        Ok(x.contiguous()?.apply_op1(op)?)
+    }
+}
+
+/// Rotation of interleaved pairs by the tables' angles (or by their negatives).
+struct Rotate {
+    /// `[N, half]`
+    cos: Arc<Vec<f32>>,
+    sin: Arc<Vec<f32>>,
+    n: usize,
+    half: usize,
+    inverse: bool,
+}
+
+impl CustomOp1 for Rotate {
+    fn name(&self) -> &'static str {
+        "modar-rope"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("rope expects a contiguous tensor") };
+        let x = &s.as_slice::<f32>()?[a..b];
+        let (n, half) = (self.n, self.half);
+        let sign = if self.inverse { -1.0 } else { 1.0 };
+        let mut out = vec![0f32; x.len()];
+        // One row per (sample, head, token); token = row % N picks the angles.
+        out.par_chunks_mut(2 * half).zip(x.par_chunks(2 * half)).enumerate().for_each(|(r, (o, xr))| {
+            let t = (r % n) * half;
+            let (cos, sin) = (&self.cos[t..t + half], &self.sin[t..t + half]);
+            for i in 0..half {
+                let (x0, x1, c, s) = (xr[2 * i], xr[2 * i + 1], cos[i], sign * sin[i]);
+                o[2 * i] = x0 * c - x1 * s;
+                o[2 * i + 1] = x0 * s + x1 * c;
+            }
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        // A rotation's transpose is the rotation by the opposite angle.
+        let inverse =
+            Rotate { cos: self.cos.clone(), sin: self.sin.clone(), n: self.n, half: self.half, inverse: !self.inverse };
+        Ok(Some(grad.contiguous()?.apply_op1(inverse)?))
     }
 }
 
@@ -99,5 +151,41 @@ mod tests {
         let zero = RopeTables::new(&[[0.0; 3]; 4], [4, 2, 2], 1e4, &dev).unwrap().apply(&x).unwrap();
         let d = (zero - &x).unwrap();
         assert!(dot(&d, &d) < 1e-10);
+    }
+
+    /// The rotation from basic candle ops (the definition).
+    fn reference(t: &RopeTables, x: &Tensor) -> Tensor {
+        let (b, h, n, d) = x.dims4().unwrap();
+        let pairs = x.reshape((b, h, n, d / 2, 2)).unwrap();
+        let x0 = pairs.narrow(4, 0, 1).unwrap().squeeze(4).unwrap();
+        let x1 = pairs.narrow(4, 1, 1).unwrap().squeeze(4).unwrap();
+        let r0 = (x0.broadcast_mul(&t.cos).unwrap() - x1.broadcast_mul(&t.sin).unwrap()).unwrap();
+        let r1 = (x0.broadcast_mul(&t.sin).unwrap() + x1.broadcast_mul(&t.cos).unwrap()).unwrap();
+        Tensor::stack(&[r0, r1], 4).unwrap().reshape((b, h, n, d)).unwrap()
+    }
+
+    #[test]
+    fn the_fused_rotation_matches_the_op_by_op_version_and_its_gradient() {
+        let dev = Device::Cpu;
+        // Odd sizes, and the paper's head (64 channels split 16/24/24) over many tokens.
+        for ((b, h, n), split) in [((2, 3, 7), [2, 2, 4]), ((1, 6, 300), [16, 24, 24])] {
+            let d: usize = split.iter().sum();
+            let pos: Vec<Position> = (0..n).map(|i| [(i % 17) as f32, (i % 5) as f32, (i / 5 % 7) as f32]).collect();
+            let t = RopeTables::new(&pos, split, 1e4, &dev).unwrap();
+            let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap()).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
+            let (ours, theirs) = (t.apply(&x).unwrap(), reference(&t, &x));
+            let diff = |a: &Tensor, r: &Tensor| {
+                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+            };
+            assert!(diff(&ours, &theirs) < 1e-5);
+            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(diff(g1.get(&x).unwrap(), g2.get(&x).unwrap()) < 1e-4);
+        }
+        let t = RopeTables::new(&[[0.0; 3]; 3], [2, 2, 4], 1e4, &dev).unwrap();
+        let wrong = Tensor::zeros((1, 1, 4, 8), candle_core::DType::F32, &dev).unwrap();
+        assert!(t.apply(&wrong).is_err(), "4 tokens against tables of 3");
     }
 }
