@@ -1,10 +1,12 @@
 //! `modar train` end to end: resume gives the uninterrupted run's numbers, and `kill -9`
-//! never leaves a partial checkpoint.
+//! never leaves a partial checkpoint, and `--save` streams the losses to a Rerun file.
 #![allow(clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+mod rrd;
 
 use modar_core::checkpoint::Checkpoint;
 use modar_tests::{modar_bin, run_modar, synth_episodes};
@@ -175,4 +177,27 @@ fn kill_9_loses_at_most_one_interval_and_never_leaves_a_partial_checkpoint() {
     let steps: Vec<u64> = losses(&out).iter().map(|l| l.0).collect();
     assert_eq!(steps, (1..=newest + 2).collect::<Vec<_>>(), "one metrics line per step, none repeated");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_saved_training_log_holds_every_step_and_every_validation() {
+    let (dir, data, config) = setup("rerun");
+    let out = dir.join("run");
+    let rrd = dir.join("train.rrd");
+    let (ok, stdout, err) =
+        train(&config, &data, &out, 6, &["--val-every-steps", "3", "--save", rrd.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("wrote") && stdout.contains("train.rrd"), "{stdout}");
+    let t = rrd::times(&rrd, "train_step");
+    let every: std::collections::BTreeSet<i64> = (1..=6).collect();
+    for e in ["train/loss/total", "train/loss/actions", "train/loss/rgb", "train/lr", "train/grad_norm"] {
+        assert_eq!(t.get(&format!("/{e}")), Some(&every), "{e}: {:?}", t.keys().collect::<Vec<_>>());
+    }
+    assert!(t.contains_key("/train/samples_per_sec") && t.contains_key("/train/data_wait_secs"));
+    // Validation at 3 and at the final checkpoint (6), as in metrics.jsonl.
+    let val: std::collections::BTreeSet<i64> = [3, 6].into();
+    assert_eq!(t.get("/val/loss/total"), Some(&val));
+    assert_eq!(t.get("/val/loss/depth"), Some(&val));
+    // The Rerun log and metrics.jsonl agree on the losses' steps.
+    assert_eq!(losses(&out).iter().map(|l| l.0 as i64).collect::<std::collections::BTreeSet<_>>(), every);
 }

@@ -1,11 +1,13 @@
 //! modar-views: turns modar-core data into pictures and Rerun logs — colormaps, DINO PCA,
 //! track overlays, attention heatmaps, the URDF robot posed by an action chunk, the
-//! `DenoiseObserver` that streams every denoising step, and the default blueprint.
+//! `DenoiseObserver` that streams every denoising step, the default blueprint, and
+//! training's time series.
 
 pub mod error;
 pub mod pictures;
 pub mod record;
 pub mod rerun_log;
 pub mod robot;
+pub mod train_log;
 
 pub use error::{Result, ViewError};

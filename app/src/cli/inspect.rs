@@ -94,6 +94,15 @@ pub struct CompareArgs {
 }
 
 impl SinkArgs {
+    /// The service layer's sink, or `None` when no destination is given.
+    pub(super) fn optional(&self) -> Option<Sink> {
+        (self.save.is_some() || self.spawn || self.connect.is_some()).then(|| Sink {
+            save: self.save.clone(),
+            spawn: self.spawn,
+            connect: self.connect.clone(),
+        })
+    }
+
     /// The service layer's sink; at least one destination must be given.
     fn sink(&self) -> Result<Sink> {
         if self.save.is_none() && !self.spawn && self.connect.is_none() {
@@ -116,7 +125,7 @@ impl ObservationArgs {
 }
 
 /// Closes the recording and says where the file went.
-fn close(rec: rerun::RecordingStream, sink: &Sink) -> Result<()> {
+pub(super) fn close(rec: rerun::RecordingStream, sink: &Sink) -> Result<()> {
     if let (Some(size), Some(path)) = (finish(rec, sink)?, &sink.save) {
         println!(
             "wrote {} ({:.1} MB); open it with `rerun {}` (pip install rerun-sdk==0.36.3)",

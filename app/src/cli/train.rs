@@ -17,7 +17,11 @@ use modar_core::data::{Dataset, Prefetcher, index_dir, task_names};
 use modar_core::model::NormStats;
 use modar_core::train::{RunDir, StepReport, Trainer, evaluate, split_validation};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream};
+use modar_views::train_log::{StepScalars, TrainLog, train_blueprint};
 use serde_json::json;
+
+use super::inspect::close;
+use crate::session::rerun::recording;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -66,6 +70,10 @@ pub struct TrainArgs {
     /// Validate every N steps (overrides train.val_every_steps; 0 = at checkpoints only).
     #[arg(long)]
     val_every_steps: Option<u64>,
+    /// Also stream the losses, learning rate, gradient norm, samples/s and data wait to
+    /// Rerun, on a `train_step` timeline (none of these: metrics.jsonl only).
+    #[command(flatten)]
+    sink: super::inspect::SinkArgs,
 }
 
 fn base_config(args: &TrainArgs) -> Result<Option<Config>> {
@@ -158,10 +166,12 @@ fn streams_text(per_stream: &std::collections::BTreeMap<Stream, f32>) -> String 
 }
 
 /// Everything a run needs besides the trainer.
-struct Run {
+struct Run<'a> {
     dir: RunDir,
     train: Arc<Dataset>,
     val: Vec<Batch>,
+    /// Where the time series go, if anywhere.
+    rec: Option<&'a rerun::RecordingStream>,
 }
 
 fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<(Arc<Dataset>, Vec<Batch>, usize)> {
@@ -232,8 +242,22 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         train_ds.episodes().len(),
         cfg.train.batch_size,
     );
-    let run = Run { dir, train: train_ds, val };
-    run_loop(&mut trainer, &run, args.steps)
+    let sink = args.sink.optional();
+    let rec = sink.as_ref().map(|s| recording(s, "modar_train")).transpose()?;
+    if let Some(rec) = &rec {
+        train_blueprint()
+            .send(rec, rerun::blueprint::BlueprintActivation::default())
+            .context("sending the training blueprint")?;
+    }
+    let run = Run { dir, train: train_ds, val, rec: rec.as_ref() };
+    run_loop(&mut trainer, &run, args.steps)?;
+    if let (Some(rec), Some(sink)) = (rec, &sink) {
+        // The run is saved by now: a viewer that went away costs the log, not the run.
+        if let Err(e) = close(rec, sink) {
+            eprintln!("warning: {e:#}; the training run finished and is saved in {}", args.out.display());
+        }
+    }
+    Ok(())
 }
 
 fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
@@ -255,6 +279,7 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
     while trainer.state().step < steps {
         let t0 = Instant::now();
         let batch = prefetch.next_batch()?;
+        let data_wait_secs = t0.elapsed().as_secs_f64();
         let report = match trainer.step(&batch) {
             Ok(r) => r,
             Err(e @ ModarError::NonFinite { .. }) => {
@@ -269,6 +294,17 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         let rate = t.batch_size as f64 / secs;
         samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
         log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
+        if let Some(rec) = run.rec {
+            TrainLog::new(rec).step(&StepScalars {
+                step: report.step,
+                loss: report.loss,
+                per_stream: &report.per_stream,
+                lr: report.lr,
+                grad_norm: report.grad_norm,
+                samples_per_sec,
+                data_wait_secs,
+            })?;
+        }
         let msg =
             format!("loss {:.4} ({}) {:.2} samples/s", report.loss, streams_text(&report.per_stream), samples_per_sec);
         bar.set_position(report.step);
@@ -286,6 +322,9 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         if due_val {
             let (loss, per_stream) = evaluate(trainer.ema_model(), &run.val, t.seed)?;
             metrics.write(json!({"kind": "val", "step": step, "loss": loss, "streams": streams_json(&per_stream)}))?;
+            if let Some(rec) = run.rec {
+                TrainLog::new(rec).validation(step, loss, &per_stream)?;
+            }
             let line = format!("validation at step {step}: loss {loss:.4} ({})", streams_text(&per_stream));
             if interactive {
                 bar.println(&line)
