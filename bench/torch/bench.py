@@ -1,0 +1,58 @@
+"""Times the PyTorch peer the way `modar` is timed: one paper-preset inference (4 modalities
++ actions, 8 Euler steps each, KV cache, batch 1) or one training step (forward, backward,
+AdamW) at a batch size; fp32 eager or bf16 autocast. Prints one line:
+
+    torch <what> <precision> batch <B>: <seconds> s (median of <reps> after a warm-up), peak RSS <GB> GB
+
+python bench.py infer|train [--batch B] [--threads 2] [--reps 1] [--bf16]
+"""
+import argparse
+import resource
+import statistics
+import time
+
+import torch
+
+from modar_peer import Cfg, ModAR, random_inputs
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["infer", "train"])
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--bf16", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    cfg = Cfg()
+    model = ModAR(cfg)
+    batch = random_inputs(cfg, a.batch)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.1)
+
+    def once():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.bf16):
+            if a.what == "infer":
+                model.sample(batch["obs"], batch["proprio"], batch["task"])
+                return
+            loss = model.training_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    once()  # warm-up
+    secs = []
+    for _ in range(a.reps):
+        t = time.perf_counter()
+        once()
+        secs.append(time.perf_counter() - t)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    prec = "bf16" if a.bf16 else "fp32"
+    print(f"torch {a.what} {prec} batch {a.batch}: {statistics.median(secs):.2f} s "
+          f"(median of {a.reps} after a warm-up), peak RSS {rss:.2f} GB", flush=True)
+
+
+if __name__ == "__main__":
+    main()
