@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::Args;
 use modar_core::data::episode_batch;
@@ -105,10 +105,7 @@ impl SinkArgs {
 
     /// The service layer's sink; at least one destination must be given.
     fn sink(&self) -> Result<Sink> {
-        if self.save.is_none() && !self.spawn && self.connect.is_none() {
-            bail!("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL");
-        }
-        Ok(Sink { save: self.save.clone(), spawn: self.spawn, connect: self.connect.clone() })
+        self.optional().context("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL")
     }
 }
 

@@ -171,7 +171,7 @@ struct Run<'a> {
     train: Arc<Dataset>,
     val: Vec<Batch>,
     /// Where the time series go, if anywhere.
-    rec: Option<&'a rerun::RecordingStream>,
+    log: Option<TrainLog<'a>>,
 }
 
 fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<(Arc<Dataset>, Vec<Batch>, usize)> {
@@ -249,7 +249,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             .send(rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the training blueprint")?;
     }
-    let run = Run { dir, train: train_ds, val, rec: rec.as_ref() };
+    let run = Run { dir, train: train_ds, val, log: rec.as_ref().map(TrainLog::new) };
     run_loop(&mut trainer, &run, args.steps)?;
     if let (Some(rec), Some(sink)) = (rec, &sink) {
         // The run is saved by now: a viewer that went away costs the log, not the run.
@@ -294,8 +294,8 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         let rate = t.batch_size as f64 / secs;
         samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
         log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
-        if let Some(rec) = run.rec {
-            TrainLog::new(rec).step(&StepScalars {
+        if let Some(log) = &run.log {
+            log.step(&StepScalars {
                 step: report.step,
                 loss: report.loss,
                 per_stream: &report.per_stream,
@@ -322,8 +322,8 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         if due_val {
             let (loss, per_stream) = evaluate(trainer.ema_model(), &run.val, t.seed)?;
             metrics.write(json!({"kind": "val", "step": step, "loss": loss, "streams": streams_json(&per_stream)}))?;
-            if let Some(rec) = run.rec {
-                TrainLog::new(rec).validation(step, loss, &per_stream)?;
+            if let Some(log) = &run.log {
+                log.validation(step, loss, &per_stream)?;
             }
             let line = format!("validation at step {step}: loss {loss:.4} ({})", streams_text(&per_stream));
             if interactive {

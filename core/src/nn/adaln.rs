@@ -12,6 +12,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::cpu::{F32s, f32_slice};
 
 /// Variance epsilon of the layer norm.
 pub const LN_EPS: f32 = 1e-6;
@@ -64,18 +65,6 @@ impl Dims {
     }
 }
 
-fn f32s<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
-        None => candle_core::bail!("{op} expects contiguous f32 tensors"),
-    }
-}
-
-/// A tensor's values (contiguous f32) — for the backward passes, which run outside autograd.
-fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
-    t.flatten_all()?.to_vec1::<f32>()
-}
-
 /// Mean and 1 / sqrt(var + eps) of one row (two passes: exact enough at any offset).
 fn moments(row: &[f32]) -> (f32, f32) {
     let d = row.len() as f32;
@@ -108,7 +97,7 @@ impl CustomOp3 for LnModulate {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = self.name();
         let dims = Dims::of(op, l1.shape(), &[l2.shape(), l3.shape()])?;
-        let (x, shift, scale) = (f32s(op, s1, l1)?, f32s(op, s2, l2)?, f32s(op, s3, l3)?);
+        let (x, shift, scale) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
         let d = dims.d;
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(d).zip(x.par_chunks(d)).enumerate().for_each(|(r, (o, xr))| {
@@ -130,8 +119,11 @@ impl CustomOp3 for LnModulate {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dims = Dims::of(self.name(), x.shape(), &[shift.shape(), scale.shape()])?;
-        let (xv, sc, g) = (values(x)?, values(scale)?, values(&grad.contiguous()?)?);
+        let op = self.name();
+        let dims = Dims::of(op, x.shape(), &[shift.shape(), scale.shape()])?;
+        let grad = grad.contiguous()?;
+        let (xv, sc, gv) = (F32s::of(op, x)?, F32s::of(op, scale)?, F32s::of(op, &grad)?);
+        let (xv, sc, g) = (xv.slice()?, sc.slice()?, gv.slice()?);
         let d = dims.d;
         // Per row: n = (x - mean) * inv, dn = g (1 + scale);
         // dx = inv (dn - mean(dn) - n mean(dn n)), dshift = g, dscale = g n.
@@ -160,7 +152,7 @@ impl CustomOp3 for LnModulate {
         });
         let dev = x.device();
         let dx = Tensor::from_vec(dx, x.shape(), dev)?;
-        let dshift = reduce_tokens(g, dims, dev)?;
+        let dshift = if dims.per_token { grad.clone() } else { grad.sum_keepdim(1)? };
         let dscale = reduce_tokens(dscale, dims, dev)?;
         debug_assert_eq!(dshift.dims3()?, dims.m_shape());
         Ok((Some(dx), Some(dshift), Some(dscale)))
@@ -188,7 +180,7 @@ impl CustomOp3 for GatedResidual {
             candle_core::bail!("{op}: x is {:?} but y is {:?}", l1.shape(), l2.shape());
         }
         let dims = Dims::of(op, l1.shape(), &[l3.shape()])?;
-        let (x, y, gate) = (f32s(op, s1, l1)?, f32s(op, s2, l2)?, f32s(op, s3, l3)?);
+        let (x, y, gate) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
         let d = dims.d;
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
@@ -210,8 +202,11 @@ impl CustomOp3 for GatedResidual {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dims = Dims::of(self.name(), y.shape(), &[gate.shape()])?;
-        let (yv, gv, g) = (values(y)?, values(gate)?, values(&grad.contiguous()?)?);
+        let op = self.name();
+        let dims = Dims::of(op, y.shape(), &[gate.shape()])?;
+        let grad = grad.contiguous()?;
+        let (yv, gv, g) = (F32s::of(op, y)?, F32s::of(op, gate)?, F32s::of(op, &grad)?);
+        let (yv, gv, g) = (yv.slice()?, gv.slice()?, g.slice()?);
         let d = dims.d;
         let mut dy = vec![0f32; yv.len()];
         let mut dgate = vec![0f32; yv.len()];
@@ -298,6 +293,15 @@ mod tests {
         {
             check(shape, per_token, |x, y, g| gated_residual(x, y, g).unwrap(), reference, true);
         }
+    }
+
+    #[test]
+    fn without_modulation_it_is_candles_layer_norm() {
+        let x = Tensor::randn(0f32, 3.0, (2, 5, 16), &Device::Cpu).unwrap();
+        let zeros = Tensor::zeros((2, 1, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let ones = Tensor::ones(16, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let fused = candle_nn::ops::layer_norm(&x, &ones, &ones.zeros_like().unwrap(), LN_EPS).unwrap();
+        assert!(max_rel(&ln_modulate(&x, &zeros, &zeros).unwrap(), &fused) < 1e-4);
     }
 
     #[test]

@@ -10,6 +10,7 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::cpu::{F32s, f32_slice};
 
 /// `x + bias` over the last dim: x `[rows, out]`, bias `[out]`. Differentiable in both.
 pub fn add_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
@@ -33,10 +34,7 @@ impl CustomOp2 for AddBias {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (Some((a1, b1)), Some((a2, b2))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("add_bias expects contiguous tensors");
-        };
-        let (x, bias) = (&s1.as_slice::<f32>()?[a1..b1], &s2.as_slice::<f32>()?[a2..b2]);
+        let (x, bias) = (f32_slice("add_bias", s1, l1)?, f32_slice("add_bias", s2, l2)?);
         let out_dim = bias.len();
         if l2.shape().rank() != 1 || l1.shape().dims().last() != Some(&out_dim) {
             candle_core::bail!("add_bias: x {:?} does not end in the bias's {:?}", l1.shape(), l2.shape());
@@ -60,8 +58,10 @@ impl CustomOp2 for AddBias {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let out_dim = bias.dim(0)?;
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let grad = grad.contiguous()?;
+        let g = F32s::of(self.name(), &grad)?;
         let partial: Vec<Vec<f64>> = g
+            .slice()?
             .par_chunks(out_dim * ROWS_PER_TASK)
             .map(|rows| {
                 let mut acc = vec![0f64; out_dim];

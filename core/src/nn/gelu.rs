@@ -7,6 +7,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 
 use crate::error::Result;
+use crate::nn::cpu::f32_slice;
 
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 const COEFF: f32 = 0.044_715;
@@ -42,13 +43,6 @@ fn par_map(x: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
     out
 }
 
-fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
-        None => candle_core::bail!("gelu expects a contiguous f32 tensor"),
-    }
-}
-
 struct Gelu;
 
 impl CustomOp1 for Gelu {
@@ -57,7 +51,7 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l)?;
+        let x = f32_slice("gelu", s, l)?;
         Ok((CpuStorage::F32(par_map(x, |_, v| gelu_scalar(v))), l.shape().clone()))
     }
 
@@ -81,7 +75,7 @@ impl CustomOp2 for GeluGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (x, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
+        let (x, g) = (f32_slice("gelu backward", s1, l1)?, f32_slice("gelu backward", s2, l2)?);
         if x.len() != g.len() {
             candle_core::bail!("gelu backward: {} values vs {} gradients", x.len(), g.len());
         }

@@ -1,9 +1,9 @@
 //! Transformer building blocks: adaLN-Zero DiT block, final layer, timestep embedder.
 //!
-//! Layer norm and softmax are written from basic candle ops on purpose: candle's fused
-//! `softmax_last_dim`, `layer_norm` fast path, `rms_norm` and `sdpa` have no backward
-//! pass, so gradients would silently stop (docs/architecture.md, "Decisions where we
-//! departed from the obvious").
+//! Layer norm, RoPE and attention are our custom ops (`adaln`, `rope`, `attention`):
+//! candle's fused `layer_norm`, `rotary_emb` and `sdpa` have no backward pass, so
+//! gradients would silently stop (docs/architecture.md, "Decisions where we departed from
+//! the obvious").
 
 use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -12,8 +12,6 @@ use crate::error::Result;
 use crate::nn::adaln::{gated_residual, ln_modulate};
 use crate::nn::bias::add_bias;
 use crate::nn::rope::RopeTables;
-
-const LN_EPS: f64 = crate::nn::adaln::LN_EPS as f64;
 
 /// y = x W^T + b over the last dim of any-rank x.
 ///
@@ -61,29 +59,6 @@ pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
 /// A zero-initialised linear layer (adaLN-Zero modulation and output heads).
 pub fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     Linear::with_init(in_dim, out_dim, Init::Const(0.0), vb)
-}
-
-/// Layer norm over the last dim without affine parameters (adaLN supplies them).
-/// Outside autograd it uses candle's fused kernel, which has no backward pass.
-pub fn layer_norm(x: &Tensor) -> Result<Tensor> {
-    if !x.track_op() && x.is_contiguous() {
-        let d = x.dim(D::Minus1)?;
-        let ones = Tensor::ones(d, x.dtype(), x.device())?;
-        let zeros = Tensor::zeros(d, x.dtype(), x.device())?;
-        return Ok(candle_nn::ops::layer_norm(x, &ones, &zeros, LN_EPS as f32)?);
-    }
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    Ok(centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)?)
-}
-
-/// Softmax over the last dim; the max shift is detached (it cancels mathematically).
-pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    let max = x.max_keepdim(D::Minus1)?.detach();
-    let e = x.broadcast_sub(&max)?.exp()?;
-    let s = e.sum_keepdim(D::Minus1)?;
-    Ok(e.broadcast_div(&s)?)
 }
 
 /// Per-segment conditioning broadcast to tokens.
@@ -241,27 +216,5 @@ impl TimestepEmbedder {
         let angle = (tau.unsqueeze(D::Minus1)? * 1000.0)?.broadcast_mul(&freqs)?;
         let emb = Tensor::cat(&[angle.cos()?, angle.sin()?], D::Minus1)?;
         self.fc2.forward(&self.fc1.forward(&emb)?.silu()?)
-    }
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-    use candle_core::Device;
-
-    #[test]
-    fn differentiable_norm_and_softmax_match_candle_fused_ops() {
-        let x = Tensor::randn(0f32, 3.0, (2, 5, 16), &Device::Cpu).unwrap();
-        let ours = softmax_last_dim(&x).unwrap();
-        let fused = candle_nn::ops::softmax_last_dim(&x).unwrap();
-        let d = (ours - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(d < 1e-6, "{d}");
-        let ones = Tensor::ones(16, candle_core::DType::F32, &Device::Cpu).unwrap();
-        let zeros = Tensor::zeros(16, candle_core::DType::F32, &Device::Cpu).unwrap();
-        let fused = candle_nn::ops::layer_norm(&x, &ones, &zeros, LN_EPS as f32).unwrap();
-        let d =
-            (layer_norm(&x).unwrap() - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(d < 1e-4, "{d}");
     }
 }

@@ -5,6 +5,7 @@
 pub mod adaln;
 pub mod attention;
 pub mod bias;
+mod cpu;
 pub mod fastmath;
 pub mod gelu;
 pub mod layers;

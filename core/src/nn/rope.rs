@@ -6,12 +6,11 @@
 //! column. Time is in control steps (observation 0, futures 8 and 16, action step h at h);
 //! action tokens sit at row = col = 0, so only their time channels rotate.
 
-use std::sync::Arc;
-
 use candle_core::{CpuStorage, CustomOp1, Device, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::cpu::{F32s, f32_slice};
 
 /// A token position: (time in control steps, patch row, patch col).
 pub type Position = [f32; 3];
@@ -62,22 +61,16 @@ impl RopeTables {
                 expected: format!("[B, heads, {tn}, {}]", 2 * half),
             });
         }
-        let op = Rotate {
-            cos: Arc::new(self.cos.flatten_all()?.to_vec1::<f32>()?),
-            sin: Arc::new(self.sin.flatten_all()?.to_vec1::<f32>()?),
-            n,
-            half,
-            inverse: false,
-        };
+        let op = Rotate { cos: self.cos.contiguous()?, sin: self.sin.contiguous()?, n, half, inverse: false };
         Ok(x.contiguous()?.apply_op1(op)?)
     }
 }
 
 /// Rotation of interleaved pairs by the tables' angles (or by their negatives).
 struct Rotate {
-    /// `[N, half]`
-    cos: Arc<Vec<f32>>,
-    sin: Arc<Vec<f32>>,
+    /// `[N, half]`, contiguous (read in place)
+    cos: Tensor,
+    sin: Tensor,
     n: usize,
     half: usize,
     inverse: bool,
@@ -89,15 +82,16 @@ impl CustomOp1 for Rotate {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("rope expects a contiguous tensor") };
-        let x = &s.as_slice::<f32>()?[a..b];
+        let x = f32_slice("rope", s, l)?;
+        let (cos, sin) = (F32s::of("rope", &self.cos)?, F32s::of("rope", &self.sin)?);
+        let (cos, sin) = (cos.slice()?, sin.slice()?);
         let (n, half) = (self.n, self.half);
         let sign = if self.inverse { -1.0 } else { 1.0 };
         let mut out = vec![0f32; x.len()];
         // One row per (sample, head, token); token = row % N picks the angles.
         out.par_chunks_mut(2 * half).zip(x.par_chunks(2 * half)).enumerate().for_each(|(r, (o, xr))| {
             let t = (r % n) * half;
-            let (cos, sin) = (&self.cos[t..t + half], &self.sin[t..t + half]);
+            let (cos, sin) = (&cos[t..t + half], &sin[t..t + half]);
             for i in 0..half {
                 let (x0, x1, c, s) = (xr[2 * i], xr[2 * i + 1], cos[i], sign * sin[i]);
                 o[2 * i] = x0 * c - x1 * s;
