@@ -59,6 +59,7 @@ pub fn episode(n: usize, labeled: bool, cfg: &modar_core::config::ModelConfig) -
             action: labeled.then(|| vec![100.0 + i as f32; 14]),
             dino: Some(vec![-(i as f32); cfg.dino_dim * q]),
             tracks: vec![(0..2 * q).flat_map(|k| [i as f32, k as f32, 1.0]).collect()],
+            plan: None,
         })
         .collect();
     Episode { meta, frames }

@@ -24,6 +24,26 @@ pub struct CameraFrame {
     pub depth: Vec<f32>,
 }
 
+/// The shape of a [`Solid`], MuJoCo's sizes: half extents, or radius and half length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SolidShape {
+    Box([f64; 3]),
+    Cylinder { radius: f64, half_length: f64 },
+    Sphere(f64),
+}
+
+/// One geom of the scene that is not the robot (table, objects), posed in the world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solid {
+    /// `{body}/{geom index}`: stable across frames, for logging.
+    pub name: String,
+    pub shape: SolidShape,
+    pub pos: V3,
+    /// Row-major world rotation.
+    pub rot: M3,
+    pub rgba: [f32; 4],
+}
+
 /// A scene being simulated.
 #[derive(Debug)]
 pub struct SimEnv {
@@ -227,6 +247,32 @@ impl SimEnv {
             .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
             .ok_or_else(|| scene_err(&self.name, format!("no joint `{name}`")))?;
         Ok(self.model.jnt_qposadr()[id] as usize)
+    }
+
+    /// Every box, cylinder and sphere geom that is not part of the robot (the table and
+    /// the task's objects) at its current world pose; planes are left out.
+    pub fn solids(&self) -> Vec<Solid> {
+        let links: Vec<&str> = self.robot.urdf.links.iter().map(|l| l.name.as_str()).collect();
+        let (types, sizes, bodies, rgba) =
+            (self.model.geom_type(), self.model.geom_size(), self.model.geom_bodyid(), self.model.geom_rgba());
+        let (xpos, xmat) = (self.data.geom_xpos(), self.data.geom_xmat());
+        let mut out = Vec::new();
+        for g in 0..types.len() {
+            let body = bodies[g] as usize;
+            let body_name = self.model.id_to_name(MjtObjBase::mjOBJ_BODY, body).unwrap_or("world");
+            if links.contains(&body_name) {
+                continue;
+            }
+            let sz = sizes[g];
+            let shape = match MjtGeom::from(types[g]) {
+                MjtGeom::mjGEOM_BOX => SolidShape::Box(sz),
+                MjtGeom::mjGEOM_CYLINDER => SolidShape::Cylinder { radius: sz[0], half_length: sz[1] },
+                MjtGeom::mjGEOM_SPHERE => SolidShape::Sphere(sz[0]),
+                _ => continue,
+            };
+            out.push(Solid { name: format!("{body_name}/{g}"), shape, pos: xpos[g], rot: xmat[g], rgba: rgba[g] });
+        }
+        out
     }
 
     /// Seconds of simulated time per control step.

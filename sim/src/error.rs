@@ -25,6 +25,9 @@ pub enum SimError {
     /// Writing or reading an episode failed.
     #[error(transparent)]
     Episode(#[from] modar_core::ModarError),
+    /// Something watching a rollout (a recorder, a logger) failed.
+    #[error("rollout observer: {0}")]
+    Observer(String),
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
 }

@@ -26,6 +26,8 @@ pub struct ModelPolicy {
     calls: u64,
     /// Actions executed from each chunk before the next inference.
     execute: usize,
+    /// The last predicted chunk, whole.
+    last: Vec<Action>,
 }
 
 impl ModelPolicy {
@@ -43,7 +45,7 @@ impl ModelPolicy {
             )));
         }
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
-        Ok(Self { model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK })
+        Ok(Self { model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK, last: Vec::new() })
     }
 
     /// Executes only the first `steps` actions (1 to [`CHUNK`]) of each predicted chunk
@@ -77,9 +79,8 @@ impl Policy for ModelPolicy {
         let out = sample(&self.model, &obs, opts, &mut NoObserver)?;
         let a = out.streams.get(&Stream::Actions).ok_or_else(|| SimError::Policy("no action chunk sampled".into()))?;
         let rows = a.squeeze(0).and_then(|t| t.to_vec2::<f32>()).map_err(modar_core::ModarError::from)?;
-        Ok(rows
+        self.last = rows
             .iter()
-            .take(self.execute)
             .map(|r| {
                 let mut act = [0.0; ACTION_DIM];
                 for (k, v) in r.iter().take(ACTION_DIM).enumerate() {
@@ -87,9 +88,13 @@ impl Policy for ModelPolicy {
                 }
                 act
             })
-            .collect())
+            .collect();
+        Ok(self.last.iter().take(self.execute).copied().collect())
     }
     fn needs_image(&self) -> bool {
         true
+    }
+    fn plan(&self) -> Option<&[Action]> {
+        Some(&self.last)
     }
 }

@@ -31,6 +31,47 @@ pub trait Policy {
     fn act(&mut self, world: &mut World, input: &PolicyInput) -> Result<Vec<Action>>;
     /// Whether `input.image` must be rendered.
     fn needs_image(&self) -> bool;
+    /// The whole chunk the last `act` predicted, where it executes only a part of it (a
+    /// learned policy replanning early); `None`: what `act` returned is the plan.
+    fn plan(&self) -> Option<&[Action]> {
+        None
+    }
+}
+
+/// One control step as an observer sees it, before `action` is executed.
+#[derive(Debug)]
+pub struct StepView<'a> {
+    /// Control steps since the episode started.
+    pub step: usize,
+    /// The head camera (rendered when the policy or an observer needs it).
+    pub image: Option<&'a CameraFrame>,
+    /// Joint positions in action order.
+    pub proprio: Action,
+    /// The command about to be executed.
+    pub action: Action,
+}
+
+/// Watches rollouts step by step (to record or log them); an error from any hook stops
+/// the rollout with that error.
+pub trait RolloutObserver {
+    /// Whether every control step must render the camera, not only the policy's.
+    fn needs_images(&self) -> bool {
+        false
+    }
+    /// After the world was reset for an episode.
+    fn on_start(&mut self, _world: &mut World) -> Result<()> {
+        Ok(())
+    }
+    /// The policy replanned at control step `step`: its whole predicted chunk.
+    fn on_plan(&mut self, _world: &mut World, _step: usize, _plan: &[Action]) -> Result<()> {
+        Ok(())
+    }
+    /// Before every control step.
+    fn on_step(&mut self, world: &mut World, step: &StepView) -> Result<()>;
+    /// After the last step, with the policy's name and the outcome.
+    fn on_end(&mut self, _world: &mut World, _policy: &str, _outcome: &Outcome) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// The scripted expert as a policy (privileged: it plans from the true object poses).
@@ -68,13 +109,27 @@ pub struct Outcome {
 
 /// Runs `policy` on episode `seed` of `world`'s task until the task's step limit.
 pub fn rollout(world: &mut World, policy: &mut dyn Policy, seed: u64) -> Result<Outcome> {
+    rollout_observed(world, policy, seed, &mut [])
+}
+
+/// [`rollout`], with `observers` watching every step.
+pub fn rollout_observed(
+    world: &mut World,
+    policy: &mut dyn Policy,
+    seed: u64,
+    observers: &mut [&mut dyn RolloutObserver],
+) -> Result<Outcome> {
     world.reset(seed)?;
     policy.reset(world)?;
+    for o in observers.iter_mut() {
+        o.on_start(world)?;
+    }
+    let every_frame = observers.iter().any(|o| o.needs_images());
     let max = world.task.max_steps();
     let mut step = 0;
     let mut closest = world.task.gap_m(&world.env).unwrap_or(f64::INFINITY);
     while step < max {
-        let image = if policy.needs_image() { Some(world.env.render()?) } else { None };
+        let mut image = if policy.needs_image() || every_frame { Some(world.env.render()?) } else { None };
         let input = PolicyInput { task: world.task.name, step, image: image.as_ref(), proprio: world.env.proprio() };
         let chunk = policy.act(world, &input)?;
         if chunk.is_empty() || chunk.len() > CHUNK {
@@ -84,14 +139,34 @@ pub fn rollout(world: &mut World, policy: &mut dyn Policy, seed: u64) -> Result<
                 chunk.len()
             )));
         }
-        for a in chunk.iter().take(max - step) {
+        if !observers.is_empty() {
+            let plan = policy.plan().map(<[Action]>::to_vec).unwrap_or_else(|| chunk.clone());
+            for o in observers.iter_mut() {
+                o.on_plan(world, step, &plan)?;
+            }
+        }
+        for (k, a) in chunk.iter().take(max - step).enumerate() {
+            if !observers.is_empty() {
+                if k > 0 && every_frame {
+                    image = Some(world.env.render()?);
+                }
+                let view = StepView { step, image: image.as_ref(), proprio: world.env.proprio(), action: *a };
+                for o in observers.iter_mut() {
+                    o.on_step(world, &view)?;
+                }
+            }
             world.env.step(a)?;
             world.task.update(&world.env);
             closest = closest.min(world.task.gap_m(&world.env).unwrap_or(f64::INFINITY));
             step += 1;
         }
     }
-    Ok(Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest })
+    let outcome = Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest };
+    let name = policy.name();
+    for o in observers.iter_mut() {
+        o.on_end(world, &name, &outcome)?;
+    }
+    Ok(outcome)
 }
 
 /// The 95 % Wilson score interval (z = 1.96) of a success rate of `successes` out of

@@ -175,3 +175,125 @@ fn bad_robot_scene_and_task_names_are_errors_that_say_what() {
     assert!(e.contains("broken scene"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The expert, replanning early: a 16-step "prediction" (its next 4 commands, then the
+/// last one held) of which it executes the first 4.
+#[derive(Default)]
+struct EarlyExpert {
+    expert: Option<modar_sim::tasks::Plan>,
+    plan: Vec<Action>,
+}
+impl Policy for EarlyExpert {
+    fn name(&self) -> String {
+        "expert, replanning every 4".into()
+    }
+    fn reset(&mut self, world: &World) -> Result<()> {
+        self.expert = Some(world.expert()?);
+        Ok(())
+    }
+    fn act(&mut self, world: &mut World, _: &PolicyInput) -> Result<Vec<Action>> {
+        let expert = self.expert.as_mut().unwrap();
+        let chunk: Vec<Action> = (0..4).map(|_| expert.next(&mut world.ik)).collect();
+        self.plan = chunk.clone();
+        self.plan.resize(16, chunk[3]);
+        Ok(chunk)
+    }
+    fn needs_image(&self) -> bool {
+        false
+    }
+    fn plan(&self) -> Option<&[Action]> {
+        Some(&self.plan)
+    }
+}
+
+/// Counts what it is shown.
+#[derive(Default)]
+struct Counter {
+    starts: usize,
+    steps: Vec<usize>,
+    plans: Vec<(usize, usize)>,
+    images: usize,
+    ends: Vec<bool>,
+}
+impl modar_sim::rollout::RolloutObserver for Counter {
+    fn needs_images(&self) -> bool {
+        true
+    }
+    fn on_start(&mut self, _: &mut World) -> Result<()> {
+        self.starts += 1;
+        Ok(())
+    }
+    fn on_plan(&mut self, _: &mut World, step: usize, plan: &[Action]) -> Result<()> {
+        self.plans.push((step, plan.len()));
+        Ok(())
+    }
+    fn on_step(&mut self, _: &mut World, s: &modar_sim::rollout::StepView) -> Result<()> {
+        self.steps.push(s.step);
+        self.images += usize::from(s.image.is_some());
+        Ok(())
+    }
+    fn on_end(&mut self, _: &mut World, _: &str, o: &modar_sim::rollout::Outcome) -> Result<()> {
+        self.ends.push(o.success);
+        Ok(())
+    }
+}
+
+#[test]
+fn observed_rollouts_are_unchanged_and_a_recorded_one_replays_its_commands() {
+    use modar_sim::record::RolloutRecorder;
+    use modar_sim::rollout::{RolloutObserver, rollout_observed};
+    let dir = std::env::temp_dir().join(format!("modar-sim-rollout-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let mut world = World::new("lift", &default_urdf(), true).unwrap();
+    let plain = rollout(&mut world, &mut EarlyExpert::default(), 77).unwrap();
+    let (mut counter, mut recorder) = (Counter::default(), RolloutRecorder::new(&dir, &[[4, 4]], 4));
+    let mut observers: Vec<&mut dyn RolloutObserver> = vec![&mut counter, &mut recorder];
+    let seen = rollout_observed(&mut world, &mut EarlyExpert::default(), 77, &mut observers).unwrap();
+    // Watching (and rendering every frame) does not change the rollout.
+    assert_eq!((seen.success, seen.steps, seen.closest_m), (plain.success, plain.steps, plain.closest_m));
+    assert!(seen.success, "the expert lifts the cube");
+    assert_eq!(counter.starts, 1);
+    assert_eq!(counter.steps, (0..seen.steps).collect::<Vec<_>>(), "every step once, in order");
+    assert_eq!(counter.images, seen.steps, "every step rendered");
+    let replans: Vec<(usize, usize)> = (0..seen.steps).step_by(4).map(|s| (s, 16)).collect();
+    assert_eq!(counter.plans, replans, "a whole 16-step plan at every 4th step");
+    assert_eq!(counter.ends, vec![true]);
+
+    // The recorded rollout: every frame, the executed commands, the plans where made.
+    assert_eq!(recorder.written.len(), 1);
+    let ep = read_episode(&recorder.written[0]).unwrap();
+    let meta = ep.meta.rollout.as_ref().unwrap();
+    assert_eq!((meta.seed, meta.success, meta.replan_every), (77, true, 4));
+    assert_eq!(meta.policy, "expert, replanning every 4");
+    assert_eq!(ep.frames.len(), seen.steps);
+    let with_plan: Vec<usize> = (0..ep.frames.len()).filter(|&i| ep.frames[i].plan.is_some()).collect();
+    assert_eq!(with_plan, replans.iter().map(|r| r.0).collect::<Vec<_>>());
+    for &i in &with_plan {
+        let plan = ep.frames[i].plan.as_ref().unwrap();
+        assert_eq!(plan.len(), 16 * 14);
+        for k in 0..4.min(ep.frames.len() - i) {
+            assert_eq!(&plan[k * 14..(k + 1) * 14], ep.frames[i + k].action.as_deref().unwrap(), "frame {i} row {k}");
+        }
+    }
+    // Replaying the recorded commands from the same seed ends the same way.
+    world.reset(77).unwrap();
+    let mut closest = f64::INFINITY;
+    for f in &ep.frames {
+        let a: Action = std::array::from_fn(|k| f.action.as_ref().unwrap()[k] as f64);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+        closest = closest.min(world.task.gap_m(&world.env).unwrap());
+    }
+    assert!(world.task.success(&world.env), "the replay lifts the cube too");
+    assert!((closest - meta.closest_m).abs() < 2e-3, "closest approach {closest} vs recorded {}", meta.closest_m);
+    // The scene's solids are the table and the cube, not the robot.
+    let solids = world.env.solids();
+    assert!(
+        solids.iter().any(|s| s.name.starts_with("cube/")),
+        "{:?}",
+        solids.iter().map(|s| &s.name).collect::<Vec<_>>()
+    );
+    assert!(solids.iter().any(|s| s.name.starts_with("world/")), "the table");
+    assert!(!solids.iter().any(|s| s.name.contains("hand") || s.name.contains("finger")));
+    std::fs::remove_dir_all(&dir).ok();
+}

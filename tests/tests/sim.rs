@@ -1,8 +1,13 @@
 //! `modar sim` end to end: tasks listed, demonstrations recorded and readable, the
-//! expert evaluated in closed loop, bad inputs named.
+//! expert evaluated in closed loop, a checkpoint's rollouts logged to Rerun and recorded
+//! as episodes that `modar inspect` opens, bad inputs named.
 #![allow(clippy::unwrap_used)]
 
+use std::collections::BTreeSet;
+
 use modar_tests::run_modar;
+
+mod rrd;
 
 #[test]
 fn record_then_inspect_then_evaluate() {
@@ -58,5 +63,82 @@ fn record_then_inspect_then_evaluate() {
     let (ok, _, err) =
         run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", d, "--urdf", "/nonexistent/r.urdf"]);
     assert!(!ok && err.contains("/nonexistent/r.urdf"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
+    let dir = std::env::temp_dir().join(format!("modar-cli-rollout-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/default/tiny-sim.safetensors");
+    let (rrd_path, rec_dir) = (dir.join("eval.rrd"), dir.join("rollouts"));
+    let args = [
+        "sim",
+        "eval",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--replan-every",
+        "8",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--save",
+        rrd_path.to_str().unwrap(),
+        "--record",
+        rec_dir.to_str().unwrap(),
+    ];
+    let (ok, out, err) = run_modar(&args);
+    assert!(ok, "{err}");
+    assert!(out.contains("recorded 1 rollouts") && out.contains("eval.rrd"), "{out}");
+    let (ok, tasks, _) = run_modar(&["sim", "tasks"]);
+    assert!(ok);
+    let max_steps: i64 = tasks
+        .lines()
+        .find(|l| l.starts_with("lift"))
+        .and_then(|l| l.split_whitespace().nth(3))
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{tasks}"));
+
+    // The Rerun log: every step of the camera, robot and objects; a plan every 8 steps.
+    let t = rrd::times(&rrd_path, "sim_step");
+    let root = "/rollouts/lift_1000000";
+    let every: BTreeSet<i64> = (0..max_steps).collect();
+    for e in
+        ["camera/rgb", "camera/depth", "scene/robot/right_hand", "scene/trail", "joints/measured/right_elbow", "gap_cm"]
+    {
+        assert_eq!(t.get(&format!("{root}/{e}")), Some(&every), "{e}: {:?}", t.keys().take(40).collect::<Vec<_>>());
+    }
+    assert!(t.keys().any(|k| k.starts_with(&format!("{root}/scene/objects/cube/"))), "the cube is drawn");
+    let replans: BTreeSet<i64> = (0..max_steps).step_by(8).collect();
+    assert_eq!(t.get(&format!("{root}/scene/plan/right")), Some(&replans));
+    // The joint curves of each 16-step plan run 16 steps past the step it was made at.
+    let planned = &t[&format!("{root}/joints/plan/right_elbow")];
+    assert_eq!(planned.iter().max(), Some(&(max_steps - 8 + 15)));
+    assert_eq!(t.get(&format!("{root}/outcome")), Some(&BTreeSet::from([max_steps])));
+
+    // The recorded episode: a rollout with a chunk on every 8th frame, and inspect opens it.
+    let (ok, out, err) = run_modar(&["data", "inspect", rec_dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let chunks = replans.len();
+    assert!(out.contains("rollout of") && out.contains(&format!("{chunks} predicted chunks")), "{out}");
+    assert!(out.contains(&format!("{max_steps} frames")), "{out}");
+    let episode = rec_dir.join("lift_1000000.mcap");
+    let insp = dir.join("insp.rrd");
+    let (ok, out, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episode",
+        episode.to_str().unwrap(),
+        "--frame",
+        "16",
+        "--save",
+        insp.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("lift_1000000.mcap frame 16") && out.contains("actions"), "{out}");
+    let t = rrd::times(&insp, "denoise_step");
+    assert!(t.keys().any(|k| k.starts_with("/pred/rgb/")), "{:?}", t.keys().collect::<Vec<_>>());
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -201,3 +201,31 @@ fn a_saved_training_log_holds_every_step_and_every_validation() {
     // The Rerun log and metrics.jsonl agree on the losses' steps.
     assert_eq!(losses(&out).iter().map(|l| l.0 as i64).collect::<std::collections::BTreeSet<_>>(), every);
 }
+
+#[test]
+fn periodic_inspections_log_the_held_out_frames_at_their_steps() {
+    let (dir, data, config) = setup("inspect");
+    let out = dir.join("run");
+    let rrd = dir.join("train.rrd");
+    let (ok, _, err) = train(&config, &data, &out, 2, &["--inspect-every", "2"]);
+    assert!(!ok && err.contains("--inspect-every") && err.contains("--save"), "{err}");
+    let (ok, stdout, err) = train(&config, &data, &out, 4, &["--inspect-every", "2", "--save", rrd.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("inspection at step 2") && stdout.contains("inspection at step 4"), "{stdout}");
+    let t = rrd::times(&rrd, "train_step");
+    let inspected: std::collections::BTreeSet<i64> = [0, 2, 4].into();
+    let roots: Vec<&String> =
+        t.keys().filter(|k| k.starts_with("/inspect/") && k.ends_with("/pred/rgb/t+8/x_hat")).collect();
+    assert!(!roots.is_empty(), "{:?}", t.keys().collect::<Vec<_>>());
+    for r in &roots {
+        assert_eq!(t.get(*r), Some(&inspected), "{r}");
+    }
+    let errors: Vec<&String> = t.keys().filter(|k| k.starts_with("/inspect_error/") && k.ends_with("/rgb")).collect();
+    assert_eq!(errors.len(), roots.len(), "{errors:?}");
+    assert_eq!(t.get("/train/inspect_secs"), Some(&inspected));
+    // The inspections keep `modar inspect`'s layout: every denoising step of every stream.
+    let d = rrd::times(&rrd, "denoise_step");
+    let steps = &d[roots[0].as_str()];
+    assert!(steps.len() > 2, "{steps:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}

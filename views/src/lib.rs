@@ -1,13 +1,14 @@
 //! modar-views: turns modar-core data into pictures and Rerun logs — colormaps, DINO PCA,
 //! track overlays, attention heatmaps, the URDF robot posed by an action chunk, the
-//! `DenoiseObserver` that streams every denoising step, the default blueprint, and
-//! training's time series.
+//! `DenoiseObserver` that streams every denoising step, the default blueprint,
+//! training's time series and closed-loop rollouts.
 
 pub mod error;
 pub mod pictures;
 pub mod record;
 pub mod rerun_log;
 pub mod robot;
+pub mod rollout_log;
 pub mod train_log;
 
 pub use error::{Result, ViewError};

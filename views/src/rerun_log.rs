@@ -20,7 +20,7 @@ use rerun::RecordingStream;
 
 use crate::error::{Result, ViewError};
 use crate::pictures::{Painter, Picture, attention_picture, mask_picture, rgb_picture, stream_error};
-use crate::robot::{RobotModel, Shape};
+use crate::robot::{Pose, RobotModel, Shape};
 
 /// Timeline of the Euler steps of one inference.
 pub const DENOISE_STEP: &str = "denoise_step";
@@ -287,6 +287,51 @@ pub fn log_action_chunk(
     Ok(())
 }
 
+/// Logs a primitive `shape` (static) at `path`, coloured `rgba`; `solid` fills boxes and
+/// cylinders (otherwise drawn as wireframes, so what is inside stays visible).
+pub fn log_shape(rec: &RecordingStream, path: &str, shape: &Shape, rgba: [u8; 4], solid: bool) -> Result<()> {
+    let color = rerun::Color::from_unmultiplied_rgba(rgba[0], rgba[1], rgba[2], rgba[3]);
+    let fill = if solid { rerun::components::FillMode::Solid } else { rerun::components::FillMode::MajorWireframe };
+    match *shape {
+        Shape::Box(h) => {
+            rec.log_static(path, &rerun::Boxes3D::from_half_sizes([h]).with_colors([color]).with_fill_mode(fill))
+        }
+        Shape::Cylinder { radius, length } => rec.log_static(
+            path,
+            &rerun::Cylinders3D::from_lengths_and_radii([length], [radius]).with_colors([color]).with_fill_mode(fill),
+        ),
+        Shape::Sphere(r) => rec.log_static(path, &rerun::Ellipsoids3D::from_radii([r]).with_colors([color])),
+    }
+    .map_err(rr_err)
+}
+
+fn transform(pose: &Pose) -> rerun::Transform3D {
+    rerun::Transform3D::from_translation_rotation(
+        [pose.pos[0] as f32, pose.pos[1] as f32, pose.pos[2] as f32],
+        rerun::Quaternion::from_xyzw(pose.quat_xyzw()),
+    )
+}
+
+/// Logs `robot`'s geometry once (static) under `{base}/{link}/geom_{i}`, every part in its
+/// URDF colour or `tint`.
+pub fn log_robot_geometry(rec: &RecordingStream, base: &str, robot: &RobotModel, tint: Option<[u8; 4]>) -> Result<()> {
+    for (i, part) in robot.parts.iter().enumerate() {
+        let path = format!("{base}/{}/geom_{i}", part.link);
+        rec.log_static(path.as_str(), &transform(&part.origin)).map_err(rr_err)?;
+        log_shape(rec, &path, &part.shape, tint.unwrap_or(part.rgba), false)?;
+    }
+    Ok(())
+}
+
+/// Logs the pose of every link of `robot` at joint positions `q` under `{base}/{link}`
+/// (at the recording's current time).
+pub fn log_robot_pose(rec: &RecordingStream, base: &str, robot: &RobotModel, q: &[f32]) -> Result<()> {
+    for (link, pose) in robot.link_poses(q) {
+        rec.log(format!("{base}/{link}"), &transform(&pose)).map_err(rr_err)?;
+    }
+    Ok(())
+}
+
 /// Logs `robot`'s geometry once under `{root}robot/{kind}/{link}` and its link poses for
 /// every step of `chunk` `[H, A]` on the `frame` timeline.
 pub fn log_robot_chunk(
@@ -300,24 +345,7 @@ pub fn log_robot_chunk(
 ) -> Result<()> {
     let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
     let base = format!("{root}robot/{kind}");
-    for (i, part) in robot.parts.iter().enumerate() {
-        let path = format!("{base}/{}/geom_{i}", part.link);
-        let c = tint.unwrap_or(part.rgba);
-        let color = rerun::Color::from_unmultiplied_rgba(c[0], c[1], c[2], c[3]);
-        let o = &part.origin;
-        let t = rerun::Transform3D::from_translation_rotation(
-            [o.pos[0] as f32, o.pos[1] as f32, o.pos[2] as f32],
-            rerun::Quaternion::from_xyzw(o.quat_xyzw()),
-        );
-        rec.log_static(path.as_str(), &t).map_err(rr_err)?;
-        match part.shape {
-            Shape::Box(h) => rec.log_static(path, &rerun::Boxes3D::from_half_sizes([h]).with_colors([color])),
-            Shape::Cylinder { radius, length } => rec
-                .log_static(path, &rerun::Cylinders3D::from_lengths_and_radii([length], [radius]).with_colors([color])),
-            Shape::Sphere(r) => rec.log_static(path, &rerun::Ellipsoids3D::from_radii([r]).with_colors([color])),
-        }
-        .map_err(rr_err)?;
-    }
+    log_robot_geometry(rec, &base, robot, tint)?;
     let rows = chunk.to_vec2::<f32>()?;
     for (h, q) in rows.iter().enumerate() {
         rec.set_time_sequence(FRAME, (frame0 + h) as i64);
@@ -329,13 +357,7 @@ pub fn log_robot_chunk(
         } else {
             rec.disable_timeline(DENOISE_STEP);
         }
-        for (link, pose) in robot.link_poses(q) {
-            let t = rerun::Transform3D::from_translation_rotation(
-                [pose.pos[0] as f32, pose.pos[1] as f32, pose.pos[2] as f32],
-                rerun::Quaternion::from_xyzw(pose.quat_xyzw()),
-            );
-            rec.log(format!("{base}/{link}"), &t).map_err(rr_err)?;
-        }
+        log_robot_pose(rec, &base, robot, q)?;
     }
     Ok(())
 }
@@ -343,6 +365,20 @@ pub fn log_robot_chunk(
 /// The default layout: observation and ground truth, per-modality predictions, robot and
 /// action curves, attention — one tab per run root.
 pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{ContainerLike, Tabs};
+    let mut tabs = inspection_tabs(roots, modalities, future_times);
+    let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
+    // Open on the denoising timeline, paused: the user scrubs through the steps.
+    let time = rerun::blueprint::TimePanel::new().with_timeline(DENOISE_STEP).with_fps(8.0);
+    rerun::blueprint::Blueprint::new(root).with_time_panel(time)
+}
+
+/// The inspection layout of [`blueprint`] as one container per root (named after it).
+pub fn inspection_tabs(
+    roots: &[String],
+    modalities: &[Modality],
+    future_times: &[usize],
+) -> Vec<rerun::blueprint::ContainerLike> {
     use rerun::blueprint::{
         ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView, TimeSeriesView, Vertical,
     };
@@ -395,8 +431,5 @@ pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usiz
             Vertical::new([ContainerLike::from(body)]).with_name(if root.is_empty() { "run" } else { root }).into(),
         );
     }
-    let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
-    // Open on the denoising timeline, paused: the user scrubs through the steps.
-    let time = rerun::blueprint::TimePanel::new().with_timeline(DENOISE_STEP).with_fps(8.0);
-    rerun::blueprint::Blueprint::new(root).with_time_panel(time)
+    tabs
 }

@@ -3,7 +3,12 @@
 //! for data; the validation loss per stream at every validation.
 //!
 //! Entities: `train/loss/{total,<stream>}`, `val/loss/{total,<stream>}`, `train/lr`,
-//! `train/grad_norm`, `train/samples_per_sec`, `train/data_wait_secs`.
+//! `train/grad_norm`, `train/samples_per_sec`, `train/data_wait_secs`; with periodic
+//! inspections (`modar train --inspect-every N`), every denoising step of a few held-out
+//! frames under `inspect/{episode}_f{frame}/` in `modar inspect`'s layout (also on
+//! `train_step`, so scrubbing it shows each frame's final prediction at that step), their
+//! errors against ground truth as `inspect_error/{frame}/{stream}` and the seconds the
+//! inspections took as `train/inspect_secs`.
 
 use std::collections::BTreeMap;
 
@@ -67,13 +72,46 @@ impl<'a> TrainLog<'a> {
         self.rec.set_time_sequence(TRAIN_STEP, step as i64);
         self.losses("val", loss, per_stream)
     }
+
+    /// Puts what follows (an inspection logged by the caller) at `step`.
+    pub fn at_step(&self, step: u64) {
+        self.rec.set_time_sequence(TRAIN_STEP, step as i64);
+    }
+
+    /// After the inspection of `name` at `step`: its final errors per stream. Leaves the
+    /// denoising timelines the inspection used unset again.
+    pub fn inspection(&self, step: u64, name: &str, errors: &BTreeMap<Stream, f64>) -> Result<()> {
+        for tl in [crate::rerun_log::DENOISE_STEP, crate::rerun_log::FRAME] {
+            self.rec.disable_timeline(tl);
+        }
+        self.rec.set_time_sequence(TRAIN_STEP, step as i64);
+        for (s, e) in errors {
+            self.scalar(&format!("inspect_error/{name}/{}", s.name()), *e)?;
+        }
+        Ok(())
+    }
+
+    /// Seconds all inspections at `step` took together (sampling and logging).
+    pub fn inspect_secs(&self, step: u64, secs: f64) -> Result<()> {
+        self.rec.set_time_sequence(TRAIN_STEP, step as i64);
+        self.scalar("train/inspect_secs", secs)
+    }
+}
+
+/// The entity root of a periodic inspection of `frame` of the episode file named `stem`.
+pub fn inspect_root(stem: &str, frame: usize) -> String {
+    format!("inspect/{stem}_f{frame}")
 }
 
 /// The training layout: every stream's training and validation loss in one plot (the
 /// validation curve beside the noisy per-step one), then the learning rate and gradient
 /// norm, then throughput and data wait; on the `train_step` timeline.
-pub fn train_blueprint() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{ContainerLike, Horizontal, TimeSeriesView, Vertical};
+///
+/// With periodic inspections (`inspect`: roots, modalities, future times), a tab per
+/// inspected frame in `modar inspect`'s layout follows the training tab, and the training
+/// tab gains the inspected frames' errors.
+pub fn train_blueprint(inspect: Option<(&[String], &[modar_core::Modality], &[usize])>) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{ContainerLike, Horizontal, Tabs, TimeSeriesView, Vertical};
     let losses = TimeSeriesView::new("loss per stream (train, val)")
         .with_origin("/")
         .with_contents(["train/loss/**", "val/loss/**"]);
@@ -85,8 +123,23 @@ pub fn train_blueprint() -> rerun::blueprint::Blueprint {
         ContainerLike::from(TimeSeriesView::new("samples / s").with_origin("train/samples_per_sec")),
         TimeSeriesView::new("data wait (s per step)").with_origin("train/data_wait_secs").into(),
     ]);
-    let root =
-        Vertical::new([ContainerLike::from(losses), optim.into(), speed.into()]).with_row_shares([2.0, 1.0, 1.0]);
+    let mut rows = vec![ContainerLike::from(losses), optim.into(), speed.into()];
+    let mut shares = vec![2.0, 1.0, 1.0];
+    if inspect.is_some() {
+        rows.push(
+            TimeSeriesView::new("held-out frames: error of the final prediction").with_origin("inspect_error").into(),
+        );
+        shares.push(1.5);
+    }
+    let training = Vertical::new(rows).with_row_shares(shares).with_name("training");
+    let root: ContainerLike = match inspect {
+        None => training.into(),
+        Some((roots, modalities, future_times)) => {
+            let mut tabs = vec![ContainerLike::from(training)];
+            tabs.extend(crate::rerun_log::inspection_tabs(roots, modalities, future_times));
+            Tabs::new(tabs).into()
+        }
+    };
     let time = rerun::blueprint::TimePanel::new().with_timeline(TRAIN_STEP);
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)
 }

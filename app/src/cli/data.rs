@@ -113,6 +113,18 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
             m.control_rate_hz,
             m.topics().join(" ")
         );
+        if let Some(r) = &m.rollout {
+            let chunks = ep.frames.iter().filter(|f| f.plan.is_some()).count();
+            println!(
+                "  rollout of {} (seed {}, replanning every {} steps): {}, closest approach {:.1} cm; {chunks} predicted chunks on {}",
+                r.policy,
+                r.seed,
+                r.replan_every,
+                if r.success { "success" } else { "failure" },
+                100.0 * r.closest_m,
+                modar_core::data::episode::TOPIC_PLAN,
+            );
+        }
         let t = tasks.entry(m.task.clone()).or_default();
         t.0 += 1;
         t.1 += ep.frames.len();

@@ -7,10 +7,14 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use indicatif::{ProgressBar, ProgressStyle};
 use modar_sim::World;
-use modar_sim::record::{RecordOptions, record_episode};
+use modar_sim::record::{RecordOptions, RolloutRecorder, record_episode};
 use modar_sim::robot::default_urdf;
-use modar_sim::rollout::{ExpertPolicy, Policy, rollout};
+use modar_sim::rollout::{ExpertPolicy, Policy, RolloutObserver, rollout_observed};
 use modar_sim::tasks::{TASKS, describe};
+use modar_views::rollout_log::{RolloutLog, rollout_blueprint, rollout_root};
+
+use crate::session::rerun::recording;
+use crate::session::rollout::RolloutRerun;
 
 /// First seed of `modar sim eval` by default: far from the recording seeds, so evaluation
 /// runs on held-out initial conditions.
@@ -39,7 +43,7 @@ pub enum SimCommand {
         #[arg(long)]
         actionless: bool,
         /// Track query grids, e.g. 12x16,4x4 (the paper's and the tiny preset's).
-        #[arg(long, default_value = "12x16,4x4")]
+        #[arg(long, default_value = DEFAULT_GRIDS)]
         grids: String,
         /// The robot description (default: assets/urdf/bimanual.urdf).
         #[arg(long)]
@@ -83,8 +87,20 @@ pub enum SimCommand {
         seed: u64,
         #[arg(long)]
         urdf: Option<PathBuf>,
+        /// Write every rollout as an episode file into this folder (the camera, joints,
+        /// executed commands, the policy's chunks and ground-truth tracks), for `modar
+        /// inspect` and the workbench; one subfolder per checkpoint when there are several.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Also log every rollout to Rerun (camera, robot, objects, predicted tool paths and
+        /// joint curves, outcome) on a `sim_step` timeline.
+        #[command(flatten)]
+        sink: super::inspect::SinkArgs,
     },
 }
+
+/// Track grids of recorded episodes: the paper preset's and the tiny preset's.
+const DEFAULT_GRIDS: &str = "12x16,4x4";
 
 fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     if name == "all" {
@@ -187,7 +203,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             );
             Ok(())
         }
-        SimCommand::Eval { checkpoint, replan_every, json, task, episodes, seed, urdf } => {
+        SimCommand::Eval { checkpoint, replan_every, json, task, episodes, seed, urdf, record, sink } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             anyhow::ensure!(
                 (1..=modar_sim::rollout::CHUNK).contains(&replan_every),
@@ -197,9 +213,38 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let urdf = urdf.unwrap_or_else(default_urdf);
             let policies: Vec<Option<PathBuf>> =
                 if checkpoint.is_empty() { vec![None] } else { checkpoint.into_iter().map(Some).collect() };
+            let tasks = tasks_of(&task)?;
+            // Several checkpoints: each gets its own prefix (entity roots, record subfolder).
+            let prefix = |k: usize, path: &Option<PathBuf>| -> String {
+                if policies.len() == 1 {
+                    return String::new();
+                }
+                let stem = path.as_ref().and_then(|p| p.file_stem()).map(|s| s.to_string_lossy().to_string());
+                format!("{k}_{}/", stem.unwrap_or_else(|| "expert".into()))
+            };
+            let sink = sink.optional();
+            let rec = sink.as_ref().map(|s| recording(s, "modar_sim_eval")).transpose()?;
+            let robot = match &rec {
+                Some(_) => Some(crate::session::rerun::robot(Some(&urdf))?),
+                None => None,
+            };
+            if let Some(rec) = &rec {
+                let mut roots = Vec::new();
+                for (k, path) in policies.iter().enumerate() {
+                    for name in &tasks {
+                        roots.extend((0..episodes as u64).map(|i| rollout_root(&prefix(k, path), name, seed + i)));
+                    }
+                }
+                rollout_blueprint(&roots)
+                    .send(rec, rerun::blueprint::BlueprintActivation::default())
+                    .context("sending the rollout blueprint")?;
+            }
+            let grids = parse_grids(DEFAULT_GRIDS)?;
             let mut rows = Vec::new();
-            for path in &policies {
-                for name in tasks_of(&task)? {
+            let mut written = 0usize;
+            for (k, path) in policies.iter().enumerate() {
+                let prefix = prefix(k, path);
+                for &name in &tasks {
                     let mut world = World::new(name, &urdf, true)?;
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
@@ -208,17 +253,31 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             Box::new(p.replanning_every(replan_every))
                         }
                     };
+                    let mut recorder =
+                        record.as_ref().map(|d| RolloutRecorder::new(&d.join(&prefix), &grids, replan_every));
+                    let mut logger = match (&rec, &robot) {
+                        (Some(rec), Some(robot)) => Some(RolloutRerun { log: RolloutLog::new(rec, robot, &prefix) }),
+                        _ => None,
+                    };
                     let pb = bar(episodes as u64);
                     pb.set_message(name);
                     let t = Instant::now();
                     let (mut ok, mut closest) = (0, Vec::with_capacity(episodes));
-                    for k in 0..episodes as u64 {
-                        let o = rollout(&mut world, policy.as_mut(), seed + k)?;
+                    for i in 0..episodes as u64 {
+                        let mut observers: Vec<&mut dyn RolloutObserver> = Vec::new();
+                        if let Some(r) = recorder.as_mut() {
+                            observers.push(r);
+                        }
+                        if let Some(l) = logger.as_mut() {
+                            observers.push(l);
+                        }
+                        let o = rollout_observed(&mut world, policy.as_mut(), seed + i, &mut observers)?;
                         ok += usize::from(o.success);
                         closest.push(o.closest_m);
                         pb.inc(1);
                     }
                     pb.finish_and_clear();
+                    written += recorder.map_or(0, |r| r.written.len());
                     closest.sort_by(f64::total_cmp);
                     let median_cm = 100.0 * closest[closest.len() / 2];
                     rows.push(EvalRow {
@@ -272,6 +331,15 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 }
                 std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
                 println!("wrote {}", out.display());
+            }
+            if let Some(dir) = &record {
+                println!(
+                    "recorded {written} rollouts in {}; open one with `modar inspect --episode FILE --frame N`",
+                    dir.display()
+                );
+            }
+            if let (Some(rec), Some(sink)) = (rec, &sink) {
+                super::inspect::close(rec, sink)?;
             }
             Ok(())
         }

@@ -13,15 +13,17 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::Batch;
 use modar_core::checkpoint::{Checkpoint, write_atomic};
-use modar_core::data::{Dataset, Prefetcher, index_dir, task_names};
+use modar_core::data::{Dataset, EpisodeEntry, Prefetcher, index_dir, task_names};
 use modar_core::model::NormStats;
 use modar_core::train::{RunDir, StepReport, Trainer, evaluate, split_validation};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream};
-use modar_views::train_log::{StepScalars, TrainLog, train_blueprint};
+use modar_views::rerun_log::AttentionSteps;
+use modar_views::robot::RobotModel;
+use modar_views::train_log::{StepScalars, TrainLog, inspect_root, train_blueprint};
 use serde_json::json;
 
 use super::inspect::close;
-use crate::session::rerun::recording;
+use crate::session::rerun::{ObservationSpec, log_inference, recording, robot};
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -70,6 +72,15 @@ pub struct TrainArgs {
     /// Validate every N steps (overrides train.val_every_steps; 0 = at checkpoints only).
     #[arg(long)]
     val_every_steps: Option<u64>,
+    /// Every N steps (and at the first), sample a few held-out frames with the EMA
+    /// weights and log every denoising step to the Rerun sink, in `modar inspect`'s
+    /// layout (needs --save, --spawn or --connect; 0 = never).
+    #[arg(long, default_value_t = 0)]
+    inspect_every: u64,
+    /// Held-out frames inspected: the first validation episode of each task, up to this
+    /// many, each at frame 10 (or its last).
+    #[arg(long, default_value_t = 3)]
+    inspect_frames: usize,
     /// Also stream the losses, learning rate, gradient norm, samples/s and data wait to
     /// Rerun, on a `train_step` timeline (none of these: metrics.jsonl only).
     #[command(flatten)]
@@ -165,6 +176,14 @@ fn streams_text(per_stream: &std::collections::BTreeMap<Stream, f32>) -> String 
     per_stream.iter().map(|(s, v)| format!("{s} {v:.3}")).collect::<Vec<_>>().join(" ")
 }
 
+/// Held-out frames sampled every `every` steps into the Rerun log.
+struct Inspections {
+    every: u64,
+    /// (entity root, observation)
+    frames: Vec<(String, ObservationSpec)>,
+    robot: RobotModel,
+}
+
 /// Everything a run needs besides the trainer.
 struct Run<'a> {
     dir: RunDir,
@@ -172,22 +191,59 @@ struct Run<'a> {
     val: Vec<Batch>,
     /// Where the time series go, if anywhere.
     log: Option<TrainLog<'a>>,
+    rec: Option<&'a rerun::RecordingStream>,
+    inspect: Option<Inspections>,
 }
 
-fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<(Arc<Dataset>, Vec<Batch>, usize)> {
+struct Data {
+    train: Arc<Dataset>,
+    val_batches: Vec<Batch>,
+    val_entries: Vec<EpisodeEntry>,
+}
+
+fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<Data> {
     let entries = index_dir(data)?;
     let (train, val) = split_validation(entries, cfg.train.val_fraction);
     anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
-    let n_val = val.len();
     let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
     let mut batches = Vec::new();
-    if n_val > 0 {
-        let val = Dataset::from_entries(val, tasks.to_vec(), &cfg.model)?;
+    if !val.is_empty() {
+        let ds = Dataset::from_entries(val.clone(), tasks.to_vec(), &cfg.model)?;
         for k in 0..cfg.train.val_batches as u64 {
-            batches.push(val.batch(cfg.train.batch_size, cfg.train.seed ^ 0x7661_6c69_6400, k, &Device::Cpu)?);
+            batches.push(ds.batch(cfg.train.batch_size, cfg.train.seed ^ 0x7661_6c69_6400, k, &Device::Cpu)?);
         }
     }
-    Ok((train, batches, n_val))
+    Ok(Data { train, val_batches: batches, val_entries: val })
+}
+
+/// Frame inspected in each held-out episode (or its last frame).
+const INSPECT_FRAME: usize = 10;
+
+/// The first validation episode of each task (up to `max`, labeled ones first), at
+/// [`INSPECT_FRAME`].
+fn inspected_frames(val: &[EpisodeEntry], tasks: &[String], max: usize) -> Vec<(String, ObservationSpec)> {
+    let mut picked: Vec<&EpisodeEntry> = Vec::new();
+    for task in tasks {
+        let mut of_task: Vec<&EpisodeEntry> = val.iter().filter(|e| &e.task == task && e.frames > 0).collect();
+        of_task.sort_by_key(|e| !e.labeled);
+        picked.extend(of_task.first());
+    }
+    picked
+        .into_iter()
+        .take(max)
+        .map(|e| {
+            let frame = INSPECT_FRAME.min(e.frames - 1);
+            let stem = e.path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+            let obs = ObservationSpec {
+                episode: e.path.clone(),
+                frame,
+                x_tau: false,
+                attention: AttentionSteps::Last,
+                urdf: None,
+            };
+            (inspect_root(&stem, frame), obs)
+        })
+        .collect()
 }
 
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -232,7 +288,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         return Ok(());
     }
     let cfg = trainer.config().clone();
-    let (train_ds, val, n_val) = open_data(&args.data, &cfg, trainer.tasks())?;
+    let data = open_data(&args.data, &cfg, trainer.tasks())?;
+    let (train_ds, val, n_val) = (data.train, data.val_batches, data.val_entries.len());
     let (lab, act) = train_ds.pool_sizes();
     println!(
         "{} preset, {} formulation, {} parameters; {} training episodes ({lab} labeled + {act} actionless windows), {n_val} validation episodes; batch {}",
@@ -243,13 +300,31 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         cfg.train.batch_size,
     );
     let sink = args.sink.optional();
+    if args.inspect_every > 0 && sink.is_none() {
+        bail!("--inspect-every logs to Rerun: add --save FILE.rrd, --spawn or --connect URL");
+    }
+    let inspect = if args.inspect_every > 0 {
+        let frames = inspected_frames(&data.val_entries, trainer.tasks(), args.inspect_frames);
+        anyhow::ensure!(
+            !frames.is_empty(),
+            "--inspect-every: {} leaves no validation episode to inspect (train.val_fraction)",
+            args.data.display()
+        );
+        Some(Inspections { every: args.inspect_every, frames, robot: robot(None)? })
+    } else {
+        None
+    };
     let rec = sink.as_ref().map(|s| recording(s, "modar_train")).transpose()?;
     if let Some(rec) = &rec {
-        train_blueprint()
+        let roots: Vec<String> = inspect.iter().flat_map(|i| i.frames.iter().map(|(r, _)| r.clone())).collect();
+        let modalities = cfg.modalities();
+        let layout =
+            inspect.as_ref().map(|_| (roots.as_slice(), modalities.as_slice(), cfg.model.future_times.as_slice()));
+        train_blueprint(layout)
             .send(rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the training blueprint")?;
     }
-    let run = Run { dir, train: train_ds, val, log: rec.as_ref().map(TrainLog::new) };
+    let run = Run { dir, train: train_ds, val, log: rec.as_ref().map(TrainLog::new), rec: rec.as_ref(), inspect };
     run_loop(&mut trainer, &run, args.steps)?;
     if let (Some(rec), Some(sink)) = (rec, &sink) {
         // The run is saved by now: a viewer that went away costs the log, not the run.
@@ -276,6 +351,19 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
     let log_every = (steps / 20).max(1);
     let mut last_ckpt = Instant::now();
     let mut samples_per_sec = 0.0;
+    // A log that fails (a full disk, say) is given up with a warning; training goes on.
+    let mut log = run.log.as_ref();
+    let give_up = |e: &dyn std::fmt::Display| {
+        eprintln!("warning: logging to Rerun failed ({e}); training goes on without the Rerun log");
+    };
+    // The starting point (random weights, or where a resumed run stands).
+    if let (Some(l), Some(rec), Some(i)) = (log, run.rec, &run.inspect)
+        && trainer.state().step.is_multiple_of(i.every)
+        && let Err(e) = inspect_frames(l, rec, trainer, i)
+    {
+        give_up(&e);
+        log = None;
+    }
     while trainer.state().step < steps {
         let t0 = Instant::now();
         let batch = prefetch.next_batch()?;
@@ -294,8 +382,8 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         let rate = t.batch_size as f64 / secs;
         samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
         log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
-        if let Some(log) = &run.log {
-            log.step(&StepScalars {
+        if let Some(l) = log {
+            let scalars = StepScalars {
                 step: report.step,
                 loss: report.loss,
                 per_stream: &report.per_stream,
@@ -303,7 +391,11 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
                 grad_norm: report.grad_norm,
                 samples_per_sec,
                 data_wait_secs,
-            })?;
+            };
+            if let Err(e) = l.step(&scalars) {
+                give_up(&e);
+                log = None;
+            }
         }
         let msg =
             format!("loss {:.4} ({}) {:.2} samples/s", report.loss, streams_text(&report.per_stream), samples_per_sec);
@@ -322,8 +414,9 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         if due_val {
             let (loss, per_stream) = evaluate(trainer.ema_model(), &run.val, t.seed)?;
             metrics.write(json!({"kind": "val", "step": step, "loss": loss, "streams": streams_json(&per_stream)}))?;
-            if let Some(log) = &run.log {
-                log.validation(step, loss, &per_stream)?;
+            if let Some(Err(e)) = log.map(|l| l.validation(step, loss, &per_stream)) {
+                give_up(&e);
+                log = None;
             }
             let line = format!("validation at step {step}: loss {loss:.4} ({})", streams_text(&per_stream));
             if interactive {
@@ -350,6 +443,18 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
                 write_atomic(&run.dir.best(), &bytes)?;
             }
         }
+        if let (Some(l), Some(rec), Some(i)) = (log, run.rec, &run.inspect)
+            && step.is_multiple_of(i.every)
+        {
+            let t0 = Instant::now();
+            if let Err(e) = inspect_frames(l, rec, trainer, i) {
+                give_up(&e);
+                log = None;
+            }
+            let line =
+                format!("inspection at step {step}: {} frames in {:.2} s", i.frames.len(), t0.elapsed().as_secs_f64());
+            if interactive { bar.println(&line) } else { println!("{line}") }
+        }
     }
     bar.finish_and_clear();
     let s = trainer.state();
@@ -361,6 +466,19 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         run.dir.checkpoints().display()
     );
     Ok(())
+}
+
+/// Samples every inspected frame with the EMA weights (fixed noise seed, so the changes
+/// from one inspection to the next are the model's) and logs it at the current step.
+fn inspect_frames(log: &TrainLog, rec: &rerun::RecordingStream, trainer: &Trainer, i: &Inspections) -> Result<()> {
+    let step = trainer.state().step;
+    let t0 = Instant::now();
+    for (root, obs) in &i.frames {
+        log.at_step(step);
+        let logged = log_inference(rec, root, trainer.ema_model(), trainer.tasks(), obs, None, 0, &i.robot)?;
+        log.inspection(step, root.trim_start_matches("inspect/"), &logged.errors)?;
+    }
+    Ok(log.inspect_secs(step, t0.elapsed().as_secs_f64())?)
 }
 
 fn log_step(metrics: &mut Metrics, r: &StepReport, samples_per_sec: f64, train_secs: f64) -> Result<()> {

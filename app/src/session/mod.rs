@@ -5,9 +5,11 @@
 //! - [`load_model`]: a checkpoint's EMA weights, or a preset/config at random init.
 //! - [`rerun`]: Rerun recordings (file, spawned viewer, running viewer), one inspection
 //!   logged into one, and the workbench's hand-over of a run.
+//! - [`rollout`]: closed-loop rollouts logged to Rerun (`modar sim eval --save`).
 //! - [`synthetic`]: generated episode files for pipelines and tests.
 
 pub mod rerun;
+pub mod rollout;
 pub mod synthetic;
 
 use std::path::PathBuf;

@@ -31,6 +31,7 @@ pub fn write_episodes(out: &Path, episodes: usize, frames: usize, preset: &str, 
                 action: labeled.then_some(q),
                 dino: Some((0..cfg.dino_dim * cfg.patches()).map(|_| rng.random_range(-1f32..1.0)).collect()),
                 tracks: vec![(0..cfg.future_times.len() * cfg.patches()).flat_map(|_| [1.0, -1.0, 1.0]).collect()],
+                plan: None,
             })?;
         }
         writer.finish()?;

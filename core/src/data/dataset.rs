@@ -345,6 +345,7 @@ mod tests {
             track_grids: vec![],
             track_offsets: vec![],
             units: Default::default(),
+            rollout: None,
         };
         Arc::new(Episode { meta, frames: vec![Frame { rgb: Some(vec![0; bytes]), ..Default::default() }] })
     }

@@ -114,6 +114,7 @@ mod tests {
             track_grids: vec![],
             track_offsets: vec![],
             units: Default::default(),
+            rollout: None,
         };
         let path = dir.join("e.mcap");
         let mut w = EpisodeWriter::create(&path, &meta).unwrap();

@@ -25,6 +25,10 @@ pub const TOPIC_DEPTH: &str = "/camera/depth";
 pub const TOPIC_PROPRIO: &str = "/robot/joint_positions";
 pub const TOPIC_ACTION: &str = "/robot/action";
 pub const TOPIC_DINO: &str = "/features/dino";
+/// The policy's predicted action chunk, on the frames where a rollout replanned.
+pub const TOPIC_PLAN: &str = "/policy/chunk";
+/// Longest action chunk a `/policy/chunk` message may hold.
+pub const MAX_PLAN_LEN: usize = 256;
 
 /// Topic of the point tracks recorded for a `rows x cols` query grid.
 pub fn tracks_topic(grid: [usize; 2]) -> String {
@@ -87,6 +91,25 @@ pub struct EpisodeMeta {
     pub track_offsets: Vec<usize>,
     /// Units of each quantity, by channel topic.
     pub units: std::collections::BTreeMap<String, String>,
+    /// Set when the episode is a closed-loop rollout of a policy (`modar sim eval
+    /// --record`) rather than a demonstration; such episodes may carry `/policy/chunk`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollout: Option<RolloutMeta>,
+}
+
+/// Who drove a rollout episode and how it ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutMeta {
+    /// The policy, e.g. the checkpoint's path and formulation.
+    pub policy: String,
+    /// The simulator seed of the episode's initial conditions.
+    pub seed: u64,
+    pub success: bool,
+    /// Closest approach of the tool centre(s) to the task's object, metres.
+    pub closest_m: f64,
+    /// Control steps executed from each predicted chunk before the policy replanned.
+    pub replan_every: usize,
 }
 
 /// One control step's data; absent modalities are `None` (or empty `tracks`).
@@ -105,6 +128,9 @@ pub struct Frame {
     /// Per track grid (same order as `track_grids`): `[offsets, rows * cols, 3]` holding
     /// (dx, dy, visibility); dx, dy in pixels.
     pub tracks: Vec<Vec<f32>>,
+    /// Rollouts only: the policy's whole predicted chunk `[len, joints]` (row-major), on the
+    /// frames where it replanned (its first rows are the actions then executed).
+    pub plan: Option<Vec<f32>>,
 }
 
 /// A whole episode in memory.
@@ -136,6 +162,7 @@ impl EpisodeMeta {
                 .into_iter()
                 .map(|(k, v)| (k.to_string(), v.to_string()))
                 .collect(),
+            rollout: None,
         }
     }
 

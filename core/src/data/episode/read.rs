@@ -7,8 +7,8 @@ use prost::Message;
 
 use super::proto::{RawImage, TensorMsg, bytes_f32};
 use super::{
-    Episode, EpisodeMeta, FORMAT_VERSION, Frame, Location, METADATA_NAME, TOPIC_ACTION, TOPIC_DEPTH, TOPIC_DINO,
-    TOPIC_PROPRIO, TOPIC_RGB, tracks_topic,
+    Episode, EpisodeMeta, FORMAT_VERSION, Frame, Location, MAX_PLAN_LEN, METADATA_NAME, TOPIC_ACTION, TOPIC_DEPTH,
+    TOPIC_DINO, TOPIC_PLAN, TOPIC_PROPRIO, TOPIC_RGB, tracks_topic,
 };
 use crate::error::{ModarError, Result};
 
@@ -151,7 +151,8 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode> {
     let Records { meta, messages } = collect(path, bytes)?;
     let declared = meta.topics();
     for topic in messages.keys() {
-        if !declared.contains(topic) {
+        let plan_ok = topic == TOPIC_PLAN && meta.rollout.is_some();
+        if !declared.contains(topic) && !plan_ok {
             return Err(err(path, Some(topic), None, "channel not declared in the episode metadata"));
         }
     }
@@ -206,7 +207,41 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode> {
             frames[i].tracks.push(tensor(path, &topic, i, data, &shape)?);
         }
     }
+    if let Some(plans) = messages.get(TOPIC_PLAN) {
+        read_plans(path, plans, &mut frames, joints)?;
+    }
     Ok(Episode { meta, frames })
+}
+
+/// The sparse `/policy/chunk` channel: one message on each frame where the policy
+/// replanned (`sequence` = that frame, increasing), each `[rows, joints]`.
+fn read_plans(path: &Path, plans: &[(u32, Vec<u8>)], frames: &mut [Frame], joints: usize) -> Result<()> {
+    let mut last = None;
+    for (seq, data) in plans {
+        let i = *seq as usize;
+        if i >= frames.len() || last.is_some_and(|l| i <= l) {
+            return Err(err(
+                path,
+                Some(TOPIC_PLAN),
+                Some(i),
+                format!("chunk on frame {i}: frames must increase and lie below {}", frames.len()),
+            ));
+        }
+        last = Some(i);
+        let msg = TensorMsg::decode(data.as_slice())
+            .map_err(|e| err(path, Some(TOPIC_PLAN), Some(i), format!("bad tensor: {e}")))?;
+        let rows = msg.shape.first().copied().unwrap_or(0) as usize;
+        if msg.shape.len() != 2 || msg.shape[1] as usize != joints || !(1..=MAX_PLAN_LEN).contains(&rows) {
+            return Err(err(
+                path,
+                Some(TOPIC_PLAN),
+                Some(i),
+                format!("chunk of shape {:?}, expected [1 to {MAX_PLAN_LEN}, {joints}]", msg.shape),
+            ));
+        }
+        frames[i].plan = Some(tensor(path, TOPIC_PLAN, i, data, &[rows, joints])?);
+    }
+    Ok(())
 }
 
 /// Parses an episode from bytes (`path` only names it in errors); for fuzzing and tests.

@@ -38,6 +38,7 @@ fn meta(labeled: bool) -> EpisodeMeta {
         track_grids: vec![[2, 3], [1, 1]],
         track_offsets: vec![8, 16],
         units: BTreeMap::from([(TOPIC_DEPTH.to_string(), "m".to_string())]),
+        rollout: None,
     }
 }
 
@@ -50,6 +51,7 @@ fn frame(m: &EpisodeMeta, i: usize) -> Frame {
         action: m.labeled.then(|| f(14, 0.3)),
         dino: m.dino_shape.map(|s| f(s.iter().product(), 0.4)),
         tracks: m.track_grids.iter().map(|g| f(2 * g[0] * g[1] * 3, 0.5)).collect(),
+        plan: None,
     }
 }
 
@@ -87,6 +89,62 @@ fn every_modality_round_trips_bit_exact() {
             }
         }
     }
+}
+
+#[test]
+fn a_rollout_keeps_its_policy_chunks_on_the_frames_that_replanned() {
+    let mut m = meta(true);
+    m.rollout = Some(RolloutMeta {
+        policy: "ckpt.safetensors (modar)".into(),
+        seed: 1_000_003,
+        success: false,
+        closest_m: 0.042,
+        replan_every: 3,
+    });
+    let path = tmp("rollout");
+    let mut w = EpisodeWriter::create(&path, &m).unwrap();
+    let plan = |i: usize| (0..16 * 14).map(|k| (k + 1000 * i) as f32 * 0.5).collect::<Vec<f32>>();
+    for i in 0..7 {
+        let mut f = frame(&m, i);
+        f.plan = (i % 3 == 0).then(|| plan(i));
+        w.write_frame(&f).unwrap();
+    }
+    w.finish().unwrap();
+    let read = read_episode(&path).unwrap();
+    assert_eq!(read.meta.rollout, m.rollout);
+    let with_plan: Vec<usize> = (0..7).filter(|&i| read.frames[i].plan.is_some()).collect();
+    assert_eq!(with_plan, vec![0, 3, 6]);
+    assert_eq!(bits(&read.frames[3].plan), bits(&Some(plan(3))));
+
+    // A demonstration's metadata has no rollout field at all (files stay as before)...
+    let json = serde_json::to_string(&meta(true)).unwrap();
+    assert!(!json.contains("rollout"), "{json}");
+    // ...and may not carry chunks.
+    let mut w = EpisodeWriter::create(&tmp("demo-with-plan"), &meta(true)).unwrap();
+    let mut f = frame(&meta(true), 0);
+    f.plan = Some(plan(0));
+    let e = w.write_frame(&f).unwrap_err().to_string();
+    assert!(e.contains(TOPIC_PLAN) && e.contains("not declared"), "{e}");
+    // A chunk whose length is not whole rows of joints is refused.
+    let mut w = EpisodeWriter::create(&tmp("bad-plan"), &m).unwrap();
+    let mut f = frame(&m, 0);
+    f.plan = Some(vec![0.0; 20]);
+    let e = w.write_frame(&f).unwrap_err().to_string();
+    assert!(e.contains(TOPIC_PLAN) && e.contains("20 values"), "{e}");
+    // A chunk message out of order on read names the channel and frame.
+    let dst = tmp("rollout-edited");
+    rewrite(&path, &dst, |topic, seq, d| (!(topic == TOPIC_PLAN && seq == 3)).then(|| d.to_vec()));
+    assert_eq!(read_episode(&dst).unwrap().frames[3].plan, None, "a frame without a chunk is fine");
+    rewrite(&path, &dst, |topic, _, d| {
+        if topic == TOPIC_PLAN {
+            let t = TensorMsg { dtype: "f32".into(), shape: vec![16, 13], data: f32_bytes(&[0.0; 16 * 13]) };
+            Some(t.encode_to_vec())
+        } else {
+            Some(d.to_vec())
+        }
+    });
+    let e = read_episode(&dst).unwrap_err().to_string();
+    assert!(e.contains("channel /policy/chunk, frame 0") && e.contains("[16, 13]"), "{e}");
 }
 
 fn error_of(path: &Path, bytes: &[u8]) -> String {

@@ -9,8 +9,8 @@ use prost::Message;
 
 use super::proto::{RawImage, TensorMsg, Timestamp, f32_bytes, raw_image_schema, tensor_schema};
 use super::{
-    EpisodeMeta, FORMAT_VERSION, Frame, Location, METADATA_NAME, TOPIC_ACTION, TOPIC_DEPTH, TOPIC_DINO, TOPIC_PROPRIO,
-    TOPIC_RGB, tracks_topic,
+    EpisodeMeta, FORMAT_VERSION, Frame, Location, MAX_PLAN_LEN, METADATA_NAME, TOPIC_ACTION, TOPIC_DEPTH, TOPIC_DINO,
+    TOPIC_PLAN, TOPIC_PROPRIO, TOPIC_RGB, tracks_topic,
 };
 use crate::error::{ModarError, Result};
 
@@ -84,7 +84,11 @@ impl EpisodeWriter {
             (Err(e), _) | (_, Err(e)) => return Err(err(&tmp, None, None, e)),
         };
         let mut channels = BTreeMap::new();
-        for topic in meta.topics() {
+        let mut topics = meta.topics();
+        if meta.rollout.is_some() {
+            topics.push(TOPIC_PLAN.to_string());
+        }
+        for topic in topics {
             let schema = if topic == TOPIC_RGB || topic == TOPIC_DEPTH { image } else { tensor };
             let unit = meta.units.get(&topic).cloned().unwrap_or_default();
             let md = BTreeMap::from([("unit".to_string(), unit)]);
@@ -216,6 +220,22 @@ impl EpisodeWriter {
             let shape = [self.meta.track_offsets.len(), grid[0] * grid[1], 3];
             self.check_len(&topic, frame.tracks[i].len(), shape.iter().product())?;
             self.put(&topic, &Self::tensor(&shape, &frame.tracks[i]))?;
+        }
+        match (&frame.plan, self.meta.rollout.is_some()) {
+            (Some(plan), true) => {
+                let rows = plan.len() / n_joints.max(1);
+                if n_joints == 0 || plan.len() % n_joints != 0 || !(1..=MAX_PLAN_LEN).contains(&rows) {
+                    return Err(err(
+                        &self.path,
+                        Some(TOPIC_PLAN),
+                        idx,
+                        format!("{} values: not 1 to {MAX_PLAN_LEN} rows of {n_joints} joints", plan.len()),
+                    ));
+                }
+                self.put(TOPIC_PLAN, &Self::tensor(&[rows, n_joints], plan))?;
+            }
+            (Some(_), false) => return Err(extra(TOPIC_PLAN)),
+            (None, _) => {}
         }
         self.frames += 1;
         Ok(())
