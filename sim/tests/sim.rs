@@ -266,6 +266,8 @@ fn observed_rollouts_are_unchanged_and_a_recorded_one_replays_its_commands() {
     assert_eq!((meta.seed, meta.success, meta.replan_every), (77, true, 4));
     assert_eq!(meta.policy, "expert, replanning every 4");
     assert_eq!(ep.frames.len(), seen.steps);
+    // The folder index (training, the workbench's list) counts frames, not chunk messages.
+    assert_eq!(modar_core::data::index_dir(&dir).unwrap()[0].frames, seen.steps);
     let with_plan: Vec<usize> = (0..ep.frames.len()).filter(|&i| ep.frames[i].plan.is_some()).collect();
     assert_eq!(with_plan, replans.iter().map(|r| r.0).collect::<Vec<_>>());
     for &i in &with_plan {

@@ -120,8 +120,9 @@ fn index_episode(path: &Path) -> Result<EpisodeEntry> {
     let json = record.metadata.get("episode").ok_or_else(|| bad(path, "metadata has no `episode` key"))?;
     let meta: EpisodeMeta = serde_json::from_str(json).map_err(|e| bad(path, format!("episode metadata: {e}")))?;
     let stats = summary.stats.ok_or_else(|| bad(path, "no MCAP statistics"))?;
-    let channels = stats.channel_message_counts.len().max(1) as u64;
-    let frames = (stats.message_count / channels) as usize;
+    // Every per-frame channel has one message per frame; a rollout's sparse
+    // `/policy/chunk` has fewer, so the longest channel counts the frames.
+    let frames = stats.channel_message_counts.values().copied().max().unwrap_or(0) as usize;
     Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames })
 }
 
