@@ -229,3 +229,37 @@ fn periodic_inspections_log_the_held_out_frames_at_their_steps() {
     assert!(steps.len() > 2, "{steps:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_viewer_that_is_not_there_does_not_stall_training() {
+    let (dir, data, config) = setup("noviewer");
+    let out = dir.join("run");
+    // A port nobody listens on (bound, then released).
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    // An inspection every step queues far more messages than Rerun's own gRPC sink holds
+    // before it blocks (about 100): without the non-blocking viewer sink this hangs, so
+    // the run is killed (and the test fails) after a generous deadline.
+    let mut child = Command::new(modar_bin())
+        .args(["train", "--config", config.to_str().unwrap(), "--data", data.to_str().unwrap()])
+        .args(["--out", out.to_str().unwrap(), "--steps", "100", "--val-every-steps", "0"])
+        .args(["--inspect-every", "1", "--connect", &url])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > Duration::from_secs(240) {
+            child.kill().ok();
+            panic!("training with an absent viewer did not finish in 240 s");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let output = child.wait_with_output().unwrap();
+    let (stdout, err) = (String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert!(output.status.success(), "{err}");
+    assert!(stdout.contains("done: step 100"), "{stdout}");
+    assert!(err.contains("warning") && err.contains("viewer"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

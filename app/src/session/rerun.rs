@@ -5,7 +5,9 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::str::FromStr as _;
-use std::time::Instant;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
@@ -54,6 +56,99 @@ pub struct RunSpec {
     pub seed: u64,
 }
 
+/// Messages a viewer may fall behind by before new ones are dropped.
+const VIEWER_BACKLOG: usize = 256;
+/// How long closing a recording waits for a viewer to take the rest of the log.
+const VIEWER_FLUSH: Duration = Duration::from_secs(20);
+/// The longest any flush waits for a viewer.
+const VIEWER_FLUSH_MAX: Duration = Duration::from_secs(60);
+
+enum ViewerCmd {
+    Log(::rerun::log::LogMsg),
+    Flush(Duration, mpsc::SyncSender<Result<(), ::rerun::sink::SinkFlushError>>),
+}
+
+/// A viewer connection that never blocks the logging thread: messages go through a
+/// bounded queue to a thread that feeds Rerun's gRPC sink. Rerun's own sink blocks once
+/// about 100 messages wait for a viewer that is gone (or never came), which would stall a
+/// training run; here a full queue drops the message instead (counted, warned about once),
+/// and the run goes on. Files (`--save`) are separate sinks and always get everything.
+struct ViewerSink {
+    tx: mpsc::SyncSender<ViewerCmd>,
+    dropped: AtomicU64,
+    /// Set once a flush timed out: the viewer is taken to be gone, and later flushes
+    /// (Rerun's own at shutdown has no deadline) return at once.
+    gone: AtomicBool,
+    what: String,
+}
+
+impl ViewerSink {
+    fn new(grpc: ::rerun::sink::GrpcSink, what: String) -> Self {
+        let (tx, rx) = mpsc::sync_channel::<ViewerCmd>(VIEWER_BACKLOG);
+        std::thread::spawn(move || {
+            use ::rerun::sink::LogSink as _;
+            for cmd in rx {
+                match cmd {
+                    ViewerCmd::Log(msg) => grpc.send(msg),
+                    ViewerCmd::Flush(timeout, done) => {
+                        let _ = done.send(grpc.flush_blocking(timeout));
+                    }
+                }
+            }
+        });
+        Self { tx, dropped: AtomicU64::new(0), gone: AtomicBool::new(false), what }
+    }
+}
+
+impl ::rerun::sink::LogSink for ViewerSink {
+    fn send(&self, msg: ::rerun::log::LogMsg) {
+        if let Err(mpsc::TrySendError::Full(_) | mpsc::TrySendError::Disconnected(_)) =
+            self.tx.try_send(ViewerCmd::Log(msg))
+            && self.dropped.fetch_add(1, Ordering::Relaxed) == 0
+        {
+            eprintln!(
+                "warning: the Rerun viewer ({}) is not taking the log (gone, or slower than the log); \
+                 dropping what it cannot take and carrying on",
+                self.what
+            );
+        }
+    }
+
+    fn flush_blocking(&self, timeout: Duration) -> Result<(), ::rerun::sink::SinkFlushError> {
+        if self.gone.load(Ordering::Relaxed) {
+            return Err(::rerun::sink::SinkFlushError::Timeout);
+        }
+        let timeout = timeout.min(VIEWER_FLUSH_MAX);
+        let start = Instant::now();
+        let (done_tx, done_rx) = mpsc::sync_channel(1);
+        let mut cmd = ViewerCmd::Flush(timeout, done_tx);
+        // The queue may be full behind a stalled viewer: keep trying until the deadline.
+        loop {
+            match self.tx.try_send(cmd) {
+                Ok(()) => break,
+                Err(mpsc::TrySendError::Full(c)) if start.elapsed() < timeout => {
+                    cmd = c;
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                Err(_) => {
+                    self.gone.store(true, Ordering::Relaxed);
+                    return Err(::rerun::sink::SinkFlushError::Timeout);
+                }
+            }
+        }
+        let left = timeout.saturating_sub(start.elapsed());
+        let result = done_rx.recv_timeout(left).unwrap_or(Err(::rerun::sink::SinkFlushError::Timeout));
+        if result.is_err() {
+            self.gone.store(true, Ordering::Relaxed);
+        }
+        result
+    }
+
+    fn default_batcher_config(&self) -> ::rerun::log::ChunkBatcherConfig {
+        ::rerun::log::ChunkBatcherConfig::LOW_LATENCY
+    }
+}
+
 /// A recording named `app` that logs to every destination of `sink`.
 pub fn recording(sink: &Sink, app: &'static str) -> Result<::rerun::RecordingStream> {
     use ::rerun::sink::{FileSink, GrpcSink, LogSink};
@@ -71,19 +166,29 @@ pub fn recording(sink: &Sink, app: &'static str) -> Result<::rerun::RecordingStr
     if sink.spawn {
         ::rerun::spawn(&::rerun::SpawnOptions::default())
             .context("starting the Rerun viewer (install it with `pip install rerun-sdk==0.36.3`)")?;
-        sinks.push(Box::new(GrpcSink::default()));
+        sinks.push(Box::new(ViewerSink::new(GrpcSink::default(), "spawned".into())));
     }
     if let Some(url) = &sink.connect {
         let uri = ::rerun::external::re_uri::ProxyUri::from_str(url).with_context(|| format!("--connect {url}"))?;
-        sinks.push(Box::new(GrpcSink::new(uri)));
+        sinks.push(Box::new(ViewerSink::new(GrpcSink::new(uri), url.clone())));
     }
     rec.set_sinks(sinks);
     Ok(rec)
 }
 
-/// Flushes and closes `rec`; the size of the file written, if any.
+/// Flushes and closes `rec`; the size of the file written, if any. A viewer that does not
+/// take the rest of the log within a while is given up (the file is complete regardless).
 pub fn finish(rec: ::rerun::RecordingStream, sink: &Sink) -> Result<Option<u64>> {
-    rec.flush_blocking().context("flushing the Rerun log")?;
+    let viewer = sink.spawn || sink.connect.is_some();
+    match rec.flush_with_timeout(if viewer { VIEWER_FLUSH } else { Duration::MAX }) {
+        Ok(()) => {}
+        Err(::rerun::sink::SinkFlushError::Timeout) if viewer => eprintln!(
+            "warning: the Rerun viewer did not take the whole log within {} s; gave up on it{}",
+            VIEWER_FLUSH.as_secs(),
+            if sink.save.is_some() { " (the .rrd file is complete)" } else { "" }
+        ),
+        Err(e) => return Err(e).context("flushing the Rerun log"),
+    }
     drop(rec);
     Ok(sink.save.as_ref().map(|path| std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)))
 }
@@ -158,6 +263,6 @@ pub fn hand_over(sink: &Sink, run: &RunSpec) -> Result<BTreeMap<Stream, f64>> {
     let robot = robot(run.observation.urdf.as_deref())?;
     let rec = inspection(sink, &model)?;
     let logged = log_inference(&rec, "", &model, &tasks, &run.observation, run.steps, run.seed, &robot)?;
-    rec.flush_blocking().context("flushing the Rerun log")?;
+    rec.flush_with_timeout(VIEWER_FLUSH).context("flushing the Rerun log to the viewer")?;
     Ok(logged.errors)
 }
