@@ -239,6 +239,11 @@ pub fn rollout_blueprint(roots: &[String]) -> rerun::blueprint::Blueprint {
         tabs.push(Vertical::new([ContainerLike::from(body)]).with_name(root.trim_start_matches("rollouts/")).into());
     }
     let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
-    let time = rerun::blueprint::TimePanel::new().with_timeline(SIM_STEP).with_fps(10.0);
+    // Following: a live evaluation shows the robot as it moves, a saved one opens at the
+    // end of the episode (outcome shown, whole trail drawn).
+    let time = rerun::blueprint::TimePanel::new()
+        .with_timeline(SIM_STEP)
+        .with_fps(10.0)
+        .with_play_state(rerun::blueprint::components::PlayState::Following);
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)
 }

@@ -140,6 +140,9 @@ pub fn train_blueprint(inspect: Option<(&[String], &[modar_core::Modality], &[us
             Tabs::new(tabs).into()
         }
     };
-    let time = rerun::blueprint::TimePanel::new().with_timeline(TRAIN_STEP);
+    // Following: a live run shows its newest step, a saved one opens at its last.
+    let time = rerun::blueprint::TimePanel::new()
+        .with_timeline(TRAIN_STEP)
+        .with_play_state(rerun::blueprint::components::PlayState::Following);
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)
 }
