@@ -280,7 +280,7 @@ pub fn log_action_chunk(
     for (h, row) in rows.iter().enumerate() {
         rec.set_time_sequence(FRAME, (frame0 + h) as i64);
         for (j, v) in row.iter().enumerate() {
-            let name = joints.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"));
+            let name = joint_name(joints, j);
             rec.log(format!("{root}actions/{kind}/{name}"), &rerun::Scalars::single(*v as f64)).map_err(rr_err)?;
         }
     }
@@ -325,11 +325,18 @@ pub fn log_robot_geometry(rec: &RecordingStream, base: &str, robot: &RobotModel,
 
 /// Logs the pose of every link of `robot` at joint positions `q` under `{base}/{link}`
 /// (at the recording's current time).
-pub fn log_robot_pose(rec: &RecordingStream, base: &str, robot: &RobotModel, q: &[f32]) -> Result<()> {
-    for (link, pose) in robot.link_poses(q) {
-        rec.log(format!("{base}/{link}"), &transform(&pose)).map_err(rr_err)?;
+/// Returns the poses, for callers that need more of them (tool-centre trails).
+pub fn log_robot_pose(rec: &RecordingStream, base: &str, robot: &RobotModel, q: &[f32]) -> Result<Vec<(String, Pose)>> {
+    let poses = robot.link_poses(q);
+    for (link, pose) in &poses {
+        rec.log(format!("{base}/{link}"), &transform(pose)).map_err(rr_err)?;
     }
-    Ok(())
+    Ok(poses)
+}
+
+/// Name of action dimension `j`: the robot's joint, or `joint_{j}` past its list.
+pub fn joint_name(joints: &[String], j: usize) -> String {
+    joints.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"))
 }
 
 /// Logs `robot`'s geometry once under `{root}robot/{kind}/{link}` and its link poses for

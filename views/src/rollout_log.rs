@@ -15,7 +15,7 @@
 use rerun::RecordingStream;
 
 use crate::error::{Result, ViewError};
-use crate::rerun_log::{log_robot_geometry, log_robot_pose, log_shape};
+use crate::rerun_log::{joint_name, log_robot_geometry, log_robot_pose, log_shape};
 use crate::robot::{Pose, RobotModel, Shape};
 
 /// Timeline of control steps within one rollout.
@@ -89,10 +89,9 @@ impl<'a> RolloutLog<'a> {
         self.rec.set_time_sequence(SIM_STEP, step as i64);
     }
 
-    /// Tool-centre positions (left, right) of joint positions `q`.
-    fn tcp_positions(&self, q: &[f32]) -> [Option<[f32; 3]>; 2] {
-        let poses = self.robot.link_poses(q);
-        self.tcp.clone().map(|name| poses.iter().find(|(l, _)| *l == name).map(|(_, p)| p.pos.map(|v| v as f32)))
+    /// Tool-centre positions (left, right) among link `poses`.
+    fn tcp_positions(&self, poses: &[(String, Pose)]) -> [Option<[f32; 3]>; 2] {
+        std::array::from_fn(|arm| poses.iter().find(|(l, _)| *l == self.tcp[arm]).map(|(_, p)| p.pos.map(|v| v as f32)))
     }
 
     /// One control step: the camera frame (`rgb` `[H, W, 3]`, `depth` `[H, W]` metres),
@@ -124,7 +123,7 @@ impl<'a> RolloutLog<'a> {
                     .with_colormap(rerun::components::Colormap::Turbo);
             self.rec.log(format!("{r}/camera/depth"), &img).map_err(rr_err)?;
         }
-        log_robot_pose(self.rec, &format!("{r}/scene/robot"), self.robot, q)?;
+        let poses = log_robot_pose(self.rec, &format!("{r}/scene/robot"), self.robot, q)?;
         for s in solids {
             let path = format!("{r}/scene/objects/{}", s.name);
             if !self.shaped.iter().any(|n| n == s.name) {
@@ -137,7 +136,7 @@ impl<'a> RolloutLog<'a> {
             );
             self.rec.log(path, &t).map_err(rr_err)?;
         }
-        for (arm, p) in self.tcp_positions(q).into_iter().enumerate() {
+        for (arm, p) in self.tcp_positions(&poses).into_iter().enumerate() {
             if let Some(p) = p {
                 self.trail[arm].push(p);
             }
@@ -147,7 +146,7 @@ impl<'a> RolloutLog<'a> {
             .with_radii([0.002]);
         self.rec.log(format!("{r}/scene/trail"), &strips).map_err(rr_err)?;
         for (j, v) in q.iter().enumerate() {
-            let name = self.robot.actuated.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"));
+            let name = joint_name(&self.robot.actuated, j);
             self.rec.log(format!("{r}/joints/measured/{name}"), &rerun::Scalars::single(*v as f64)).map_err(rr_err)?;
         }
         if let Some(g) = gap_m.filter(|g| g.is_finite()) {
@@ -162,7 +161,7 @@ impl<'a> RolloutLog<'a> {
         let r = self.root.clone();
         let mut paths: [Vec<[f32; 3]>; 2] = [Vec::new(), Vec::new()];
         for q in chunk {
-            for (arm, p) in self.tcp_positions(q).into_iter().enumerate() {
+            for (arm, p) in self.tcp_positions(&self.robot.link_poses(q)).into_iter().enumerate() {
                 if let Some(p) = p {
                     paths[arm].push(p);
                 }
@@ -188,7 +187,7 @@ impl<'a> RolloutLog<'a> {
         for (h, q) in chunk.iter().enumerate() {
             self.at(step + h);
             for (j, v) in q.iter().enumerate() {
-                let name = self.robot.actuated.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"));
+                let name = joint_name(&self.robot.actuated, j);
                 self.rec.log(format!("{r}/joints/plan/{name}"), &rerun::Scalars::single(*v as f64)).map_err(rr_err)?;
             }
         }

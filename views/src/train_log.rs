@@ -47,6 +47,11 @@ impl<'a> TrainLog<'a> {
         Self { rec }
     }
 
+    /// The recording it logs into (inspections log there too).
+    pub fn recording(&self) -> &'a rerun::RecordingStream {
+        self.rec
+    }
+
     fn scalar(&self, path: &str, v: f64) -> Result<()> {
         self.rec.log(path, &rerun::Scalars::single(v)).map_err(rr_err)
     }

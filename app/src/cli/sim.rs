@@ -224,10 +224,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             };
             let sink = sink.optional();
             let rec = sink.as_ref().map(|s| recording(s, "modar_sim_eval")).transpose()?;
-            let robot = match &rec {
-                Some(_) => Some(crate::session::rerun::robot(Some(&urdf))?),
-                None => None,
-            };
+            let robot = rec.as_ref().map(|_| crate::session::rerun::robot(Some(&urdf))).transpose()?;
             if let Some(rec) = &rec {
                 let mut roots = Vec::new();
                 for (k, path) in policies.iter().enumerate() {

@@ -191,7 +191,6 @@ struct Run<'a> {
     val: Vec<Batch>,
     /// Where the time series go, if anywhere.
     log: Option<TrainLog<'a>>,
-    rec: Option<&'a rerun::RecordingStream>,
     inspect: Option<Inspections>,
 }
 
@@ -324,7 +323,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             .send(rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the training blueprint")?;
     }
-    let run = Run { dir, train: train_ds, val, log: rec.as_ref().map(TrainLog::new), rec: rec.as_ref(), inspect };
+    let run = Run { dir, train: train_ds, val, log: rec.as_ref().map(TrainLog::new), inspect };
     run_loop(&mut trainer, &run, args.steps)?;
     if let (Some(rec), Some(sink)) = (rec, &sink) {
         // The run is saved by now: a viewer that went away costs the log, not the run.
@@ -357,9 +356,9 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         eprintln!("warning: logging to Rerun failed ({e}); training goes on without the Rerun log");
     };
     // The starting point (random weights, or where a resumed run stands).
-    if let (Some(l), Some(rec), Some(i)) = (log, run.rec, &run.inspect)
+    if let (Some(l), Some(i)) = (log, &run.inspect)
         && trainer.state().step.is_multiple_of(i.every)
-        && let Err(e) = inspect_frames(l, rec, trainer, i)
+        && let Err(e) = inspect_frames(l, trainer, i)
     {
         give_up(&e);
         log = None;
@@ -443,11 +442,11 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
                 write_atomic(&run.dir.best(), &bytes)?;
             }
         }
-        if let (Some(l), Some(rec), Some(i)) = (log, run.rec, &run.inspect)
+        if let (Some(l), Some(i)) = (log, &run.inspect)
             && step.is_multiple_of(i.every)
         {
             let t0 = Instant::now();
-            if let Err(e) = inspect_frames(l, rec, trainer, i) {
+            if let Err(e) = inspect_frames(l, trainer, i) {
                 give_up(&e);
                 log = None;
             }
@@ -470,8 +469,8 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
 
 /// Samples every inspected frame with the EMA weights (fixed noise seed, so the changes
 /// from one inspection to the next are the model's) and logs it at the current step.
-fn inspect_frames(log: &TrainLog, rec: &rerun::RecordingStream, trainer: &Trainer, i: &Inspections) -> Result<()> {
-    let step = trainer.state().step;
+fn inspect_frames(log: &TrainLog, trainer: &Trainer, i: &Inspections) -> Result<()> {
+    let (step, rec) = (trainer.state().step, log.recording());
     let t0 = Instant::now();
     for (root, obs) in &i.frames {
         log.at_step(step);
