@@ -26,6 +26,9 @@ pub enum ModarError {
     /// A checkpoint file is unreadable, incomplete or does not fit the model.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
+    /// A DINOv2 weights file is missing, unreadable or not a DINOv2 checkpoint.
+    #[error("DINOv2 weights {path}: {reason}")]
+    Weights { path: PathBuf, reason: String },
     /// Training produced a non-finite loss or gradient; nothing was updated or saved.
     #[error("training stopped at step {step}: {what} is not finite ({value}); the weights were not updated")]
     NonFinite { step: u64, what: String, value: f64 },

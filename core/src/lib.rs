@@ -21,6 +21,9 @@
 //!   normalisation statistics of a folder, synthetic batches.
 //! - [`train`]: the flow-matching objective ([`train::objective`]) and the training recipe.
 //! - [`checkpoint`] (weights and training state on disk) and [`eval`] (per-stream errors).
+//! - [`dino`]: the DINOv2 encoder (Hugging Face checkpoints) that adds DINO features to
+//!   episodes, and the PCA basis (saved like a checkpoint) that reduces them to a model's
+//!   `dino_dim`.
 //!
 //! `cargo modules dependencies --package modar-core --lib` draws the graph (see
 //! docs/architecture.md).
@@ -28,6 +31,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod dino;
 pub mod error;
 pub mod eval;
 pub mod formulation;

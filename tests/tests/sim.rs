@@ -142,3 +142,107 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     assert!(t.keys().any(|k| k.starts_with("/pred/rgb/")), "{:?}", t.keys().collect::<Vec<_>>());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The fixture-size DINOv2 (`tests/fixtures/dino/small`, 32 channels).
+fn dino_fixture() -> String {
+    concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/dino/small/model.safetensors").to_string()
+}
+
+#[test]
+fn the_paper_streams_run_on_simulated_episodes_with_dino_features() {
+    let dir = std::env::temp_dir().join(format!("modar-sim-dino-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let data = dir.join("episodes");
+    let d = data.to_str().unwrap();
+    let weights = dino_fixture();
+    // Record with features computed on the way.
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "2",
+        "--out",
+        d,
+        "--seed",
+        "3",
+        "--dino-weights",
+        &weights,
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("32 channels") && out.contains("frames/s"), "{out}");
+    let (ok, out, err) = run_modar(&["data", "inspect", d]);
+    assert!(ok, "{err}");
+    assert_eq!(out.lines().filter(|l| l.contains("/features/dino")).count(), 2, "{out}");
+    let (ok, out, _) = run_modar(&["data", "dino", d, "--weights", &weights]);
+    assert!(ok && out.contains("0 episodes") && out.contains("2 already had them"), "{out}");
+
+    // Train the paper's order (tracks -> DINO -> depth) a few steps, then inspect.
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-sim-dino.toml");
+    let run = dir.join("run");
+    let (ok, out, err) =
+        run_modar(&["train", "--data", d, "--config", config, "--out", run.to_str().unwrap(), "--steps", "2"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("dino"), "{out}");
+    let rrd = dir.join("dino.rrd");
+    let ckpt = run.join("checkpoints/best.safetensors");
+    let episode = data.join("lift_00003.mcap");
+    let (ok, out, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episode",
+        episode.to_str().unwrap(),
+        "--frame",
+        "5",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.lines().any(|l| l.trim_start().starts_with("dino")), "{out}");
+    let t = rrd::times(&rrd, "denoise_step");
+    for e in ["/obs/dino", "/pred/dino/t+8/x_hat", "/pred/dino/t+16/x_hat", "/gt/dino/t+8", "/gt/dino/t+16"] {
+        assert!(t.contains_key(e), "no {e} in {:?}", t.keys().collect::<Vec<_>>());
+    }
+    assert_eq!(t["/pred/dino/t+8/x_hat"].len(), 8);
+
+    // Reduce to 8 channels with a PCA basis fit on the folder; later recordings reuse it.
+    let (ok, out, err) = run_modar(&["data", "dino", d, "--weights", &weights, "--pca", "8", "--force"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("fit the PCA basis") && out.contains("2 episodes") && out.contains("[8, 12, 16]"), "{out}");
+    let basis = data.join("dino_pca.safetensors");
+    assert!(basis.is_file());
+    let (ok, out, _) = run_modar(&["data", "dino", d, "--weights", &weights, "--pca", "8"]);
+    assert!(ok && !out.contains("fit the PCA basis") && out.contains("2 already had them"), "{out}");
+    let (ok, _, err) = run_modar(&["data", "dino", d, "--weights", &weights, "--pca", "4"]);
+    assert!(!ok && err.contains("dino_pca.safetensors") && err.contains("not 4"), "{err}");
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--out",
+        d,
+        "--seed",
+        "9",
+        "--dino-weights",
+        &weights,
+        "--dino-pca",
+        basis.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("PCA to 8 channels"), "{out}");
+    let (ok, out, err) = run_modar(&["data", "stats", d]);
+    assert!(ok, "{err}");
+    assert!(out.contains("3 episodes") && out.contains("dino 8 dims"), "{out}");
+
+    // Without weights, or with a file that is not DINOv2: one clear error each.
+    let (ok, _, err) = run_modar(&["data", "dino", d]);
+    assert!(!ok && err.contains("--weights") && err.contains("facebook/dinov2-small"), "{err}");
+    let (ok, _, err) = run_modar(&["data", "dino", d, "--weights", ckpt.to_str().unwrap()]);
+    assert!(!ok && err.contains("not a DINOv2 checkpoint") && err.contains("best.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -7,6 +7,9 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use modar_core::Config;
 
+use modar_core::dino::annotate::Annotated;
+
+use crate::session::dino::DinoSetup;
 use crate::session::synthetic::write_episodes;
 
 #[derive(Debug, Subcommand)]
@@ -48,6 +51,29 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 20)]
         steps: u64,
     },
+    /// Add DINOv2 patch features to a folder of episodes (or one file): each rgb frame
+    /// through the encoder, written back atomically as the episode's DINO channel. Episodes
+    /// that already have one are left alone unless --force. With --pca K the features are
+    /// reduced to K channels by a basis fit on the folder (saved as dino_pca.safetensors
+    /// and reused by later runs and by `modar sim record --dino-weights`).
+    Dino {
+        /// A folder of `.mcap` episodes (or one file).
+        path: PathBuf,
+        /// DINOv2 weights in the Hugging Face layout (model.safetensors; config.json beside
+        /// it is read when there), e.g. facebook/dinov2-small.
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Patch grid ROWSxCOLS; frames are resized to 14 px per patch (the paper: 12x16,
+        /// 168x224 px).
+        #[arg(long, default_value = "12x16")]
+        grid: String,
+        /// Reduce to this many channels (a model's `dino_dim`) by PCA.
+        #[arg(long)]
+        pca: Option<usize>,
+        /// Recompute episodes that have DINO features (and refit the PCA basis).
+        #[arg(long)]
+        force: bool,
+    },
     /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
     /// episodes and write them as JSON.
     Stats {
@@ -63,6 +89,9 @@ pub fn run(cmd: DataCommand) -> Result<()> {
     match cmd {
         DataCommand::Inspect { path } => data_inspect(&path),
         DataCommand::Stats { path, out } => data_stats(&path, out),
+        DataCommand::Dino { path, weights, grid, pca, force } => {
+            data_dino(&path, weights.as_deref(), &grid, pca, force)
+        }
         DataCommand::Synth { out, episodes, frames, preset, mixed } => {
             let (h, w) = write_episodes(&out, episodes, frames, &preset, mixed)?;
             println!("wrote {episodes} episodes of {frames} frames ({h}x{w}) to {}", out.display());
@@ -140,6 +169,70 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
         println!("  {task:<24} {episodes:>5} episodes {n:>8} frames");
     }
     println!("episodes: {} ({labeled} labeled, {actionless} actionless), frames: {frames}", files.len());
+    Ok(())
+}
+
+fn data_dino(
+    path: &std::path::Path,
+    weights: Option<&std::path::Path>,
+    grid: &str,
+    pca: Option<usize>,
+    force: bool,
+) -> Result<()> {
+    let files = episode_files(path)?;
+    let grid = match super::parse_grids(grid).context("--grid")?[..] {
+        [g] => g,
+        _ => anyhow::bail!("--grid takes one ROWSxCOLS"),
+    };
+    let mut setup = DinoSetup::load(weights, grid)?;
+    let dir = if path.is_dir() {
+        path.to_path_buf()
+    } else {
+        path.parent().unwrap_or(std::path::Path::new(".")).to_path_buf()
+    };
+    if let Some(k) = pca {
+        let t = Instant::now();
+        if setup.with_pca(&dir, k, &files, force)? {
+            println!(
+                "fit the PCA basis in {:.1} s: {}",
+                t.elapsed().as_secs_f64(),
+                dir.join(modar_core::dino::pca::PCA_FILE).display()
+            );
+        }
+    }
+    println!("{}", setup.describe());
+    let pb = super::bar(files.len() as u64);
+    let (mut written, mut kept, mut frames, mut secs) = (0, 0, 0usize, 0.0);
+    let t = Instant::now();
+    for file in &files {
+        match setup.annotate(file, force)? {
+            Annotated::Written { frames: n, encode_secs } => {
+                written += 1;
+                frames += n;
+                secs += encode_secs;
+                pb.set_message(format!("{:.1} frames/s", frames as f64 / secs.max(1e-9)));
+            }
+            Annotated::Kept => kept += 1,
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    println!(
+        "{written} episodes ({frames} frames) got DINO features of shape [{}, {}, {}] in {:.1} s ({:.1} frames/s encoding); {kept} already had them{}",
+        setup.channels(),
+        grid[0],
+        grid[1],
+        t.elapsed().as_secs_f64(),
+        frames as f64 / secs.max(1e-9),
+        if kept > 0 { " (--force recomputes)" } else { "" }
+    );
+    if written > 0 && dir.join("stats.json").is_file() {
+        println!(
+            "note: {} predates the DINO channel; `modar data stats {}` recomputes it",
+            dir.join("stats.json").display(),
+            dir.display()
+        );
+    }
     Ok(())
 }
 

@@ -14,8 +14,9 @@ mod train;
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::{Formulation, Modality};
 
 use crate::session::ModelSpec;
@@ -123,4 +124,26 @@ pub fn run() -> Result<()> {
         Command::Export { checkpoint, out } => export::run(&checkpoint, &out),
         Command::Data(cmd) => data::run(cmd),
     }
+}
+
+/// `12x16,4x4` as grids `[rows, cols]`.
+pub(crate) fn parse_grids(text: &str) -> Result<Vec<[usize; 2]>> {
+    text.split(',')
+        .map(|g| {
+            let (r, c) = g.trim().split_once('x').with_context(|| format!("`{g}` is not ROWSxCOLS"))?;
+            let (r, c): (usize, usize) = (r.parse()?, c.parse()?);
+            anyhow::ensure!(r > 0 && c > 0, "`{g}` has an empty side");
+            Ok([r, c])
+        })
+        .collect()
+}
+
+/// A progress bar with elapsed time and ETA.
+pub(crate) fn bar(len: u64) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
 }

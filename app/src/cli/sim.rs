@@ -5,7 +5,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use indicatif::{ProgressBar, ProgressStyle};
 use modar_sim::World;
 use modar_sim::record::{RecordOptions, RolloutRecorder, record_episode};
 use modar_sim::robot::default_urdf;
@@ -13,6 +12,8 @@ use modar_sim::rollout::{ExpertPolicy, Policy, RolloutObserver, rollout_observed
 use modar_sim::tasks::{TASKS, describe};
 use modar_views::rollout_log::{RolloutLog, rollout_blueprint, rollout_root};
 
+use super::{bar, parse_grids};
+use crate::session::dino::DinoSetup;
 use crate::session::rerun::recording;
 use crate::session::rollout::RolloutRerun;
 
@@ -48,6 +49,14 @@ pub enum SimCommand {
         /// The robot description (default: assets/urdf/bimanual.urdf).
         #[arg(long)]
         urdf: Option<PathBuf>,
+        /// Also compute DINOv2 features of every frame (12x16 patches) with these weights
+        /// (model.safetensors in the Hugging Face layout), as `modar data dino` does.
+        #[arg(long)]
+        dino_weights: Option<PathBuf>,
+        /// Reduce the DINO features with this PCA basis (the dino_pca.safetensors that
+        /// `modar data dino --pca` fit on a folder, so new episodes match it).
+        #[arg(long, requires = "dino_weights")]
+        dino_pca: Option<PathBuf>,
     },
     /// A contact sheet (PNG) of the scripted expert's episode: frames from start to end.
     Snapshot {
@@ -110,26 +119,6 @@ fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     Ok(vec![t.name])
 }
 
-fn parse_grids(text: &str) -> Result<Vec<[usize; 2]>> {
-    text.split(',')
-        .map(|g| {
-            let (r, c) = g.trim().split_once('x').with_context(|| format!("--grids: `{g}` is not ROWSxCOLS"))?;
-            let (r, c): (usize, usize) = (r.parse()?, c.parse()?);
-            anyhow::ensure!(r > 0 && c > 0, "--grids: `{g}` has an empty side");
-            Ok([r, c])
-        })
-        .collect()
-}
-
-fn bar(len: u64) -> ProgressBar {
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    b
-}
-
 /// One (policy, task) line of `modar sim eval`.
 struct EvalRow {
     task: &'static str,
@@ -151,10 +140,22 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::Record { task, episodes, out, seed, actionless, grids, urdf } => {
+        SimCommand::Record { task, episodes, out, seed, actionless, grids, urdf, dino_weights, dino_pca } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-            let opts = RecordOptions { grids: parse_grids(&grids)?, actionless };
+            let opts = RecordOptions { grids: parse_grids(&grids).context("--grids")?, actionless };
             let urdf = urdf.unwrap_or_else(default_urdf);
+            let dino = match &dino_weights {
+                Some(w) => {
+                    let mut setup = DinoSetup::load(Some(w), modar_core::dino::PAPER_GRID)?;
+                    if let Some(f) = &dino_pca {
+                        setup.with_pca_file(f)?;
+                    }
+                    println!("DINO features: {}", setup.describe());
+                    Some(setup)
+                }
+                None => None,
+            };
+            let mut dino_secs = 0.0;
             for name in tasks_of(&task)? {
                 let mut world = World::new(name, &urdf, true)?;
                 let pb = bar(episodes as u64);
@@ -171,6 +172,12 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     tried += 1;
                     s += 1;
                     if r.success {
+                        if let (Some(setup), Some(path)) = (&dino, &r.path)
+                            && let modar_core::dino::annotate::Annotated::Written { encode_secs, .. } =
+                                setup.annotate(path, true)?
+                        {
+                            dino_secs += encode_secs;
+                        }
                         written += 1;
                         sim_ms += r.sim_ms_per_frame * r.frames as f64;
                         post_ms += r.post_ms_per_frame * r.frames as f64;
@@ -187,6 +194,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     sim_ms / frames.max(1) as f64,
                     post_ms / frames.max(1) as f64
                 );
+                if dino.is_some() {
+                    println!("  DINO features: {:.1} frames/s", frames as f64 / f64::max(dino_secs, 1e-9));
+                    dino_secs = 0.0;
+                }
             }
             Ok(())
         }

@@ -8,6 +8,7 @@
 //! - [`rollout`]: closed-loop rollouts logged to Rerun (`modar sim eval --save`).
 //! - [`synthetic`]: generated episode files for pipelines and tests.
 
+pub mod dino;
 pub mod rerun;
 pub mod rollout;
 pub mod synthetic;

@@ -259,7 +259,7 @@ pub fn live_observation(
             Modality::Depth => (resize_plane(depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1),
             other => {
                 return Err(ModarError::Batch(format!(
-                    "the model observes `{other}`, which a live camera frame does not carry (train on rgb and depth)"
+                    "the model observes `{other}`, which a live camera frame does not carry (closed-loop evaluation computes rgb and depth only; train on those)"
                 )));
             }
         };
