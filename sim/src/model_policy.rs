@@ -2,11 +2,14 @@
 //! (every stream of the formulation, then the action chunk) on the live camera frame.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::Device;
 use modar_core::Wam;
 use modar_core::checkpoint::{Checkpoint, WeightSet};
-use modar_core::data::live_observation;
+use modar_core::data::{LiveFrame, live_observation};
+use modar_core::dino::Dinov2;
+use modar_core::dino::pca::DinoPca;
 use modar_core::sampling::{NoObserver, SampleOptions, sample};
 use modar_core::stream::Stream;
 
@@ -16,9 +19,19 @@ use crate::robot::ACTION_DIM;
 use crate::rollout::{CHUNK, Policy, PolicyInput};
 use crate::world::World;
 
+/// DINO features of the live frames, for a model that observes DINO: the encoder (and
+/// PCA basis) its training episodes were annotated with.
+#[derive(Debug, Clone)]
+pub struct LiveDino {
+    pub encoder: Arc<Dinov2>,
+    pub pca: Option<Arc<DinoPca>>,
+    pub grid: [usize; 2],
+}
+
 /// A checkpoint driving the robot.
 #[derive(Debug)]
 pub struct ModelPolicy {
+    dino: Option<LiveDino>,
     model: Wam,
     task: u32,
     label: String,
@@ -45,7 +58,18 @@ impl ModelPolicy {
             )));
         }
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
-        Ok(Self { model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK, last: Vec::new() })
+        Ok(Self { dino: None, model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK, last: Vec::new() })
+    }
+
+    /// Whether the model observes DINO features (and so needs [`Self::with_dino`]).
+    pub fn observes_dino(&self) -> bool {
+        self.model.config().model.observation.contains(&modar_core::Modality::Dino)
+    }
+
+    /// Computes DINO features of every live frame with `dino`.
+    pub fn with_dino(mut self, dino: LiveDino) -> Self {
+        self.dino = Some(dino);
+        self
     }
 
     /// Executes only the first `steps` actions (1 to [`CHUNK`]) of each predicted chunk
@@ -73,7 +97,25 @@ impl Policy for ModelPolicy {
         let cfg = &self.model.config().model;
         let q: Vec<f32> = input.proprio.iter().map(|&v| v as f32).collect();
         let size = (crate::scene::IMAGE_HEIGHT, crate::scene::IMAGE_WIDTH);
-        let obs = live_observation(cfg, &image.rgb, &image.depth, size, Some(&q), self.task, &Device::Cpu)?;
+        let dino = match (&self.dino, self.observes_dino()) {
+            (Some(d), true) => {
+                let f = d.encoder.encode_rgb(&[&image.rgb], size.0, size.1, d.grid)?.remove(0);
+                let f = match &d.pca {
+                    Some(p) => p.project(&f)?,
+                    None => f,
+                };
+                let c = f.len() / (d.grid[0] * d.grid[1]);
+                Some((f, [c, d.grid[0], d.grid[1]]))
+            }
+            _ => None,
+        };
+        let live = LiveFrame {
+            rgb: &image.rgb,
+            depth: &image.depth,
+            size,
+            dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
+        };
+        let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
         let opts = SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls));
         self.calls += 1;
         let out = sample(&self.model, &obs, opts, &mut NoObserver)?;

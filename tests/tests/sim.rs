@@ -206,6 +206,14 @@ fn the_paper_streams_run_on_simulated_episodes_with_dino_features() {
         assert!(t.contains_key(e), "no {e} in {:?}", t.keys().collect::<Vec<_>>());
     }
     assert_eq!(t["/pred/dino/t+8/x_hat"].len(), 8);
+    // Closed loop: the live frames get features from the same encoder.
+    let c = ckpt.to_str().unwrap();
+    let (ok, out, err) =
+        run_modar(&["sim", "eval", "--checkpoint", c, "--task", "lift", "--episodes", "1", "--dino-weights", &weights]);
+    assert!(ok, "{err}");
+    assert!(out.contains("DINO features of live frames") && out.lines().any(|l| l.starts_with("lift")), "{out}");
+    let (ok, _, err) = run_modar(&["sim", "eval", "--checkpoint", c, "--task", "lift", "--episodes", "1"]);
+    assert!(!ok && err.contains("observes DINO features") && err.contains("--dino-weights"), "{err}");
 
     // Reduce to 8 channels with a PCA basis fit on the folder; later recordings reuse it.
     let (ok, out, err) = run_modar(&["data", "dino", d, "--weights", &weights, "--pca", "8", "--force"]);

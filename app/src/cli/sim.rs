@@ -101,6 +101,13 @@ pub enum SimCommand {
         /// inspect` and the workbench; one subfolder per checkpoint when there are several.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// DINOv2 weights for checkpoints that observe DINO (the encoder their training
+        /// episodes were annotated with, `modar data dino`): features of every live frame.
+        #[arg(long)]
+        dino_weights: Option<PathBuf>,
+        /// The PCA basis those episodes were reduced with (their folder's dino_pca.safetensors).
+        #[arg(long, requires = "dino_weights")]
+        dino_pca: Option<PathBuf>,
         /// Also log every rollout to Rerun (camera, robot, objects, predicted tool paths and
         /// joint curves, outcome) on a `sim_step` timeline.
         #[command(flatten)]
@@ -214,7 +221,19 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             );
             Ok(())
         }
-        SimCommand::Eval { checkpoint, replan_every, json, task, episodes, seed, urdf, record, sink } => {
+        SimCommand::Eval {
+            checkpoint,
+            replan_every,
+            json,
+            task,
+            episodes,
+            seed,
+            urdf,
+            record,
+            dino_weights,
+            dino_pca,
+            sink,
+        } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             anyhow::ensure!(
                 (1..=modar_sim::rollout::CHUNK).contains(&replan_every),
@@ -247,6 +266,21 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     .send(rec, rerun::blueprint::BlueprintActivation::default())
                     .context("sending the rollout blueprint")?;
             }
+            let live_dino = match &dino_weights {
+                Some(w) => {
+                    let mut setup = DinoSetup::load(Some(w), modar_core::dino::PAPER_GRID)?;
+                    if let Some(f) = &dino_pca {
+                        setup.with_pca_file(f)?;
+                    }
+                    println!("DINO features of live frames: {}", setup.describe());
+                    Some(modar_sim::model_policy::LiveDino {
+                        encoder: std::sync::Arc::new(setup.encoder),
+                        pca: setup.pca.map(std::sync::Arc::new),
+                        grid: setup.grid,
+                    })
+                }
+                None => None,
+            };
             let grids = parse_grids(DEFAULT_GRIDS)?;
             let mut rows = Vec::new();
             let mut written = 0usize;
@@ -257,7 +291,16 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
-                            let p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
+                            let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
+                            if p.observes_dino() {
+                                let d = live_dino.clone().with_context(|| {
+                                    format!(
+                                        "{} observes DINO features: pass the encoder its episodes were annotated with (--dino-weights W [--dino-pca F])",
+                                        path.display()
+                                    )
+                                })?;
+                                p = p.with_dino(d);
+                            }
                             Box::new(p.replanning_every(replan_every))
                         }
                     };

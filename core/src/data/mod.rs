@@ -11,4 +11,4 @@ mod stats;
 mod window;
 
 pub use dataset::{Dataset, EpisodeEntry, Prefetcher, episode_batch, frame_batch, index_dir, task_names};
-pub use window::{Window, collate, live_observation, window};
+pub use window::{LiveFrame, Window, collate, live_observation, window};

@@ -238,32 +238,62 @@ pub fn collate(windows: &[Window], cfg: &ModelConfig, device: &Device) -> Result
     })
 }
 
-/// The model's observation of one live camera frame (closed-loop control): `rgb`
-/// `[H, W, 3]` bytes and planar `depth` `[H, W]` in metres at `size` = (H, W), resized to
-/// the model's size; `proprio` in action order (None: the null embedding).
+/// One live camera frame (closed-loop control): `rgb` `[H, W, 3]` bytes and planar
+/// `depth` `[H, W]` in metres at `size` = (H, W); `dino`: the frame's DINO features with
+/// their shape `[C, rows, cols]`, for models that observe DINO.
+#[derive(Debug, Clone, Copy)]
+pub struct LiveFrame<'a> {
+    pub rgb: &'a [u8],
+    pub depth: &'a [f32],
+    pub size: (usize, usize),
+    pub dino: Option<(&'a [f32], [usize; 3])>,
+}
+
+/// The model's observation of one live frame, resized to the model's size (DINO by area to
+/// its grid, as training windows are); `proprio` in action order (None: the null embedding).
 pub fn live_observation(
     cfg: &ModelConfig,
-    rgb: &[u8],
-    depth: &[f32],
-    size: (usize, usize),
+    live: &LiveFrame<'_>,
     proprio: Option<&[f32]>,
     task: u32,
     device: &Device,
 ) -> Result<Observation> {
     let (oh, ow) = (cfg.image_height, cfg.image_width);
+    let size = live.size;
     let bad = |what: &str| ModarError::Batch(format!("live {what} of size {size:?} cannot be resized to the model's"));
     let mut frames = BTreeMap::new();
     for &m in &cfg.observation {
-        let (values, c) = match m {
-            Modality::Rgb => (resize_rgb(rgb, size, (oh, ow)).ok_or_else(|| bad("rgb"))?, 3),
-            Modality::Depth => (resize_plane(depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1),
+        let (values, c, h, w) = match m {
+            Modality::Rgb => (resize_rgb(live.rgb, size, (oh, ow)).ok_or_else(|| bad("rgb"))?, 3, oh, ow),
+            Modality::Depth => (resize_plane(live.depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1, oh, ow),
+            Modality::Dino => {
+                let (v, [c, r, cc]) = live.dino.ok_or_else(|| {
+                    ModarError::Batch(
+                        "the model observes `dino`: live frames need DINO features (modar sim eval --dino-weights)"
+                            .into(),
+                    )
+                })?;
+                if c != cfg.dino_dim || v.len() != c * r * cc {
+                    return Err(ModarError::Batch(format!(
+                        "live DINO features have {c} channels ({} values for [{c}, {r}, {cc}]), the model expects {}",
+                        v.len(),
+                        cfg.dino_dim
+                    )));
+                }
+                let grid = (cfg.grid_rows(), cfg.grid_cols());
+                let mut out = Vec::with_capacity(c * grid.0 * grid.1);
+                for plane in v.chunks_exact(r * cc) {
+                    out.extend(resize_plane(plane, (r, cc), grid).ok_or_else(|| bad("dino"))?);
+                }
+                (out, c, grid.0, grid.1)
+            }
             other => {
                 return Err(ModarError::Batch(format!(
-                    "the model observes `{other}`, which a live camera frame does not carry (closed-loop evaluation computes rgb and depth only; train on those)"
+                    "the model observes `{other}`, which a live camera frame does not carry"
                 )));
             }
         };
-        frames.insert(m, Tensor::from_vec(values, (1, c, oh, ow), device)?);
+        frames.insert(m, Tensor::from_vec(values, (1, c, h, w), device)?);
     }
     let (q, has) = match proprio {
         Some(q) if q.len() == cfg.proprio_dim => (q.to_vec(), 1f32),
