@@ -68,3 +68,39 @@ fn the_main_job_writes_a_recording_of_the_default_episode() {
     assert!(std::fs::metadata(&rrd).unwrap().len() > 100_000);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_default_run_streams_to_the_viser_view_and_stops_with_its_input() {
+    // Installs viser into .viser-venv on first use (scripts/setup-viser), streams the run,
+    // serves until end of input (here at once), stops the subprocess.
+    let rrd = std::env::temp_dir().join(format!("modar-viser-{}.rrd", std::process::id()));
+    let (ok, out, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        &asset("tiny-sim.safetensors"),
+        "--episode",
+        &asset("lift_00019.mcap"),
+        "--frame",
+        "10",
+        "--viser",
+        "--viser-port",
+        "0",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("viser: http://127.0.0.1:"), "{out}");
+    let n: usize = out
+        .lines()
+        .find_map(|l| l.strip_prefix("viser: ")?.split(" scene updates acknowledged").next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    // title, camera, robot, joints, observation cloud, then 8 steps x 2 futures of depth and
+    // of tracks and 8 steps x 2 gripper paths.
+    assert!(n >= 5 + 3 * 16, "{n} updates: {out}");
+    // The Rerun log is written as well.
+    assert!(rrd.is_file() && out.contains("wrote"), "{out}");
+    std::fs::remove_file(&rrd).ok();
+    let (ok, _, err) =
+        run_modar(&["inspect", "--preset", "tiny", "--episode", &asset("lift_00019.mcap"), "--viser-port", "9"]);
+    assert!(!ok && err.contains("--viser"), "{err}");
+}

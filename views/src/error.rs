@@ -9,6 +9,9 @@ pub enum ViewError {
     Urdf { path: std::path::PathBuf, reason: String },
     #[error("rerun: {0}")]
     Rerun(String),
+    /// The viser subprocess failed to start, answered with an error or went away.
+    #[error("viser: {0}")]
+    Viser(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]

@@ -10,5 +10,6 @@ pub mod rerun_log;
 pub mod robot;
 pub mod rollout_log;
 pub mod train_log;
+pub mod viser;
 
 pub use error::{Result, ViewError};

@@ -68,6 +68,17 @@ pub struct InspectArgs {
     time_baseline: bool,
     #[command(flatten)]
     sink: SinkArgs,
+    /// Also show the run in the 3D browser view (viser, in a subprocess; installed into
+    /// .viser-venv on first use): robot, depth point clouds, 3D tracks, gripper paths, a
+    /// denoising-step slider. Serves until Enter (or --viser-hold seconds).
+    #[arg(long)]
+    viser: bool,
+    /// Port of the viser server (0: any free port).
+    #[arg(long, default_value_t = 8080, requires = "viser")]
+    viser_port: u16,
+    /// Serve the viser view this many seconds, then stop (default: until Enter or EOF).
+    #[arg(long, requires = "viser")]
+    viser_hold: Option<f64>,
 }
 
 #[derive(Debug, Args)]
@@ -139,24 +150,56 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
     let obs = args.obs.spec();
     let robot = robot(obs.urdf.as_deref())?;
     let cfg = model.config().clone();
+    if args.viser {
+        let mut v = crate::session::viser::start(args.viser_port)?;
+        println!("viser: {} (pid {})", v.url(), v.pid());
+        let urdf = obs.urdf.clone().unwrap_or_else(modar_sim::robot::default_urdf);
+        let n = crate::session::viser::stream_inspection(&mut v, &model, &tasks, &obs, args.steps, args.seed, &urdf)
+            .context("streaming to viser")?;
+        println!("viser: {n} scene updates acknowledged; the view is at {}", v.url());
+        if args.sink.optional().is_some() {
+            inspect_rerun(args, &model, &tasks, &obs, &robot, &cfg)?;
+        }
+        match args.viser_hold {
+            Some(secs) => std::thread::sleep(std::time::Duration::from_secs_f64(secs.max(0.0))),
+            None => {
+                println!("serving until Enter (or end of input)");
+                let mut line = String::new();
+                let _ = std::io::stdin().read_line(&mut line);
+            }
+        }
+        anyhow::ensure!(v.alive(), "the viser subprocess exited while serving");
+        return Ok(v.shutdown()?);
+    }
+    inspect_rerun(args, &model, &tasks, &obs, &robot, &cfg)
+}
+
+fn inspect_rerun(
+    args: &InspectArgs,
+    model: &modar_core::Wam,
+    tasks: &[String],
+    obs: &ObservationSpec,
+    robot: &modar_views::robot::RobotModel,
+    cfg: &modar_core::Config,
+) -> Result<()> {
     let sink = args.sink.sink()?;
-    let rec = inspection(&sink, &model)?;
+    let rec = inspection(&sink, model)?;
     // With --time-baseline: a warm-up inference, then plain sampling timed, then the
     // logged one, so both see the same warm caches.
     let baseline = if args.time_baseline {
-        let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, &tasks, &Device::Cpu)?;
-        let mut opts = SampleOptions::from_config(&model, args.seed);
+        let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, tasks, &Device::Cpu)?;
+        let mut opts = SampleOptions::from_config(model, args.seed);
         if let Some(s) = args.steps {
             opts.steps_per_stream = s;
         }
-        sample(&model, &batch.obs, opts, &mut NoObserver)?;
+        sample(model, &batch.obs, opts, &mut NoObserver)?;
         let t = Instant::now();
-        sample(&model, &batch.obs, opts, &mut NoObserver)?;
+        sample(model, &batch.obs, opts, &mut NoObserver)?;
         Some(t.elapsed().as_secs_f64())
     } else {
         None
     };
-    let logged = log_inference(&rec, "", &model, &tasks, &obs, args.steps, args.seed, &robot)?;
+    let logged = log_inference(&rec, "", model, tasks, obs, args.steps, args.seed, robot)?;
     let (errors, secs) = (logged.errors, logged.secs);
     println!(
         "{} preset, {} formulation; {} frame {}; sampling with logging {secs:.3} s",

@@ -226,6 +226,21 @@ fn two_runs_compare_side_by_side_with_per_stream_errors() {
 }
 
 #[test]
+fn open_in_viser_serves_the_shown_run_in_the_browser_view() {
+    let mut h = harness(default_startup("viser"));
+    settle(&mut h, "checkpoint and episode list");
+    click(&mut h, "Run");
+    settle(&mut h, "the run");
+    // Starts the subprocess (installing viser into .viser-venv on first use) and streams.
+    click(&mut h, "Open in viser");
+    settle(&mut h, "the viser view");
+    assert!(h.state().error().is_none(), "{:?}", h.state().error());
+    let url = h.state().viser_url().expect("a viser view").to_string();
+    assert!(url.starts_with("http://127.0.0.1:"), "{url}");
+    h.get_by_label_contains(&format!("viser: open {url}"));
+}
+
+#[test]
 fn save_rrd_hands_the_shown_run_to_a_rerun_file() {
     let mut h = harness(default_startup("rrd"));
     settle(&mut h, "checkpoint and episode list");

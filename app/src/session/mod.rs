@@ -12,6 +12,7 @@ pub mod dino;
 pub mod rerun;
 pub mod rollout;
 pub mod synthetic;
+pub mod viser;
 
 use std::path::PathBuf;
 

@@ -76,6 +76,8 @@ pub struct Workbench {
     boot: bool,
     /// Longest UI pass while a run was going (seconds): the responsiveness measure.
     pub longest_pass_during_run: f64,
+    /// The viser view of a run, serving while the window lives ("Open in viser").
+    viser: Option<modar_views::viser::Viser>,
 }
 
 impl std::fmt::Debug for Workbench {
@@ -83,6 +85,9 @@ impl std::fmt::Debug for Workbench {
         f.debug_struct("Workbench").field("runs", &self.runs.list.len()).field("message", &self.message).finish()
     }
 }
+
+/// Port of the workbench's viser view.
+const VISER_PORT: u16 = 8080;
 
 fn panicked<T>(p: String) -> Result<T, String> {
     Err(format!("panic: {p}"))
@@ -129,6 +134,7 @@ impl Workbench {
             then_seed: startup.compare_seed,
             boot: true,
             longest_pass_during_run: 0.0,
+            viser: None,
         }
     }
 
@@ -137,6 +143,7 @@ impl Workbench {
         self.jobs.run.is_some()
             || self.jobs.loading()
             || self.jobs.handover.is_some()
+            || self.jobs.viser.is_some()
             || self.pending_run
             || self.boot
             || (self.then_seed.is_some()
@@ -228,6 +235,20 @@ impl Workbench {
                     Sink { spawn: true, ..Sink::default() }
                 };
                 self.jobs.handover = Some(Task::spawn(ctx, move || log_to_rerun(&settings, sink), panicked));
+            }
+            Command::OpenViser => {
+                let Some(run) = self.runs.shown_run() else {
+                    self.message = Some(Message::Error("run an inference first: viser shows the shown run".into()));
+                    return;
+                };
+                let spec = run.settings.run_spec();
+                // Replace a running view (its port is then free again).
+                self.viser = None;
+                self.jobs.viser = Some(Task::spawn(
+                    ctx,
+                    move || crate::session::viser::open(&spec, VISER_PORT).map_err(|e| format!("{e:#}")),
+                    panicked,
+                ));
             }
         }
     }
@@ -365,6 +386,16 @@ impl Workbench {
                 RunOutcome::Failed(e) => self.message = Some(Message::Error(e)),
             }
         }
+        if let Some(r) = self.jobs.viser.as_mut().and_then(Task::poll) {
+            self.jobs.viser = None;
+            match r {
+                Ok(v) => {
+                    self.message = Some(Message::Info(format!("viser: open {} in a browser", v.url())));
+                    self.viser = Some(v);
+                }
+                Err(e) => self.message = Some(Message::Error(e)),
+            }
+        }
         if let Some(r) = self.jobs.handover.as_mut().and_then(Task::poll) {
             self.jobs.handover = None;
             self.message = Some(match r {
@@ -420,6 +451,11 @@ impl Workbench {
 impl Workbench {
     pub fn running(&self) -> bool {
         self.jobs.run.is_some()
+    }
+
+    /// Where the viser view of "Open in viser" serves, while it does.
+    pub fn viser_url(&self) -> Option<&str> {
+        self.viser.as_ref().map(|v| v.url())
     }
 
     pub fn error(&self) -> Option<&str> {

@@ -91,7 +91,7 @@ impl RunSettings {
     }
 
     /// The same inference as the service layer runs it (the Rerun hand-over).
-    fn run_spec(&self) -> RunSpec {
+    pub(super) fn run_spec(&self) -> RunSpec {
         RunSpec {
             model: self.model(),
             observation: ObservationSpec {

@@ -29,6 +29,9 @@ pub(super) enum Command {
     HandOver {
         save: bool,
     },
+    /// Show the shown run in the viser browser view (a subprocess kept while the window
+    /// lives; a second one replaces the first).
+    OpenViser,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -95,6 +98,7 @@ pub(super) struct Jobs {
     pub episode: Option<Task<Result<LoadedEpisode, String>>>,
     pub run: Option<ActiveRun>,
     pub handover: Option<Task<Result<String, String>>>,
+    pub viser: Option<Task<Result<modar_views::viser::Viser, String>>>,
 }
 
 impl Jobs {

@@ -54,6 +54,18 @@ pub(super) fn show(
             ui.add(egui::Spinner::new());
             ui.label("logging to Rerun...");
         }
+        ui.separator();
+        if ui
+            .add_enabled(has_run && jobs.viser.is_none(), egui::Button::new("Open in viser"))
+            .on_hover_text("Show the shown run in 3D in the browser (viser; installed on first use): robot, depth clouds, tracks, gripper paths, a denoising-step slider")
+            .clicked()
+        {
+            commands.push(Command::OpenViser);
+        }
+        if jobs.viser.is_some() {
+            ui.add(egui::Spinner::new());
+            ui.label("starting viser...");
+        }
     });
     match message {
         Some(Message::Error(e)) => {
