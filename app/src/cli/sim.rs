@@ -151,17 +151,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             let opts = RecordOptions { grids: parse_grids(&grids).context("--grids")?, actionless };
             let urdf = urdf.unwrap_or_else(default_urdf);
-            let dino = match &dino_weights {
-                Some(w) => {
-                    let mut setup = DinoSetup::load(Some(w), modar_core::dino::PAPER_GRID)?;
-                    if let Some(f) = &dino_pca {
-                        setup.with_pca_file(f)?;
-                    }
-                    println!("DINO features: {}", setup.describe());
-                    Some(setup)
-                }
-                None => None,
-            };
+            let dino = dino_weights
+                .as_deref()
+                .map(|w| DinoSetup::for_live(w, dino_pca.as_deref(), "DINO features"))
+                .transpose()?;
             let mut dino_secs = 0.0;
             for name in tasks_of(&task)? {
                 let mut world = World::new(name, &urdf, true)?;
@@ -266,21 +259,15 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     .send(rec, rerun::blueprint::BlueprintActivation::default())
                     .context("sending the rollout blueprint")?;
             }
-            let live_dino = match &dino_weights {
-                Some(w) => {
-                    let mut setup = DinoSetup::load(Some(w), modar_core::dino::PAPER_GRID)?;
-                    if let Some(f) = &dino_pca {
-                        setup.with_pca_file(f)?;
-                    }
-                    println!("DINO features of live frames: {}", setup.describe());
-                    Some(modar_sim::model_policy::LiveDino {
-                        encoder: std::sync::Arc::new(setup.encoder),
-                        pca: setup.pca.map(std::sync::Arc::new),
-                        grid: setup.grid,
-                    })
-                }
-                None => None,
-            };
+            let live_dino = dino_weights
+                .as_deref()
+                .map(|w| DinoSetup::for_live(w, dino_pca.as_deref(), "DINO features of live frames"))
+                .transpose()?
+                .map(|setup| modar_sim::model_policy::LiveDino {
+                    encoder: std::sync::Arc::new(setup.encoder),
+                    pca: setup.pca.map(std::sync::Arc::new),
+                    grid: setup.grid,
+                });
             let grids = parse_grids(DEFAULT_GRIDS)?;
             let mut rows = Vec::new();
             let mut written = 0usize;

@@ -52,6 +52,17 @@ impl DinoSetup {
         Ok(true)
     }
 
+    /// The encoder from `weights` at the paper's grid, reduced with the basis in `pca` when
+    /// given (`modar sim record` and `modar sim eval`); prints what it will compute.
+    pub fn for_live(weights: &Path, pca: Option<&Path>, what: &str) -> Result<Self> {
+        let mut setup = Self::load(Some(weights), modar_core::dino::PAPER_GRID)?;
+        if let Some(f) = pca {
+            setup.with_pca_file(f)?;
+        }
+        println!("{what}: {}", setup.describe());
+        Ok(setup)
+    }
+
     /// Uses the basis in `file`.
     pub fn with_pca_file(&mut self, file: &Path) -> Result<()> {
         let pca = DinoPca::load(file)?;

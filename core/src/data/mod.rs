@@ -11,4 +11,5 @@ mod stats;
 mod window;
 
 pub use dataset::{Dataset, EpisodeEntry, Prefetcher, episode_batch, frame_batch, index_dir, task_names};
+pub(crate) use window::resize_rgb;
 pub use window::{LiveFrame, Window, collate, live_observation, window};

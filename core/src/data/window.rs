@@ -44,7 +44,9 @@ fn err(path: &Path, channel: &str, frame: usize, reason: impl std::fmt::Display)
     }
 }
 
-fn resize_rgb(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
+/// `[H, W, 3]` sRGB bytes as planar `[3, oh, ow]` values in [0, 1] (triangle filter when
+/// the size changes); `None` when the bytes are not `h x w x 3`.
+pub(crate) fn resize_rgb(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
     let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_raw(w as u32, h as u32, rgb.to_vec())?;
     let img = if (h, w) == (oh, ow) { img } else { imageops::resize(&img, ow as u32, oh as u32, imageops::Triangle) };
     let mut out = vec![0f32; 3 * oh * ow];
@@ -52,6 +54,18 @@ fn resize_rgb(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> O
         for c in 0..3 {
             out[c * oh * ow + i] = p.0[c] as f32 / 255.0;
         }
+    }
+    Some(out)
+}
+
+/// A feature map `[C, rows, cols]` area-resized plane by plane to `grid`.
+fn resize_features(v: &[f32], (r, cc): (usize, usize), grid: (usize, usize)) -> Option<Vec<f32>> {
+    if r * cc == 0 || !v.len().is_multiple_of(r * cc) {
+        return None;
+    }
+    let mut out = Vec::with_capacity(v.len() / (r * cc) * grid.0 * grid.1);
+    for plane in v.chunks_exact(r * cc) {
+        out.extend(resize_plane(plane, (r, cc), grid)?);
     }
     Some(out)
 }
@@ -127,15 +141,11 @@ pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32)
                 f.depth.as_deref().and_then(|v| resize_plane(v, cam, (oh, ow))).ok_or_else(|| bad("/camera/depth"))
             }
             Modality::Dino => {
-                let [c, r, cc] = m.dino_shape.ok_or_else(|| {
+                let [_, r, cc] = m.dino_shape.ok_or_else(|| {
                     err(path, "/features/dino", i, "the episode has no DINO features but the model uses them (leave dino out of model.modalities and model.observation)")
                 })?;
                 let v = f.dino.as_deref().ok_or_else(|| bad("/features/dino"))?;
-                let mut out = Vec::with_capacity(c * grid.0 * grid.1);
-                for plane in v.chunks_exact(r * cc) {
-                    out.extend(resize_plane(plane, (r, cc), grid).ok_or_else(|| bad("/features/dino"))?);
-                }
-                Ok(out)
+                resize_features(v, (r, cc), grid).ok_or_else(|| bad("/features/dino"))
             }
             Modality::Tracks => Err(bad("/tracks")),
         }
@@ -281,11 +291,7 @@ pub fn live_observation(
                     )));
                 }
                 let grid = (cfg.grid_rows(), cfg.grid_cols());
-                let mut out = Vec::with_capacity(c * grid.0 * grid.1);
-                for plane in v.chunks_exact(r * cc) {
-                    out.extend(resize_plane(plane, (r, cc), grid).ok_or_else(|| bad("dino"))?);
-                }
-                (out, c, grid.0, grid.1)
+                (resize_features(v, (r, cc), grid).ok_or_else(|| bad("dino"))?, c, grid.0, grid.1)
             }
             other => {
                 return Err(ModarError::Batch(format!(

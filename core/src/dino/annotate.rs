@@ -100,8 +100,8 @@ pub fn annotate_episode(
     Ok(Annotated::Written { frames: ep.frames.len(), encode_secs })
 }
 
-/// Fits a `k`-component PCA basis on up to `max_frames` frames spread evenly over the
-/// episodes in `files` (every n-th frame of each).
+/// Fits a `k`-component PCA basis on about `max_frames` frames spread over the episodes
+/// in `files` (the same number from each, evenly spaced; each file read once).
 pub fn fit_pca(
     files: &[std::path::PathBuf],
     encoder: &Dinov2,
@@ -109,15 +109,11 @@ pub fn fit_pca(
     k: usize,
     max_frames: usize,
 ) -> Result<DinoPca> {
-    let mut counts = Vec::with_capacity(files.len());
-    for f in files {
-        counts.push(crate::data::episode::read_episode(f)?.frames.len());
-    }
-    let total: usize = counts.iter().sum();
-    let stride = total.div_ceil(max_frames.max(1)).max(1);
+    let per_episode = max_frames.div_ceil(files.len().max(1)).max(1);
     let mut sums = CovarianceSums::new(encoder.channels());
     for f in files {
         let ep = read_episode(f)?;
+        let stride = ep.frames.len().div_ceil(per_episode).max(1);
         let which: Vec<usize> = (0..ep.frames.len()).step_by(stride).collect();
         encode_frames(f, &ep, encoder, grid, &which, |_, feats| sums.push(&feats))?;
     }

@@ -237,27 +237,12 @@ impl Dinov2 {
         let (h, w) = (grid[0] * p, grid[1] * p);
         let mut pixels = Vec::with_capacity(frames.len() * 3 * h * w);
         for (i, f) in frames.iter().enumerate() {
-            if f.len() != height * width * 3 {
-                return Err(ModarError::Shape {
-                    name: format!("rgb frame {i}"),
-                    got: vec![f.len()],
-                    expected: format!("{height} x {width} x 3 bytes"),
-                });
-            }
-            let resized;
-            let bytes: &[u8] = if (height, width) == (h, w) {
-                f
-            } else {
-                let img = image::RgbImage::from_raw(width as u32, height as u32, f.to_vec())
-                    .ok_or_else(|| ModarError::Batch(format!("rgb frame {i} is not {height} x {width}")))?;
-                resized =
-                    image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Triangle).into_raw();
-                &resized
-            };
-            // [H, W, 3] bytes -> planar [3, H, W] in [0, 1].
-            for ch in 0..3 {
-                pixels.extend(bytes.chunks_exact(3).map(|px| px[ch] as f32 / 255.0));
-            }
+            let planar = crate::data::resize_rgb(f, (height, width), (h, w)).ok_or_else(|| ModarError::Shape {
+                name: format!("rgb frame {i}"),
+                got: vec![f.len()],
+                expected: format!("{height} x {width} x 3 bytes"),
+            })?;
+            pixels.extend(planar);
         }
         let x = Tensor::from_vec(pixels, (frames.len(), 3, h, w), &self.device)?;
         let f = self.features(&x)?;
