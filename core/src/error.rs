@@ -35,6 +35,9 @@ pub enum ModarError {
     /// The observer asked the sampler to stop before step `global_step`.
     #[error("sampling cancelled before denoising step {global_step}")]
     Cancelled { global_step: usize },
+    /// The requested compute device is not available (not built in, or not present).
+    #[error("device {device}: {reason}")]
+    Device { device: String, reason: String },
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -9,7 +9,7 @@
 //!
 //! The modules are layers; each depends only on the ones above it in this list:
 //!
-//! - foundation: [`error`], [`stream`] (modalities and output streams), [`formulation`]
+//! - foundation: [`error`], [`device`] (`--device auto|cpu|cuda[:N]`), [`stream`] (modalities and output streams), [`formulation`]
 //!   (ModAR, Unified, Independent-noise, Disjoint and Action-only as data: the paper's
 //!   "Comparison formulations" and the block-causal rule), [`config`] (TOML configs with the
 //!   `paper` and `tiny` presets), [`geometry`].
@@ -31,6 +31,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod device;
 pub mod dino;
 pub mod error;
 pub mod eval;

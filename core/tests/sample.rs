@@ -293,3 +293,24 @@ fn later_modalities_are_sampled_from_the_earlier_samples() {
         }
     }
 }
+
+/// Mixed precision: bf16 activations over the same f32 weights sample what f32 samples (to
+/// bf16's resolution), and hand back f32 predictions.
+#[test]
+fn bf16_mixed_precision_samples_close_to_f32() {
+    fast_alloc();
+    let m = model(Formulation::ModAr);
+    let half = m.clone().with_compute_dtype(candle_core::DType::BF16);
+    let obs = synthetic::batch(m.config(), 1, 2, &Device::Cpu).unwrap().obs;
+    let a = sample(&m, &obs, SampleOptions::from_config(&m, 5), &mut NoObserver).unwrap();
+    let b = sample(&half, &obs, SampleOptions::from_config(&half, 5), &mut NoObserver).unwrap();
+    for s in m.config().streams() {
+        let (x, y) = (&a.streams[&s], &b.streams[&s]);
+        assert_eq!(y.dtype(), candle_core::DType::F32, "{s}");
+        let scale = x.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-3);
+        let d = max_abs_diff(x, y) / scale;
+        assert!(d < 0.05, "{s}: bf16 differs from f32 by {d} of the stream's range");
+        // Not the same computation: bf16 rounding shows.
+        assert!(d > 0.0, "{s}: bf16 gave f32's result bit for bit");
+    }
+}

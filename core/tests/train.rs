@@ -203,3 +203,28 @@ fn per_stream_losses_fall_on_learnable_episodes() {
         assert!(late < 0.7 * early, "{s}: {early} -> {late}");
     }
 }
+
+/// bf16 mixed-precision training on the same batches and noise as an f32 run: its loss
+/// curve tracks f32's step for step, and the weights stay f32 and close to f32's.
+#[test]
+fn bf16_mixed_precision_training_tracks_f32_and_keeps_f32_weights() {
+    fast_alloc();
+    let cfg = micro();
+    let (dir, ds, stats) = data("bf16", &cfg);
+    let tasks = ds.tasks().to_vec();
+    let mut full = Trainer::new(&cfg, Some(stats.clone()), tasks.clone(), &Device::Cpu).unwrap();
+    let mut half = Trainer::new(&cfg, Some(stats), tasks, &Device::Cpu).unwrap();
+    half.set_compute_dtype(candle_core::DType::BF16);
+    let a = run(&mut full, &ds, 0, 12);
+    let b = run(&mut half, &ds, 0, 12);
+    for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!((x - y).abs() < 0.03 * x, "step {k}: loss f32 {x} vs bf16 {y}");
+    }
+    assert!(a.iter().zip(&b).any(|(x, y)| x != y), "bf16 gave f32's losses bit for bit");
+    for ((name, v), (_, w)) in half.model().params().vars().into_iter().zip(full.model().params().vars()) {
+        assert_eq!(v.dtype(), candle_core::DType::F32, "{name}");
+        let d = max_abs_diff(v.as_tensor(), w.as_tensor());
+        assert!(d < 0.05, "{name}: bf16 and f32 runs drifted apart by {d}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}

@@ -4,7 +4,6 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use candle_core::Device;
 use clap::Args;
 use modar_core::Stream;
 use modar_core::data::synthetic;
@@ -32,15 +31,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     anyhow::ensure!(args.reps > 0, "--reps must be at least 1");
     let (model, _) = load_model(&args.model.spec()?)?;
     let cfg = model.config().clone();
-    let dev = Device::Cpu;
+    let dev = model.device().clone();
     let batch = synthetic::batch(&cfg, 1, 1, &dev)?;
     let obs = batch.obs.clone();
     println!(
-        "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, {} threads, mkl {}",
+        "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, on {} in {}, {} threads, mkl {}",
         cfg.preset,
         cfg.objective.formulation.name(),
         cfg.streams().iter().map(|s| s.name()).collect::<Vec<_>>().join(","),
         cfg.sampling.steps_per_stream,
+        modar_core::device::describe(&dev),
+        args.model.precision,
         candle_core::utils::get_num_threads(),
         if candle_core::utils::has_mkl() { "on" } else { "off" },
     );
@@ -65,6 +66,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             } else {
                 modar_core::sampling::sample(&model, &obs, opts, &mut modar_core::sampling::NoObserver)?
             };
+            // GPU kernels run asynchronously: the time is taken once they are done.
+            dev.synchronize()?;
             if rep > 0 {
                 secs.push(t.elapsed().as_secs_f64());
             }

@@ -34,6 +34,9 @@ pub struct GuiArgs {
     /// Tab to open.
     #[arg(long, value_enum)]
     tab: Option<Tab>,
+    /// Where the workbench's runs compute: auto, cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    device: modar_core::device::DeviceChoice,
     /// Window size in points, WIDTHxHEIGHT.
     #[arg(long, default_value = "1600x1000")]
     window_size: String,
@@ -56,6 +59,7 @@ pub fn run(args: &GuiArgs) -> Result<()> {
         recent_file: recent::default_path(),
         compare_seed: args.compare_seed,
         tab: args.tab,
+        device: args.device,
     };
     run_window(startup, size, args.screenshot_to.clone())
 }

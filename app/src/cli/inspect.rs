@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use clap::Args;
 use modar_core::data::episode_batch;
 use modar_core::eval::metric;
@@ -98,6 +97,9 @@ pub struct CompareArgs {
     /// Comma-separated formulations, one run each (weights must fit).
     #[arg(long)]
     formulations: Option<String>,
+    /// auto, cpu, cuda or cuda:N (auto: the first GPU of a CUDA build, else the CPU).
+    #[arg(long, default_value = "auto")]
+    device: modar_core::device::DeviceChoice,
     #[command(flatten)]
     obs: ObservationArgs,
     #[command(flatten)]
@@ -187,7 +189,7 @@ fn inspect_rerun(
     // With --time-baseline: a warm-up inference, then plain sampling timed, then the
     // logged one, so both see the same warm caches.
     let baseline = if args.time_baseline {
-        let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, tasks, &Device::Cpu)?;
+        let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, tasks, model.device())?;
         let mut opts = SampleOptions::from_config(model, args.seed);
         if let Some(s) = args.steps {
             opts.steps_per_stream = s;
@@ -262,7 +264,8 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
     let mut roots = Vec::new();
     let mut shape = None;
     for (i, (src, f, steps, seed)) in runs.iter().enumerate() {
-        let (model, tasks) = load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f))?;
+        let (model, tasks) =
+            load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f).with_device(args.device))?;
         let cfg = model.config();
         shape.get_or_insert((cfg.modalities(), cfg.model.future_times.clone()));
         let mut label = match src {

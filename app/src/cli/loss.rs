@@ -4,7 +4,6 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use clap::Args;
 use modar_core::data::synthetic;
@@ -36,17 +35,19 @@ pub struct LossArgs {
 pub fn run(args: &LossArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     let cfg = args.model.spec()?.config()?;
-    let dev = Device::Cpu;
-    let model = Wam::new(&cfg, args.seed, &dev)?;
+    let dev = args.model.device.open()?;
+    let model = Wam::new(&cfg, args.seed, &dev)?.with_compute_dtype(args.model.precision.dtype());
     let batch = synthetic::batch(&cfg, args.batch, args.seed.wrapping_add(1), &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(2));
     let noise = TrainingNoise::sample(&cfg, args.batch, &mut rng, &dev)?;
     println!(
-        "{} preset, {} formulation, batch {} (generated), {} parameters",
+        "{} preset, {} formulation, batch {} (generated), {} parameters, on {} in {}",
         cfg.preset,
         cfg.objective.formulation.name(),
         args.batch,
-        model.params().count()
+        model.params().count(),
+        modar_core::device::describe(&dev),
+        args.model.precision,
     );
     let t0 = Instant::now();
     let loss = training_loss(&model, &batch, &noise)?;

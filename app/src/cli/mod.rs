@@ -20,6 +20,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::{Formulation, Modality};
 
 use crate::session::ModelSpec;
+use modar_core::device::{DeviceChoice, Precision};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -95,6 +96,13 @@ pub struct ModelArgs {
     /// modar, unified, independent-noise, disjoint or action-only.
     #[arg(long)]
     pub formulation: Option<String>,
+    /// auto, cpu, cuda or cuda:N (auto: the first GPU of a CUDA build, else the CPU).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+    /// f32, or bf16 mixed precision (bf16 activations into the GEMMs and attention, f32
+    /// weights, norms and sampler state); meant for GPUs, slow on this project's CPU kernels.
+    #[arg(long, default_value = "f32")]
+    pub precision: Precision,
 }
 
 impl ModelArgs {
@@ -104,7 +112,9 @@ impl ModelArgs {
         let formulation = self.formulation.as_deref().map(Formulation::parse).transpose()?;
         let mut spec = ModelSpec::new(self.checkpoint.clone(), &self.preset)
             .with_modalities(modalities)
-            .with_formulation(formulation);
+            .with_formulation(formulation)
+            .with_device(self.device)
+            .with_precision(self.precision);
         spec.config = self.config.clone();
         Ok(spec)
     }

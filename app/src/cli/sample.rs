@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
-use candle_core::Device;
 use clap::Args;
 use modar_core::Stream;
 use modar_core::data::synthetic;
@@ -66,7 +65,7 @@ pub fn run(args: &SampleArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     let (model, tasks) = load_model(&args.model.spec()?)?;
     let cfg = model.config().clone();
-    let dev = Device::Cpu;
+    let dev = model.device().clone();
     let batch = match &args.episode {
         Some(path) => {
             anyhow::ensure!(args.batch == 1, "--batch applies to generated observations, not --episode");

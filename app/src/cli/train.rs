@@ -14,6 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::Batch;
 use modar_core::checkpoint::{Checkpoint, write_atomic};
 use modar_core::data::{Dataset, EpisodeEntry, Prefetcher, index_dir, task_names};
+use modar_core::device::{DeviceChoice, Precision};
 use modar_core::model::NormStats;
 use modar_core::train::{RunDir, StepReport, Trainer, evaluate, split_validation};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream};
@@ -27,6 +28,12 @@ use crate::session::rerun::{ObservationSpec, log_inference, recording, robot};
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
+    /// auto, cpu, cuda or cuda:N (auto: the first GPU of a CUDA build, else the CPU).
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
+    /// f32, or bf16 mixed precision (f32 master weights, AdamW moments and EMA).
+    #[arg(long, default_value = "f32")]
+    precision: Precision,
     /// Built-in preset to start from: paper or tiny.
     #[arg(long, conflicts_with = "config")]
     preset: Option<String>,
@@ -247,7 +254,7 @@ fn inspected_frames(val: &[EpisodeEntry], tasks: &[String], max: usize) -> Vec<(
 
 pub fn train(args: &TrainArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
-    let dev = Device::Cpu;
+    let dev = args.device.open()?;
     let dir = RunDir::new(&args.out);
     std::fs::create_dir_all(dir.checkpoints()).with_context(|| format!("creating {}", dir.checkpoints().display()))?;
     let partials = dir.remove_partials()?;
@@ -282,6 +289,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
         Trainer::new(&cfg, Some(stats), tasks, &dev)?
     };
+    trainer.set_compute_dtype(args.precision.dtype());
     if trainer.state().step >= args.steps {
         println!("already at step {} (--steps {}); nothing to do", trainer.state().step, args.steps);
         return Ok(());
@@ -291,12 +299,14 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let (train_ds, val, n_val) = (data.train, data.val_batches, data.val_entries.len());
     let (lab, act) = train_ds.pool_sizes();
     println!(
-        "{} preset, {} formulation, {} parameters; {} training episodes ({lab} labeled + {act} actionless windows), {n_val} validation episodes; batch {}",
+        "{} preset, {} formulation, {} parameters; {} training episodes ({lab} labeled + {act} actionless windows), {n_val} validation episodes; batch {}; on {} in {}",
         cfg.preset,
         cfg.objective.formulation.name(),
         trainer.model().params().count(),
         train_ds.episodes().len(),
         cfg.train.batch_size,
+        modar_core::device::describe(trainer.model().device()),
+        args.precision,
     );
     let sink = args.sink.optional();
     if args.inspect_every > 0 && sink.is_none() {

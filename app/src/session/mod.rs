@@ -17,8 +17,8 @@ pub mod viser;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use modar_core::checkpoint::{Checkpoint, WeightSet};
+use modar_core::device::{DeviceChoice, Precision};
 use modar_core::{Config, Formulation, Modality, Wam};
 
 pub use self::rerun::{ObservationSpec, RunSpec, Sink};
@@ -37,16 +37,38 @@ pub struct ModelSpec {
     pub modalities: Option<Vec<Modality>>,
     /// `None`: the model's own.
     pub formulation: Option<Formulation>,
+    /// Where the model runs (`auto`: the first CUDA GPU of a CUDA build, else the CPU).
+    pub device: DeviceChoice,
+    /// Activations in f32 or bf16 (mixed precision).
+    pub precision: Precision,
 }
 
 impl ModelSpec {
     /// A checkpoint (or, without one, random init of `preset`).
     pub fn new(checkpoint: Option<PathBuf>, preset: &str) -> Self {
-        Self { checkpoint, preset: preset.to_string(), config: None, modalities: None, formulation: None }
+        Self {
+            checkpoint,
+            preset: preset.to_string(),
+            config: None,
+            modalities: None,
+            formulation: None,
+            device: DeviceChoice::Auto,
+            precision: Precision::F32,
+        }
     }
 
     pub fn with_formulation(mut self, formulation: Option<Formulation>) -> Self {
         self.formulation = formulation;
+        self
+    }
+
+    pub fn with_device(mut self, device: DeviceChoice) -> Self {
+        self.device = device;
+        self
+    }
+
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
         self
     }
 
@@ -78,13 +100,14 @@ impl ModelSpec {
 
 /// A model and its task names: the checkpoint's EMA weights, else random init (seed 0).
 pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
-    let dev = Device::Cpu;
-    match &spec.checkpoint {
+    let dev = spec.device.open()?;
+    let (model, tasks) = match &spec.checkpoint {
         Some(path) => {
             let ckpt = Checkpoint::load(path)?;
             let cfg = spec.overrides(ckpt.config.clone())?;
-            Ok((ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?, ckpt.tasks.clone()))
+            (ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?, ckpt.tasks.clone())
         }
-        None => Ok((Wam::new(&spec.config()?, 0, &dev)?, Vec::new())),
-    }
+        None => (Wam::new(&spec.config()?, 0, &dev)?, Vec::new()),
+    };
+    Ok((model.with_compute_dtype(spec.precision.dtype()), tasks))
 }

@@ -10,7 +10,6 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use candle_core::Device;
 use modar_core::data::episode_batch;
 use modar_core::eval::stream_errors;
 use modar_core::sampling::{SampleOptions, sample};
@@ -222,7 +221,7 @@ pub fn log_inference(
     robot: &RobotModel,
 ) -> Result<Logged> {
     let cfg = model.config();
-    let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, &Device::Cpu)?;
+    let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
     let mut opts = SampleOptions::from_config(model, seed);
     if let Some(s) = steps {
         opts.steps_per_stream = s;

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use modar_core::Wam;
 use modar_core::data::episode::{CameraInfo, read_episode};
 use modar_core::sampling::{DenoiseObserver, DenoiseStep, SampleOptions, sample};
@@ -152,7 +152,7 @@ pub fn stream_inspection(
     let m = &cfg.model;
     let episode = read_episode(&obs.episode)?;
     let camera = episode.meta.camera.clone().with_context(|| format!("{}: no camera", obs.episode.display()))?;
-    let batch = modar_core::data::episode_batch(&obs.episode, obs.frame, m, tasks, &Device::Cpu)?;
+    let batch = modar_core::data::episode_batch(&obs.episode, obs.frame, m, tasks, model.device())?;
     let mut opts = SampleOptions::from_config(model, seed);
     if let Some(s) = steps {
         opts.steps_per_stream = s;

@@ -31,6 +31,22 @@ impl Batch {
         self.obs.batch_size()
     }
 
+    /// The same batch on `device` (a no-op where it already is): the data pipeline builds
+    /// batches on the CPU, the trainer moves them to the model's device.
+    pub fn to_device(&self, device: &candle_core::Device) -> Result<Self> {
+        let mut targets = BTreeMap::new();
+        for (m, t) in &self.targets {
+            targets.insert(*m, t.to_device(device)?);
+        }
+        Ok(Self {
+            obs: self.obs.to_device(device)?,
+            targets,
+            actions: self.actions.to_device(device)?,
+            action_valid: self.action_valid.to_device(device)?,
+            labeled: self.labeled.to_device(device)?,
+        })
+    }
+
     /// Target tokens of every stream of `cfg`, checking shapes. `[B, L, token_dim]`
     pub fn target_tokens(&self, cfg: &Config) -> Result<BTreeMap<Stream, Tensor>> {
         let b = self.batch_size()?;

@@ -50,6 +50,20 @@ impl Observation {
     pub fn batch_size(&self) -> Result<usize> {
         Ok(self.proprio.dim(0)?)
     }
+
+    /// The same observation on `device` (a no-op where it already is).
+    pub fn to_device(&self, device: &candle_core::Device) -> Result<Self> {
+        let mut frames = BTreeMap::new();
+        for (m, t) in &self.frames {
+            frames.insert(*m, t.to_device(device)?);
+        }
+        Ok(Self {
+            frames,
+            proprio: self.proprio.to_device(device)?,
+            has_proprio: self.has_proprio.to_device(device)?,
+            task: self.task.to_device(device)?,
+        })
+    }
 }
 
 /// A per-stream expert stack and its output head.
@@ -78,6 +92,9 @@ pub struct Wam {
     rope_obs: RopeTables,
     rope_stream: BTreeMap<Stream, RopeTables>,
     norm: Normalizer,
+    /// The dtype of the trunk's and experts' activations (F32, or BF16 for mixed
+    /// precision); weights, inputs and predictions stay f32.
+    compute: DType,
 }
 
 fn grid_positions(cfg: &ModelConfig, time: f32) -> Vec<Position> {
@@ -111,7 +128,24 @@ impl Wam {
     /// The same network over detached weights, for sampling: no autograd graph is
     /// recorded and layers use candle's fused (forward-only) kernels.
     pub fn inference(&self) -> Result<Self> {
-        Self::build(&self.cfg, self.params.frozen(), self.norm.clone(), &self.device)
+        Ok(Self::build(&self.cfg, self.params.frozen(), self.norm.clone(), &self.device)?
+            .with_compute_dtype(self.compute))
+    }
+
+    /// Mixed precision: activations in `dtype` (BF16 puts the GEMMs and attention in bf16
+    /// on a GPU's tensor cores) over the same f32 weights, f32 layer-norm statistics, and
+    /// predictions returned in f32, so the loss and the Euler state stay f32.
+    pub fn with_compute_dtype(mut self, dtype: DType) -> Self {
+        self.compute = dtype;
+        self
+    }
+
+    pub fn set_compute_dtype(&mut self, dtype: DType) {
+        self.compute = dtype;
+    }
+
+    pub fn compute_dtype(&self) -> DType {
+        self.compute
     }
 
     fn build(cfg: &Config, params: Params, norm: Normalizer, device: &Device) -> Result<Self> {
@@ -193,6 +227,7 @@ impl Wam {
             rope_obs,
             rope_stream,
             norm,
+            compute: DType::F32,
         })
     }
 
@@ -252,7 +287,7 @@ impl Wam {
 
     /// SiLU(base + t_emb(tau)) for each segment: base `[B, D]`, taus `[B, S]` -> `[B, S, D]`.
     pub fn condition(&self, base: &Tensor, taus: &Tensor) -> Result<Tensor> {
-        Ok(base.unsqueeze(1)?.broadcast_add(&self.timestep.forward(taus)?)?.silu()?)
+        Ok(base.unsqueeze(1)?.broadcast_add(&self.timestep.forward(taus)?)?.silu()?.to_dtype(self.compute)?)
     }
 
     /// Input projection + modality embedding: `[B, L, token_dim]` -> `[B, L, D]`.
@@ -266,7 +301,8 @@ impl Wam {
                 expected: format!("[batch, tokens, {want}]"),
             });
         }
-        Ok(lin.forward(tokens)?.broadcast_add(&self.modality_emb[&stream])?)
+        let x = lin.forward(&tokens.to_dtype(self.compute)?)?;
+        Ok(x.broadcast_add(&self.modality_emb[&stream].to_dtype(self.compute)?)?)
     }
 
     /// Embeds the current observation: `[B, observation_tokens, D]`.
@@ -293,7 +329,8 @@ impl Wam {
             parts.push(self.embed(s, &self.norm.normalize(s, &tokens::to_tokens(m, modality, &frames)?)?)?);
         }
         if let Some((lin, grid)) = &self.track_query {
-            let q = lin.forward(grid)?.broadcast_add(&self.modality_emb[&Stream::Modality(Modality::Tracks)])?;
+            let emb = self.modality_emb[&Stream::Modality(Modality::Tracks)].to_dtype(self.compute)?;
+            let q = lin.forward(&grid.to_dtype(self.compute)?)?.broadcast_add(&emb)?;
             parts.push(q.unsqueeze(0)?.repeat((b, 1, 1))?);
         }
         Ok(Tensor::cat(&parts, 1)?)
@@ -352,7 +389,7 @@ impl Wam {
         for block in &e.blocks {
             x = block.forward(&x, &cond, rope, None)?;
         }
-        e.head.forward(&x, &cond)
+        Ok(e.head.forward(&x, &cond)?.to_dtype(DType::F32)?)
     }
 
     /// Trainable parameters grouped by part (for `modar info` and the docs).

@@ -19,13 +19,21 @@ pub const LN_EPS: f32 = 1e-6;
 
 /// `layer_norm(x) * (1 + scale) + shift` over the last dim: x `[B, N, D]`, shift and scale
 /// `[B, N, D]` or `[B, 1, D]` (one modulation for every token). Differentiable in all three.
+/// Fused on the CPU in f32, `composed::ln_modulate` elsewhere.
 pub fn ln_modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(x) {
+        return Ok(crate::nn::composed::ln_modulate(x, shift, scale)?);
+    }
     let (x, shift, scale) = (x.contiguous()?, shift.contiguous()?, scale.contiguous()?);
     Ok(x.apply_op3(&shift, &scale, LnModulate)?)
 }
 
 /// `x + gate * y`: x and y `[B, N, D]`, gate `[B, N, D]` or `[B, 1, D]`. Differentiable.
+/// Fused on the CPU in f32, `composed::gated_residual` elsewhere.
 pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(x) {
+        return Ok(crate::nn::composed::gated_residual(x, y, gate)?);
+    }
     let (x, y, gate) = (x.contiguous()?, y.contiguous()?, gate.contiguous()?);
     Ok(x.apply_op3(&y, &gate, GatedResidual)?)
 }
@@ -229,15 +237,12 @@ impl CustomOp3 for GatedResidual {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use candle_core::{D, Device, Var};
+    use candle_core::{Device, Var};
 
     /// layer_norm + modulate from candle ops (the definition).
+    /// The fallback other devices and dtypes take (the op-by-op definition).
     fn ln_modulate_ref(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Tensor {
-        let mean = x.mean_keepdim(D::Minus1).unwrap();
-        let c = x.broadcast_sub(&mean).unwrap();
-        let var = c.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
-        let n = c.broadcast_div(&(var + LN_EPS as f64).unwrap().sqrt().unwrap()).unwrap();
-        n.broadcast_mul(&(scale + 1.0).unwrap()).unwrap().broadcast_add(shift).unwrap()
+        crate::nn::composed::ln_modulate(x, shift, scale).unwrap()
     }
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
@@ -288,7 +293,7 @@ mod tests {
 
     #[test]
     fn gated_residual_matches_the_op_by_op_version_and_its_gradients() {
-        let reference = |x: &Tensor, y: &Tensor, g: &Tensor| (x + y.broadcast_mul(g).unwrap()).unwrap();
+        let reference = |x: &Tensor, y: &Tensor, g: &Tensor| crate::nn::composed::gated_residual(x, y, g).unwrap();
         for (shape, per_token) in [((2, 7, 13), true), ((3, 5, 9), false), ((1, 40, 384), true), ((2, 17, 384), false)]
         {
             check(shape, per_token, |x, y, g| gated_residual(x, y, g).unwrap(), reference, true);

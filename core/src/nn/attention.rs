@@ -14,9 +14,14 @@ use crate::error::Result;
 const CHUNK_BYTES: usize = 64 << 20;
 
 /// softmax(q k^T * scale + mask) v over `[B, heads, N, d]` tensors; `mask` is additive `[N, N]`.
+/// On the CPU the op needs f32; another dtype there (bf16) runs the same chunks as plain
+/// candle ops (differentiated by candle, without the memory-lean backward).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let d = q.dim(D::Minus1)?;
     let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned(), chunk_bytes: CHUNK_BYTES };
+    if q.device().is_cpu() && q.dtype() != candle_core::DType::F32 {
+        return Ok(op.forward(&q.contiguous()?, &k.contiguous()?, &v.contiguous()?)?);
+    }
     Ok(q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)?)
 }
 
@@ -51,11 +56,27 @@ impl Attention {
         (self.chunk_bytes / (n * n * 4).max(1)).clamp(1, bh.max(1))
     }
 
+    /// softmax(q k^T * scale + mask) v of q `[B, heads, Nq, d]`, k and v `[B, heads, Nk, d]`,
+    /// chunk by chunk over `B * heads`; contiguous `[B, heads, Nq, d]`.
+    fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+        let shape = q.shape().clone();
+        let (q, k, v) = (flat3(q)?, flat3(k)?, flat3(v)?);
+        let (bh, n, _) = q.dims3()?;
+        let c = self.chunk(bh, n.max(k.dim(1)?));
+        let mut outs = Vec::with_capacity(bh.div_ceil(c));
+        for start in (0..bh).step_by(c) {
+            let len = c.min(bh - start);
+            let (qc, kc, vc) = (q.narrow(0, start, len)?, k.narrow(0, start, len)?, v.narrow(0, start, len)?);
+            outs.push(self.probs(&qc, &kc)?.matmul(&vc)?);
+        }
+        Tensor::cat(&outs, 0)?.reshape(shape)
+    }
+
     /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]`.
     fn probs(&self, q: &Tensor, k: &Tensor) -> candle_core::Result<Tensor> {
         let s = (q * self.scale)?.matmul(&k.t()?)?;
         let s = match &self.mask {
-            Some(m) => s.broadcast_add(m)?,
+            Some(m) => s.broadcast_add(&m.to_dtype(s.dtype())?)?,
             None => s,
         };
         candle_nn::ops::softmax_last_dim(&s)
@@ -81,19 +102,39 @@ impl CustomOp3 for Attention {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (q, k, v) = (as_tensor(s1, l1)?, as_tensor(s2, l2)?, as_tensor(s3, l3)?);
-        let shape = q.shape().clone();
-        let (q, k, v) = (flat3(&q)?, flat3(&k)?, flat3(&v)?);
-        let (bh, n, _) = q.dims3()?;
-        let c = self.chunk(bh, n.max(k.dim(1)?));
-        let mut outs = Vec::with_capacity(bh.div_ceil(c));
-        for start in (0..bh).step_by(c) {
-            let len = c.min(bh - start);
-            let (qc, kc, vc) = (q.narrow(0, start, len)?, k.narrow(0, start, len)?, v.narrow(0, start, len)?);
-            outs.push(self.probs(&qc, &kc)?.matmul(&vc)?);
+        let out = self.forward(&as_tensor(s1, l1)?, &as_tensor(s2, l2)?, &as_tensor(s3, l3)?)?;
+        let shape = out.shape().clone();
+        Ok((CpuStorage::F32(out.flatten_all()?.to_vec1::<f32>()?), shape))
+    }
+
+    /// The same computation on the GPU: the storages wrapped as tensors, candle's CUDA ops
+    /// inside, so the memory-lean backward holds there too.
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use candle_core::backend::BackendStorage;
+        use candle_core::{Storage, op::BackpropOp};
+        let wrap = |s: &candle_core::CudaStorage, l: &Layout| -> candle_core::Result<Tensor> {
+            let Some((start, end)) = l.contiguous_offsets() else {
+                candle_core::bail!("attention expects contiguous inputs")
+            };
+            let whole = Tensor::from_storage(Storage::Cuda(s.try_clone(l)?), end, BackpropOp::none(), false);
+            whole.narrow(0, start, end - start)?.reshape(l.shape())
+        };
+        let out = self.forward(&wrap(s1, l1)?, &wrap(s2, l2)?, &wrap(s3, l3)?)?.copy()?;
+        let shape = out.shape().clone();
+        let (storage, layout) = out.storage_and_layout();
+        match &*storage {
+            Storage::Cuda(c) if layout.start_offset() == 0 => Ok((c.try_clone(layout)?, shape)),
+            _ => candle_core::bail!("attention: the CUDA result is not a fresh CUDA buffer"),
         }
-        let out = Tensor::cat(&outs, 0)?.flatten_all()?.to_vec1::<f32>()?;
-        Ok((CpuStorage::F32(out), shape))
     }
 
     fn bwd(

@@ -13,7 +13,11 @@ use crate::error::Result;
 use crate::nn::cpu::{F32s, f32_slice};
 
 /// `x + bias` over the last dim: x `[rows, out]`, bias `[out]`. Differentiable in both.
+/// Fused on the CPU in f32, `composed::add_bias` elsewhere.
 pub fn add_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(x) {
+        return Ok(crate::nn::composed::add_bias(x, bias)?);
+    }
     Ok(x.contiguous()?.apply_op2(&bias.contiguous()?, AddBias)?)
 }
 
@@ -94,7 +98,7 @@ mod tests {
             let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, out, &Device::Cpu).unwrap()).unwrap();
             let w = Tensor::randn(0f32, 1.0, (rows, out), &Device::Cpu).unwrap();
             let ours = add_bias(&x, &b).unwrap();
-            let theirs = x.broadcast_add(&b).unwrap();
+            let theirs = crate::nn::composed::add_bias(&x, &b).unwrap();
             let diff = |a: &Tensor, r: &Tensor| {
                 let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
                 d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)

@@ -13,7 +13,11 @@ const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 const COEFF: f32 = 0.044_715;
 
 /// gelu(x) = 0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3))), differentiable.
+/// Fused on the CPU in f32, `composed::gelu` elsewhere.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(x) {
+        return Ok(crate::nn::composed::gelu(x)?);
+    }
     Ok(x.contiguous()?.apply_op1(Gelu)?)
 }
 
@@ -95,7 +99,7 @@ mod tests {
         let x = Var::from_tensor(&Tensor::randn(0f32, 2.0, (3, 50), &Device::Cpu).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1.0, (3, 50), &Device::Cpu).unwrap();
         let ours = gelu(&x).unwrap();
-        let theirs = x.gelu().unwrap();
+        let theirs = crate::nn::composed::gelu(&x).unwrap();
         let d = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(d < 1e-5, "{d}");
         let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();

@@ -38,11 +38,14 @@ impl Linear {
         Ok(Self { weight, bias })
     }
 
+    /// Computes in x's dtype: f32 weights meet bf16 activations as a bf16 copy (mixed
+    /// precision; the gradient flows back to the f32 weights through the cast).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let y = add_bias(&x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?, &self.bias)?;
+        let (weight, bias) = (self.weight.to_dtype(x.dtype())?, self.bias.to_dtype(x.dtype())?);
+        let y = add_bias(&x.reshape((rows, in_dim))?.matmul(&weight.t()?)?, &bias)?;
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.weight.dim(0)?;
@@ -161,7 +164,8 @@ impl Block {
             None => (k.clone(), v.clone()),
         };
         if let Some(w) = weights {
-            w.push(crate::nn::attention::probabilities(&q, &k_all, mask)?.mean(1)?);
+            let p = crate::nn::attention::probabilities(&q, &k_all, mask)?;
+            w.push(p.to_dtype(candle_core::DType::F32)?.mean(1)?);
         }
         let a = crate::nn::attention::attention(&q, &k_all, &v_all, mask)?;
         Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))

@@ -5,6 +5,7 @@
 pub mod adaln;
 pub mod attention;
 pub mod bias;
+pub mod composed;
 mod cpu;
 pub mod fastmath;
 pub mod gelu;

@@ -61,6 +61,9 @@ impl RopeTables {
                 expected: format!("[B, heads, {tn}, {}]", 2 * half),
             });
         }
+        if !crate::nn::composed::fused(x) {
+            return Ok(crate::nn::composed::rotate_pairs(x, &self.cos, &self.sin)?);
+        }
         let op = Rotate { cos: self.cos.contiguous()?, sin: self.sin.contiguous()?, n, half, inverse: false };
         Ok(x.contiguous()?.apply_op1(op)?)
     }
@@ -147,15 +150,10 @@ mod tests {
         assert!(dot(&d, &d) < 1e-10);
     }
 
-    /// The rotation from basic candle ops (the definition).
+    /// The rotation from basic candle ops (the definition, and the fallback of other
+    /// devices and dtypes).
     fn reference(t: &RopeTables, x: &Tensor) -> Tensor {
-        let (b, h, n, d) = x.dims4().unwrap();
-        let pairs = x.reshape((b, h, n, d / 2, 2)).unwrap();
-        let x0 = pairs.narrow(4, 0, 1).unwrap().squeeze(4).unwrap();
-        let x1 = pairs.narrow(4, 1, 1).unwrap().squeeze(4).unwrap();
-        let r0 = (x0.broadcast_mul(&t.cos).unwrap() - x1.broadcast_mul(&t.sin).unwrap()).unwrap();
-        let r1 = (x0.broadcast_mul(&t.sin).unwrap() + x1.broadcast_mul(&t.cos).unwrap()).unwrap();
-        Tensor::stack(&[r0, r1], 4).unwrap().reshape((b, h, n, d)).unwrap()
+        crate::nn::composed::rotate_pairs(x, &t.cos, &t.sin).unwrap()
     }
 
     #[test]

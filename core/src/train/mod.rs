@@ -159,6 +159,12 @@ impl Trainer {
     pub fn model(&self) -> &Wam {
         &self.model
     }
+    /// Mixed-precision training in `dtype` (BF16): the forward and backward compute in it,
+    /// the weights, their gradients, AdamW's moments and the EMA stay f32.
+    pub fn set_compute_dtype(&mut self, dtype: candle_core::DType) {
+        self.model.set_compute_dtype(dtype);
+        self.ema.set_compute_dtype(dtype);
+    }
     /// The EMA model (what sampling uses by default).
     pub fn ema_model(&self) -> &Wam {
         &self.ema
@@ -181,6 +187,7 @@ impl Trainer {
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, self.model.device())?;
+        let batch = &batch.to_device(self.model.device())?;
         let loss = training_loss(&self.model, batch, &noise)?;
         let value = loss.total.to_scalar::<f32>()?;
         if !value.is_finite() {
@@ -258,7 +265,7 @@ pub fn evaluate(model: &Wam, batches: &[Batch], seed: u64) -> Result<(f32, BTree
     for (k, batch) in batches.iter().enumerate() {
         let mut rng = step_rng(seed ^ 0x7661_6c00, k as u64);
         let noise = TrainingNoise::sample(model.config(), batch.batch_size()?, &mut rng, model.device())?;
-        let loss = training_loss(&frozen, batch, &noise)?;
+        let loss = training_loss(&frozen, &batch.to_device(model.device())?, &noise)?;
         total += loss.total.to_scalar::<f32>()?;
         for (s, v) in loss.per_stream {
             *per_stream.entry(s).or_default() += v;

@@ -45,6 +45,8 @@ pub struct Startup {
     pub compare_seed: Option<u64>,
     /// Tab to open.
     pub tab: Option<Tab>,
+    /// Where runs compute.
+    pub device: modar_core::device::DeviceChoice,
 }
 
 /// The central panel's views.
@@ -72,6 +74,7 @@ pub struct Workbench {
     pending_run: bool,
     /// After the next run, run again with this seed and open Compare.
     then_seed: Option<u64>,
+    device: modar_core::device::DeviceChoice,
     /// Loads asked for at startup, begun in the first UI pass (which has the context).
     boot: bool,
     /// Longest UI pass while a run was going (seconds): the responsiveness measure.
@@ -132,6 +135,7 @@ impl Workbench {
             rrd_path: "out/workbench.rrd".into(),
             pending_run: startup.run,
             then_seed: startup.compare_seed,
+            device: startup.device,
             boot: true,
             longest_pass_during_run: 0.0,
             viser: None,
@@ -279,6 +283,7 @@ impl Workbench {
             seed: s.seed,
             x_tau: s.x_tau,
             attention: s.attention,
+            device: self.device,
         })
     }
 

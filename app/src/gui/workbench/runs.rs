@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::Device;
 use modar_core::checkpoint::Checkpoint;
 use modar_core::data::episode::{Episode, read_episode};
 use modar_core::data::frame_batch;
@@ -79,6 +78,7 @@ pub(super) struct RunSettings {
     pub seed: u64,
     pub x_tau: bool,
     pub attention: AttentionSteps,
+    pub device: modar_core::device::DeviceChoice,
 }
 
 impl RunSettings {
@@ -88,6 +88,7 @@ impl RunSettings {
         ModelSpec::new(self.checkpoint.clone(), "tiny")
             .with_formulation(Some(self.formulation))
             .with_modalities(self.modalities.clone())
+            .with_device(self.device)
     }
 
     /// The same inference as the service layer runs it (the Rerun hand-over).
@@ -142,7 +143,7 @@ pub(super) fn sample_run(s: &RunSettings, control: Arc<RunControl>) -> RunOutcom
     let go = || -> anyhow::Result<RunOutcome> {
         let (model, tasks) = load_model(&s.model())?;
         let ep = &s.episode;
-        let batch = frame_batch(&ep.episode, &ep.path, s.frame, &model.config().model, &tasks, &Device::Cpu)?;
+        let batch = frame_batch(&ep.episode, &ep.path, s.frame, &model.config().model, &tasks, model.device())?;
         let mut opts = SampleOptions::from_config(&model, s.seed);
         opts.steps_per_stream = s.steps;
         let mut rec = StepRecorder::new(&model, &batch, s.steps, control)?;
