@@ -228,3 +228,57 @@ fn bf16_mixed_precision_training_tracks_f32_and_keeps_f32_weights() {
     }
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// Data parallel: two ranks, each on half of every batch, averaging gradients, take the
+/// same steps as one trainer on the whole batch (weights, EMA and moments), and a batch
+/// that does not split evenly is refused.
+#[test]
+fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
+    use candle_core::Tensor;
+    use modar_core::train::parallel::LocalReduce;
+    fast_alloc();
+    let cfg = micro();
+    // [labeled, actionless, labeled, actionless]: each half holds one labeled sample, so
+    // the action term's per-rank average is the whole batch's.
+    let halves: Vec<_> =
+        (0..2).map(|k| modar_core::data::synthetic::batch(&cfg, 2, 10 + k, &Device::Cpu).unwrap()).collect();
+    let cat = |f: &dyn Fn(&modar_core::Batch) -> Tensor| Tensor::cat(&[f(&halves[0]), f(&halves[1])], 0).unwrap();
+    let mut batch = halves[0].clone();
+    batch.actions = cat(&|b| b.actions.clone());
+    batch.action_valid = cat(&|b| b.action_valid.clone());
+    batch.labeled = cat(&|b| b.labeled.clone());
+    batch.obs.proprio = cat(&|b| b.obs.proprio.clone());
+    batch.obs.has_proprio = cat(&|b| b.obs.has_proprio.clone());
+    batch.obs.task = cat(&|b| b.obs.task.clone());
+    for m in halves[0].obs.frames.keys() {
+        batch.obs.frames.insert(*m, cat(&|b| b.obs.frames[m].clone()));
+    }
+    for m in halves[0].targets.keys() {
+        batch.targets.insert(*m, cat(&|b| b.targets[m].clone()));
+    }
+    assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 0.0, 1.0, 0.0]);
+
+    let tasks = vec!["lift".to_string()];
+    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let mut two = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    two.replicate(&[Device::Cpu], Box::new(LocalReduce::new(2))).unwrap();
+    assert_eq!(two.world(), 2);
+    for _ in 0..3 {
+        let (a, b) = (one.step(&batch).unwrap(), two.step(&batch).unwrap());
+        assert!((a.loss - b.loss).abs() < 1e-5 * a.loss.abs().max(1.0), "loss {} vs {}", a.loss, b.loss);
+        assert!((a.grad_norm - b.grad_norm).abs() < 1e-4 * a.grad_norm.max(1.0), "{} vs {}", a.grad_norm, b.grad_norm);
+    }
+    let (ca, cb) = (one.checkpoint().unwrap(), two.checkpoint().unwrap());
+    for (what, x, y) in
+        [("weights", &ca.weights, &cb.weights), ("ema", ca.ema.as_ref().unwrap(), cb.ema.as_ref().unwrap())]
+    {
+        assert_eq!(x.len(), y.len());
+        for (name, t) in x {
+            let d = max_abs_diff(t, &y[name]);
+            assert!(d < 1e-5, "{what}/{name} differs by {d}");
+        }
+    }
+    assert_eq!(ca.state.samples_seen, cb.state.samples_seen);
+    let three = modar_core::data::synthetic::batch(&cfg, 3, 1, &Device::Cpu).unwrap();
+    assert!(two.step(&three).unwrap_err().to_string().contains("does not split evenly"));
+}

@@ -31,6 +31,10 @@ pub struct TrainArgs {
     /// auto, cpu, cuda or cuda:N (auto: the first GPU of a CUDA build, else the CPU).
     #[arg(long, default_value = "auto")]
     device: DeviceChoice,
+    /// Data-parallel training on GPUs cuda:0..N-1 (NCCL all-reduce of the gradients; the
+    /// batch size must divide by N). Needs a CUDA build.
+    #[arg(long, default_value_t = 1)]
+    gpus: usize,
     /// f32, or bf16 mixed precision (f32 master weights, AdamW moments and EMA).
     #[arg(long, default_value = "f32")]
     precision: Precision,
@@ -252,6 +256,28 @@ fn inspected_frames(val: &[EpisodeEntry], tasks: &[String], max: usize) -> Vec<(
         .collect()
 }
 
+/// Replicates `trainer` (on cuda:0) onto cuda:1..gpus-1 with NCCL between them.
+#[cfg(feature = "cuda")]
+fn data_parallel(trainer: &mut Trainer, gpus: usize) -> Result<()> {
+    use modar_core::device::describe;
+    let lead = trainer.model().device().clone();
+    anyhow::ensure!(lead.is_cuda(), "--gpus {gpus}: the run is on {}; use --device cuda", describe(&lead));
+    let t = &trainer.config().train;
+    anyhow::ensure!(t.batch_size % gpus == 0, "--gpus {gpus}: batch_size {} does not divide by {gpus}", t.batch_size);
+    let devices = (0..gpus).map(|i| DeviceChoice::Cuda(i).open()).collect::<modar_core::Result<Vec<_>>>()?;
+    let reduce = modar_core::train::parallel::nccl::NcclReduce::new(&devices)?;
+    trainer.replicate(&devices[1..], Box::new(reduce))?;
+    eprintln!("data parallel on {} GPUs (NCCL), {} samples per GPU", gpus, t.batch_size / gpus);
+    Ok(())
+}
+
+#[cfg(not(feature = "cuda"))]
+fn data_parallel(_: &mut Trainer, gpus: usize) -> Result<()> {
+    bail!(
+        "--gpus {gpus} needs a CUDA build: eval \"$(./scripts/cuda-env)\" && cargo build --release -p modar --features cuda"
+    )
+}
+
 pub fn train(args: &TrainArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
     let dev = args.device.open()?;
@@ -290,6 +316,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         Trainer::new(&cfg, Some(stats), tasks, &dev)?
     };
     trainer.set_compute_dtype(args.precision.dtype());
+    if args.gpus > 1 {
+        data_parallel(&mut trainer, args.gpus)?;
+    }
     if trainer.state().step >= args.steps {
         println!("already at step {} (--steps {}); nothing to do", trainer.state().step, args.steps);
         return Ok(());

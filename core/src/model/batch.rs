@@ -31,6 +31,31 @@ impl Batch {
         self.obs.batch_size()
     }
 
+    /// Samples `start..start + len` (a data-parallel rank's slice).
+    pub fn shard(&self, start: usize, len: usize) -> Result<Self> {
+        let cut = |t: &Tensor| t.narrow(0, start, len);
+        let mut targets = BTreeMap::new();
+        for (m, t) in &self.targets {
+            targets.insert(*m, cut(t)?);
+        }
+        let mut frames = BTreeMap::new();
+        for (m, t) in &self.obs.frames {
+            frames.insert(*m, cut(t)?);
+        }
+        Ok(Self {
+            obs: Observation {
+                frames,
+                proprio: cut(&self.obs.proprio)?,
+                has_proprio: cut(&self.obs.has_proprio)?,
+                task: cut(&self.obs.task)?,
+            },
+            targets,
+            actions: cut(&self.actions)?,
+            action_valid: cut(&self.action_valid)?,
+            labeled: cut(&self.labeled)?,
+        })
+    }
+
     /// The same batch on `device` (a no-op where it already is): the data pipeline builds
     /// batches on the CPU, the trainer moves them to the model's device.
     pub fn to_device(&self, device: &candle_core::Device) -> Result<Self> {

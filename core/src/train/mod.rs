@@ -12,6 +12,7 @@
 //! at step n continues exactly as the uninterrupted run.
 
 pub mod objective;
+pub mod parallel;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -56,6 +57,11 @@ pub struct Trainer {
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     decay: Vec<bool>,
+    /// false on data-parallel replicas (rank 0 keeps the one EMA).
+    keeps_ema: bool,
+    /// Data-parallel ranks 1.. (see [`Trainer::replicate`]).
+    replicas: Vec<Trainer>,
+    reduce: Option<Box<dyn parallel::GradReduce>>,
     tasks: Vec<String>,
     state: TrainState,
 }
@@ -149,7 +155,21 @@ impl Trainer {
                 }
             }
         }
-        Ok(Self { model, ema, names, vars, ema_vars, m, v, decay, tasks, state })
+        Ok(Self {
+            model,
+            ema,
+            names,
+            vars,
+            ema_vars,
+            m,
+            v,
+            decay,
+            tasks,
+            state,
+            keeps_ema: true,
+            replicas: Vec::new(),
+            reduce: None,
+        })
     }
 
     pub fn config(&self) -> &Config {
@@ -180,28 +200,49 @@ impl Trainer {
     }
 
     /// One optimizer step on `batch`. A non-finite loss or gradient returns
-    /// [`ModarError::NonFinite`] and leaves weights, EMA and moments untouched.
+    /// [`ModarError::NonFinite`] and leaves weights, EMA and moments untouched. With
+    /// replicas ([`Trainer::replicate`]) the batch is split across them (data parallel).
     pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
-        let t = self.config().train.clone();
-        let step = self.state.step + 1;
+        if !self.replicas.is_empty() {
+            return self.step_parallel(batch);
+        }
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, self.model.device())?;
         let batch = &batch.to_device(self.model.device())?;
-        let loss = training_loss(&self.model, batch, &noise)?;
+        let (value, per_stream, g) = self.gradients(batch, &noise)?;
+        self.apply(g, b, value, per_stream)
+    }
+
+    /// The loss of `batch` under `noise` (both on the model's device) and the gradient of
+    /// every variable (zeros for one the loss does not reach).
+    fn gradients(&self, batch: &Batch, noise: &TrainingNoise) -> Result<(f32, BTreeMap<Stream, f32>, Vec<Tensor>)> {
+        let step = self.state.step + 1;
+        let loss = training_loss(&self.model, batch, noise)?;
         let value = loss.total.to_scalar::<f32>()?;
         if !value.is_finite() {
             return Err(ModarError::NonFinite { step, what: "the loss".into(), value: value as f64 });
         }
         let grads = loss.total.backward()?;
+        let g = self
+            .vars
+            .iter()
+            .map(|var| match grads.get(var.as_tensor()) {
+                Some(gi) => Ok(gi.clone()),
+                None => Ok(var.zeros_like()?),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((value, loss.per_stream, g))
+    }
+
+    /// Clips `g` to the global norm, takes the AdamW step and updates the EMA; `b` samples
+    /// (the global batch) count towards warmup.
+    fn apply(&mut self, g: Vec<Tensor>, b: usize, loss: f32, per_stream: BTreeMap<Stream, f32>) -> Result<StepReport> {
+        let t = self.config().train.clone();
+        let step = self.state.step + 1;
         let mut sq = 0f64;
-        let mut g = Vec::with_capacity(self.vars.len());
-        for var in &self.vars {
-            let gi = grads.get(var.as_tensor()).cloned();
-            if let Some(gi) = &gi {
-                sq += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            }
-            g.push(gi);
+        for gi in &g {
+            sq += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         }
         let grad_norm = sq.sqrt();
         if !grad_norm.is_finite() {
@@ -215,24 +256,106 @@ impl Trainer {
         let d = ema_decay(&t, self.state.adam_step - 1);
         for (i, gi) in g.iter().enumerate() {
             let theta = self.vars[i].as_tensor();
-            if let Some(gi) = gi {
-                let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
-                let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
-                let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
-                let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
-                let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
-                let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
-                self.vars[i].set(&next)?;
-                self.m[i] = m;
-                self.v[i] = v;
+            let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
+            let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
+            let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
+            let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
+            let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
+            let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
+            self.vars[i].set(&next)?;
+            self.m[i] = m;
+            self.v[i] = v;
+            if self.keeps_ema {
+                let e = self.ema_vars[i].as_tensor();
+                let next_ema = ((e * d)? + (self.vars[i].as_tensor() * (1.0 - d))?)?;
+                self.ema_vars[i].set(&next_ema)?;
             }
-            let e = self.ema_vars[i].as_tensor();
-            let next_ema = ((e * d)? + (self.vars[i].as_tensor() * (1.0 - d))?)?;
-            self.ema_vars[i].set(&next_ema)?;
         }
         self.state.step = step;
         self.state.samples_seen += b as u64;
-        Ok(StepReport { step, loss: value, per_stream: loss.per_stream, grad_norm, lr })
+        Ok(StepReport { step, loss, per_stream, grad_norm, lr })
+    }
+
+    /// Data-parallel training: this trainer (rank 0) and a replica per device in `devices`
+    /// (ranks 1..), each with the same weights and optimizer state. Every step splits the
+    /// batch evenly across the ranks, `reduce` averages their gradients, and each rank takes
+    /// the identical AdamW step; only rank 0 keeps the EMA (and writes checkpoints), so a
+    /// checkpoint is the same as a single-device one.
+    pub fn replicate(&mut self, devices: &[Device], reduce: Box<dyn parallel::GradReduce>) -> Result<()> {
+        if reduce.world() != devices.len() + 1 {
+            return Err(ModarError::Device {
+                device: format!("{} replicas", devices.len() + 1),
+                reason: format!("the gradient reduction spans {} ranks", reduce.world()),
+            });
+        }
+        let here = self.checkpoint()?;
+        let label = PathBuf::from("<replica>");
+        let mut replicas = Vec::with_capacity(devices.len());
+        for dev in devices {
+            let mut r = Trainer::resume(&here, None, &label, dev)?;
+            r.set_compute_dtype(self.model.compute_dtype());
+            r.keeps_ema = false;
+            replicas.push(r);
+        }
+        self.replicas = replicas;
+        self.reduce = Some(reduce);
+        Ok(())
+    }
+
+    /// Ranks taking part in each step (1 without replicas).
+    pub fn world(&self) -> usize {
+        1 + self.replicas.len()
+    }
+
+    fn step_parallel(&mut self, batch: &Batch) -> Result<StepReport> {
+        let world = self.world();
+        let b = batch.batch_size()?;
+        if b % world != 0 {
+            return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
+        }
+        let shard = b / world;
+        let mut rng = step_rng(self.state.seed, self.state.step);
+        let noise = TrainingNoise::sample(self.config(), b, &mut rng, &Device::Cpu)?;
+        let reduce = self.reduce.take().ok_or_else(|| ModarError::Batch("data parallel without a reduction".into()))?;
+        let mut replicas = std::mem::take(&mut self.replicas);
+        let results: Vec<Result<StepReport>> = {
+            let mut ranks: Vec<&mut Trainer> = vec![&mut *self];
+            ranks.extend(replicas.iter_mut());
+            let reduce = &*reduce;
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = ranks
+                    .into_iter()
+                    .enumerate()
+                    .map(|(rank, trainer)| {
+                        let (noise, batch) = (&noise, batch);
+                        scope.spawn(move || -> Result<StepReport> {
+                            let dev = trainer.model.device().clone();
+                            let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
+                            let noise = noise.shard(rank * shard, shard, &dev)?;
+                            let (loss, per_stream, g) = trainer.gradients(&part, &noise)?;
+                            let mut sums = per_stream.values().copied().collect::<Vec<_>>();
+                            sums.push(loss);
+                            let (g, means) = reduce.mean(rank, g, &sums)?;
+                            let loss = means[means.len() - 1];
+                            let per_stream = per_stream.keys().copied().zip(means).collect();
+                            trainer.apply(g, b, loss, per_stream)
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch("a training rank panicked".into()))))
+                    .collect()
+            })
+        };
+        self.replicas = replicas;
+        self.reduce = Some(reduce);
+        let mut results = results.into_iter();
+        let report = results.next().ok_or_else(|| ModarError::Batch("no rank 0".into()))??;
+        for r in results {
+            r?;
+        }
+        Ok(report)
     }
 
     /// The full training checkpoint of the current state.

@@ -43,6 +43,24 @@ fn gaussian<R: Rng>(rng: &mut R, shape: (usize, usize, usize), device: &Device) 
 }
 
 impl TrainingNoise {
+    /// Samples `start..start + len` of every draw, on `device` (a data-parallel rank's slice).
+    pub fn shard(&self, start: usize, len: usize, device: &Device) -> Result<Self> {
+        fn cut<K: Ord + Copy>(
+            m: &BTreeMap<K, Tensor>,
+            start: usize,
+            len: usize,
+            d: &Device,
+        ) -> Result<BTreeMap<K, Tensor>> {
+            m.iter().map(|(k, t)| Ok((*k, t.narrow(0, start, len)?.to_device(d)?))).collect()
+        }
+        Ok(Self {
+            tau: cut(&self.tau, start, len, device)?,
+            context_tau: cut(&self.context_tau, start, len, device)?,
+            eps: cut(&self.eps, start, len, device)?,
+            context_eps: cut(&self.context_eps, start, len, device)?,
+        })
+    }
+
     /// Draws timesteps and noise for a batch of `batch` samples as the formulation says.
     pub fn sample<R: Rng>(cfg: &Config, batch: usize, rng: &mut R, device: &Device) -> Result<Self> {
         let m = &cfg.model;
