@@ -262,12 +262,12 @@ fn data_parallel(trainer: &mut Trainer, gpus: usize) -> Result<()> {
     use modar_core::device::describe;
     let lead = trainer.model().device().clone();
     anyhow::ensure!(lead.is_cuda(), "--gpus {gpus}: the run is on {}; use --device cuda", describe(&lead));
-    let t = &trainer.config().train;
-    anyhow::ensure!(t.batch_size % gpus == 0, "--gpus {gpus}: batch_size {} does not divide by {gpus}", t.batch_size);
+    let batch = trainer.config().train.batch_size;
+    anyhow::ensure!(batch % gpus == 0, "--gpus {gpus}: batch_size {batch} does not divide by {gpus}");
     let devices = (0..gpus).map(|i| DeviceChoice::Cuda(i).open()).collect::<modar_core::Result<Vec<_>>>()?;
     let reduce = modar_core::train::parallel::nccl::NcclReduce::new(&devices)?;
     trainer.replicate(&devices[1..], Box::new(reduce))?;
-    eprintln!("data parallel on {} GPUs (NCCL), {} samples per GPU", gpus, t.batch_size / gpus);
+    eprintln!("data parallel on {gpus} GPUs (NCCL), {} samples per GPU", batch / gpus);
     Ok(())
 }
 
