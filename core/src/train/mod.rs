@@ -215,8 +215,13 @@ impl Trainer {
     }
 
     /// The loss of `batch` under `noise` (both on the model's device) and the gradient of
-    /// every variable (zeros for one the loss does not reach).
-    fn gradients(&self, batch: &Batch, noise: &TrainingNoise) -> Result<(f32, BTreeMap<Stream, f32>, Vec<Tensor>)> {
+    /// every variable (`None` for one the loss does not reach: AdamW leaves it alone).
+    #[allow(clippy::type_complexity)]
+    fn gradients(
+        &self,
+        batch: &Batch,
+        noise: &TrainingNoise,
+    ) -> Result<(f32, BTreeMap<Stream, f32>, Vec<Option<Tensor>>)> {
         let step = self.state.step + 1;
         let loss = training_loss(&self.model, batch, noise)?;
         let value = loss.total.to_scalar::<f32>()?;
@@ -224,24 +229,23 @@ impl Trainer {
             return Err(ModarError::NonFinite { step, what: "the loss".into(), value: value as f64 });
         }
         let grads = loss.total.backward()?;
-        let g = self
-            .vars
-            .iter()
-            .map(|var| match grads.get(var.as_tensor()) {
-                Some(gi) => Ok(gi.clone()),
-                None => Ok(var.zeros_like()?),
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let g = self.vars.iter().map(|var| grads.get(var.as_tensor()).cloned()).collect();
         Ok((value, loss.per_stream, g))
     }
 
     /// Clips `g` to the global norm, takes the AdamW step and updates the EMA; `b` samples
     /// (the global batch) count towards warmup.
-    fn apply(&mut self, g: Vec<Tensor>, b: usize, loss: f32, per_stream: BTreeMap<Stream, f32>) -> Result<StepReport> {
+    fn apply(
+        &mut self,
+        g: Vec<Option<Tensor>>,
+        b: usize,
+        loss: f32,
+        per_stream: BTreeMap<Stream, f32>,
+    ) -> Result<StepReport> {
         let t = self.config().train.clone();
         let step = self.state.step + 1;
         let mut sq = 0f64;
-        for gi in &g {
+        for gi in g.iter().flatten() {
             sq += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         }
         let grad_norm = sq.sqrt();
@@ -256,15 +260,17 @@ impl Trainer {
         let d = ema_decay(&t, self.state.adam_step - 1);
         for (i, gi) in g.iter().enumerate() {
             let theta = self.vars[i].as_tensor();
-            let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
-            let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
-            let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
-            let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
-            let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
-            let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
-            self.vars[i].set(&next)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            if let Some(gi) = gi {
+                let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
+                let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
+                let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
+                let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
+                let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
+                let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
+                self.vars[i].set(&next)?;
+                self.m[i] = m;
+                self.v[i] = v;
+            }
             if self.keeps_ema {
                 let e = self.ema_vars[i].as_tensor();
                 let next_ema = ((e * d)? + (self.vars[i].as_tensor() * (1.0 - d))?)?;
@@ -333,11 +339,25 @@ impl Trainer {
                             let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
                             let noise = noise.shard(rank * shard, shard, &dev)?;
                             let (loss, per_stream, g) = trainer.gradients(&part, &noise)?;
-                            let mut sums = per_stream.values().copied().collect::<Vec<_>>();
+                            // A variable no rank's loss reaches stays without a gradient (as on
+                            // one device); the reduction carries a 0/1 flag per variable.
+                            let mut sums: Vec<f32> = g.iter().map(|gi| if gi.is_some() { 1.0 } else { 0.0 }).collect();
+                            sums.extend(per_stream.values().copied());
                             sums.push(loss);
-                            let (g, means) = reduce.mean(rank, g, &sums)?;
-                            let loss = means[means.len() - 1];
-                            let per_stream = per_stream.keys().copied().zip(means).collect();
+                            let dense = trainer
+                                .vars
+                                .iter()
+                                .zip(g)
+                                .map(|(var, gi)| match gi {
+                                    Some(gi) => Ok(gi),
+                                    None => Ok(var.zeros_like()?),
+                                })
+                                .collect::<Result<Vec<_>>>()?;
+                            let (g, means) = reduce.mean(rank, dense, &sums)?;
+                            let (flags, rest) = means.split_at(g.len());
+                            let g = g.into_iter().zip(flags).map(|(gi, &f)| (f > 0.0).then_some(gi)).collect();
+                            let loss = rest[rest.len() - 1];
+                            let per_stream = per_stream.keys().copied().zip(rest.iter().copied()).collect();
                             trainer.apply(g, b, loss, per_stream)
                         })
                     })
