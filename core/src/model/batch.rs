@@ -33,42 +33,27 @@ impl Batch {
 
     /// Samples `start..start + len` (a data-parallel rank's slice).
     pub fn shard(&self, start: usize, len: usize) -> Result<Self> {
-        let cut = |t: &Tensor| t.narrow(0, start, len);
-        let mut targets = BTreeMap::new();
-        for (m, t) in &self.targets {
-            targets.insert(*m, cut(t)?);
-        }
-        let mut frames = BTreeMap::new();
-        for (m, t) in &self.obs.frames {
-            frames.insert(*m, cut(t)?);
-        }
-        Ok(Self {
-            obs: Observation {
-                frames,
-                proprio: cut(&self.obs.proprio)?,
-                has_proprio: cut(&self.obs.has_proprio)?,
-                task: cut(&self.obs.task)?,
-            },
-            targets,
-            actions: cut(&self.actions)?,
-            action_valid: cut(&self.action_valid)?,
-            labeled: cut(&self.labeled)?,
-        })
+        self.map(|t| t.narrow(0, start, len))
     }
 
     /// The same batch on `device` (a no-op where it already is): the data pipeline builds
     /// batches on the CPU, the trainer moves them to the model's device.
     pub fn to_device(&self, device: &candle_core::Device) -> Result<Self> {
+        self.map(|t| t.to_device(device))
+    }
+
+    /// `f` applied to every tensor of the batch.
+    fn map(&self, f: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Self> {
         let mut targets = BTreeMap::new();
         for (m, t) in &self.targets {
-            targets.insert(*m, t.to_device(device)?);
+            targets.insert(*m, f(t)?);
         }
         Ok(Self {
-            obs: self.obs.to_device(device)?,
+            obs: self.obs.map(&f)?,
             targets,
-            actions: self.actions.to_device(device)?,
-            action_valid: self.action_valid.to_device(device)?,
-            labeled: self.labeled.to_device(device)?,
+            actions: f(&self.actions)?,
+            action_valid: f(&self.action_valid)?,
+            labeled: f(&self.labeled)?,
         })
     }
 

@@ -53,16 +53,16 @@ impl Observation {
 
     /// The same observation on `device` (a no-op where it already is).
     pub fn to_device(&self, device: &candle_core::Device) -> Result<Self> {
+        self.map(|t| t.to_device(device))
+    }
+
+    /// `f` applied to every tensor of the observation.
+    pub(crate) fn map(&self, f: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Self> {
         let mut frames = BTreeMap::new();
         for (m, t) in &self.frames {
-            frames.insert(*m, t.to_device(device)?);
+            frames.insert(*m, f(t)?);
         }
-        Ok(Self {
-            frames,
-            proprio: self.proprio.to_device(device)?,
-            has_proprio: self.has_proprio.to_device(device)?,
-            task: self.task.to_device(device)?,
-        })
+        Ok(Self { frames, proprio: f(&self.proprio)?, has_proprio: f(&self.has_proprio)?, task: f(&self.task)? })
     }
 }
 
