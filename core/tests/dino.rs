@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 use modar_core::dino::{Dinov2, check_layout};
 
 fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/dino").join(rel)
+    Path::new(env!("MODAR_ROOT")).join("tests/fixtures/dino").join(rel)
 }
 
 fn read_tensor(file: &Path, name: &str) -> Tensor {

@@ -23,7 +23,7 @@ pub const ACTION_DIM: usize = 14;
 
 /// The default robot description shipped with the project.
 pub fn default_urdf() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/urdf/bimanual.urdf")
+    Path::new(env!("MODAR_ROOT")).join("assets/urdf/bimanual.urdf")
 }
 
 /// A parsed robot and its MJCF fragments.

@@ -161,7 +161,7 @@ fn synthetic_episodes_feed_the_dataset_benchmark() {
     assert!(ok, "{err}");
     assert!(out.contains("(20 labeled + 20 actionless windows)") && out.contains("windows/s"), "{out}");
     // A config instead of a preset (the simulator's config leaves DINO out).
-    let sim_config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-sim.toml");
+    let sim_config = &std::path::Path::new(env!("MODAR_ROOT")).join("configs/tiny-sim.toml").display().to_string();
     let (ok, out, err) = run_modar(&["data", "bench", d, "--config", sim_config, "--batch", "4", "--steps", "2"]);
     assert!(ok && out.contains("windows/s"), "{out}{err}");
     // Paper-grid tracks cannot feed a tiny model: the error names the file and the grid.

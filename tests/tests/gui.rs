@@ -11,7 +11,7 @@ use modar_tests::modar_bin;
 fn without_a_display_the_workbench_says_what_it_needs() {
     let out = Command::new(modar_bin())
         .args(["gui", "--checkpoint", "assets/default/tiny-sim.safetensors"])
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .current_dir(env!("MODAR_ROOT"))
         .env_remove("DISPLAY")
         .env_remove("WAYLAND_DISPLAY")
         .env_remove("WAYLAND_SOCKET")

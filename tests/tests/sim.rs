@@ -70,7 +70,7 @@ fn record_then_inspect_then_evaluate() {
 fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     let dir = std::env::temp_dir().join(format!("modar-cli-rollout-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
-    let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/default/tiny-sim.safetensors");
+    let ckpt = std::path::Path::new(env!("MODAR_ROOT")).join("assets/default/tiny-sim.safetensors");
     let (rrd_path, rec_dir) = (dir.join("eval.rrd"), dir.join("rollouts"));
     let args = [
         "sim",
@@ -145,7 +145,7 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
 
 /// The fixture-size DINOv2 (`tests/fixtures/dino/small`, 32 channels).
 fn dino_fixture() -> String {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/dino/small/model.safetensors").to_string()
+    std::path::Path::new(env!("MODAR_ROOT")).join("tests/fixtures/dino/small/model.safetensors").display().to_string()
 }
 
 #[test]
@@ -179,7 +179,7 @@ fn the_paper_streams_run_on_simulated_episodes_with_dino_features() {
     assert!(ok && out.contains("0 episodes") && out.contains("2 already had them"), "{out}");
 
     // Train the paper's order (tracks -> DINO -> depth) a few steps, then inspect.
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-sim-dino.toml");
+    let config = &std::path::Path::new(env!("MODAR_ROOT")).join("configs/tiny-sim-dino.toml").display().to_string();
     let run = dir.join("run");
     let (ok, out, err) =
         run_modar(&["train", "--data", d, "--config", config, "--out", run.to_str().unwrap(), "--steps", "2"]);

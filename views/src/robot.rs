@@ -192,7 +192,7 @@ mod tests {
 
     #[test]
     fn the_project_robot_loads_and_a_shoulder_turn_moves_the_hand() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/urdf/bimanual.urdf");
+        let path = Path::new(env!("MODAR_ROOT")).join("assets/urdf/bimanual.urdf");
         let robot = RobotModel::load(&path).unwrap();
         assert_eq!(robot.actuated.len(), 14);
         let hand = |q: &[f32]| robot.link_poses(q).into_iter().find(|(n, _)| n == "left_hand").unwrap().1.pos;

@@ -23,7 +23,7 @@ const STDERR_LINES: usize = 20;
 
 /// The server script inside the project.
 pub fn server_script() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("viser/modar_viser.py")
+    Path::new(env!("MODAR_ROOT")).join("views/viser/modar_viser.py")
 }
 
 /// A running viser server.

@@ -10,14 +10,14 @@ use modar_views::viser::{Viser, flat_xyz, server_script};
 use serde_json::json;
 
 fn python() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = Path::new(env!("MODAR_ROOT"));
     let status = std::process::Command::new("bash").arg(root.join("scripts/setup-viser")).status().unwrap();
     assert!(status.success(), "scripts/setup-viser failed");
     root.join(".viser-venv/bin/python")
 }
 
 fn urdf() -> String {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/urdf/bimanual.urdf").to_string()
+    std::path::Path::new(env!("MODAR_ROOT")).join("assets/urdf/bimanual.urdf").display().to_string()
 }
 
 #[test]

@@ -22,12 +22,12 @@ use super::rerun::{ObservationSpec, RunSpec};
 
 /// The project-local venv viser runs in.
 pub fn venv() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../.viser-venv")
+    Path::new(env!("MODAR_ROOT")).join(".viser-venv")
 }
 
 /// The command that installs it (run by the first `--viser`).
 pub fn setup_script() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/setup-viser")
+    Path::new(env!("MODAR_ROOT")).join("scripts/setup-viser")
 }
 
 /// A Python with viser 1.1.1 and yourdfpy: the project's venv, installed on first use.
