@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use modar_tests::run_modar;
 
 fn asset(name: &str) -> String {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/default").join(name).display().to_string()
+    PathBuf::from(env!("MODAR_ROOT")).join("assets/default").join(name).display().to_string()
 }
 
 /// (model error, data-mean predictor's error) per stream, as `modar sample --episode`
@@ -31,7 +31,7 @@ fn errors(out: &str) -> BTreeMap<String, (f64, f64)> {
 fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
     let ckpt = asset("tiny-sim.safetensors");
     for task in ["lift", "place_in_bin", "press_buttons"] {
-        let ep = asset(&format!("{task}_00019.mcap"));
+        let ep = asset(&format!("{task}_00099.mcap"));
         let (ok, out, err) = run_modar(&["sample", "--checkpoint", &ckpt, "--episode", &ep, "--frame", "10"]);
         assert!(ok, "{err}");
         let e = errors(&out);
@@ -39,11 +39,12 @@ fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
         for (stream, (model, mean)) in &e {
             assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
         }
-        // The 400-step default beats the data mean by a margin on depth (0.51-0.63x) and
-        // actions (0.22-0.63x); its tracks and rgb do not beat it yet (docs/results.md).
-        for stream in ["actions", "depth"] {
-            let (model, mean) = e[stream];
-            assert!(model < 0.75 * mean, "{task} {stream}: model {model} vs data mean {mean}");
+        // Every stream it predicts, tracks included, by a margin: the default measured
+        // 0.26-0.43x the data mean on tracks, 0.09-0.25x on depth, 0.25-0.34x on rgb and
+        // 0.07-0.19x on actions on these episodes (docs/results.md). A model that predicts
+        // no motion, the layout without the scene, or the mean itself fails this.
+        for (stream, (model, mean)) in &e {
+            assert!(*model < 0.6 * mean, "{task} {stream}: model {model} vs data mean {mean}");
         }
     }
 }
@@ -57,7 +58,7 @@ fn the_main_job_writes_a_recording_of_the_default_episode() {
         "--checkpoint",
         &asset("tiny-sim.safetensors"),
         "--episode",
-        &asset("lift_00019.mcap"),
+        &asset("lift_00099.mcap"),
         "--frame",
         "10",
         "--save",
@@ -79,7 +80,7 @@ fn the_default_run_streams_to_the_viser_view_and_stops_with_its_input() {
         "--checkpoint",
         &asset("tiny-sim.safetensors"),
         "--episode",
-        &asset("lift_00019.mcap"),
+        &asset("lift_00099.mcap"),
         "--frame",
         "10",
         "--viser",
@@ -101,6 +102,6 @@ fn the_default_run_streams_to_the_viser_view_and_stops_with_its_input() {
     assert!(rrd.is_file() && out.contains("wrote"), "{out}");
     std::fs::remove_file(&rrd).ok();
     let (ok, _, err) =
-        run_modar(&["inspect", "--preset", "tiny", "--episode", &asset("lift_00019.mcap"), "--viser-port", "9"]);
+        run_modar(&["inspect", "--preset", "tiny", "--episode", &asset("lift_00099.mcap"), "--viser-port", "9"]);
     assert!(!ok && err.contains("--viser"), "{err}");
 }

@@ -375,8 +375,12 @@ pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usiz
     use rerun::blueprint::{ContainerLike, Tabs};
     let mut tabs = inspection_tabs(roots, modalities, future_times);
     let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
-    // Open on the denoising timeline, paused: the user scrubs through the steps.
-    let time = rerun::blueprint::TimePanel::new().with_timeline(DENOISE_STEP).with_fps(8.0);
+    // Open on the denoising timeline at its last step (the final prediction of every
+    // stream, following the data as it streams in); the user scrubs back through the steps.
+    let time = rerun::blueprint::TimePanel::new()
+        .with_timeline(DENOISE_STEP)
+        .with_fps(8.0)
+        .with_play_state(rerun::blueprint::components::PlayState::Following);
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)
 }
 

@@ -13,7 +13,7 @@ use egui_kittest::kittest::{NodeT, Queryable};
 use super::{Startup, Workbench};
 
 fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    PathBuf::from(env!("MODAR_ROOT"))
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -77,7 +77,7 @@ fn choose_an_episode_and_frame_run_and_step_through_the_denoising() {
     settle(&mut h, "checkpoint and episode list");
     assert!(h.state().error().is_none(), "{:?}", h.state().error());
     // The list shows task, length and labeled/actionless; pick the lift episode.
-    h.get_by_label_contains("lift_00019 · lift ·").click();
+    h.get_by_label_contains("lift_00099 · lift ·").click();
     settle(&mut h, "the lift episode");
     h.get_by_role_and_label(Role::Slider, "Frame").set_value_accesskit(10.0);
     h.run_steps(2);
