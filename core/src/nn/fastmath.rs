@@ -18,14 +18,17 @@ pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     // Round to nearest with the 1.5 * 2^23 trick: plain adds, so it vectorises on any
     // x86-64 (floor needs SSE4.1 and otherwise becomes a libm call per element).
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO; // |r| <= ln2 / 2
     // Taylor series of e^r to degree 7 (error < 2e-8 relative on |r| <= 0.35)
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from t's bits: t = 1.5 * 2^23 + n, so its bits are 0x4B40_0000 + n. Integer ops
+    // only; `n as i32` would be a saturating scalar conversion that stops vectorisation.
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
     p * scale
 }
 

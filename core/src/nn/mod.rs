@@ -12,3 +12,4 @@ pub mod gelu;
 pub mod layers;
 pub mod params;
 pub mod rope;
+mod softmax;
