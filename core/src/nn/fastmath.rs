@@ -1,9 +1,8 @@
-//! Vectorisable elementwise math for the CPU hot paths (GELU).
+//! Vectorisable elementwise math for the CPU hot paths (GELU, attention's softmax).
 //!
 //! libm's scalar `expf` cannot be vectorised. This `exp` is a branch-free range reduction
 //! plus polynomial that LLVM vectorises: relative error below 3e-7 (tested against
-//! `f32::exp`). A softmax built on it measured no faster than candle's fused softmax, so
-//! softmax stays candle's.
+//! `f32::exp`).
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 const ROUND: f32 = 12_582_912.0;
