@@ -177,6 +177,10 @@ pub struct TrainConfig {
     pub checkpoint_every_secs: f64,
     /// Periodic checkpoints kept on disk (the best one by validation loss is kept too).
     pub keep_last: usize,
+    /// Periodic checkpoints at a multiple of this many steps are never pruned (0 = none):
+    /// the checkpoints of a learning curve, which `keep_last` would otherwise delete
+    /// once enough wall-time checkpoints came after them.
+    pub keep_every_steps: u64,
 }
 
 impl Default for TrainConfig {
@@ -199,6 +203,7 @@ impl Default for TrainConfig {
             checkpoint_every_steps: 0,
             checkpoint_every_secs: 300.0,
             keep_last: 3,
+            keep_every_steps: 0,
         }
     }
 }

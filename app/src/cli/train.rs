@@ -473,7 +473,7 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
             if due_ckpt {
                 let path = run.dir.at_step(step);
                 write_atomic(&path, &bytes)?;
-                run.dir.prune(t.keep_last)?;
+                run.dir.prune(t.keep_last, t.keep_every_steps)?;
                 metrics.write(json!({"kind": "checkpoint", "step": step, "path": path}))?;
                 last_ckpt = Instant::now();
             }

@@ -510,9 +510,11 @@ impl RunDir {
         Ok(n)
     }
 
-    /// Deletes periodic checkpoints beyond the newest `keep`.
-    pub fn prune(&self, keep: usize) -> Result<()> {
-        let all = self.periodic()?;
+    /// Deletes periodic checkpoints beyond the newest `keep`, except those at a multiple
+    /// of `keep_every` steps (0: no exception).
+    pub fn prune(&self, keep: usize, keep_every: u64) -> Result<()> {
+        let milestone = |step: u64| keep_every > 0 && step.is_multiple_of(keep_every);
+        let all: Vec<_> = self.periodic()?.into_iter().filter(|(s, _)| !milestone(*s)).collect();
         for (_, p) in all.iter().take(all.len().saturating_sub(keep)) {
             std::fs::remove_file(p).map_err(|e| ModarError::Checkpoint { path: p.clone(), reason: e.to_string() })?;
         }
@@ -535,6 +537,27 @@ mod tests {
         assert!((ema_decay(&t, 0) - 0.1).abs() < 1e-12);
         assert_eq!(ema_decay(&t, 1_000_000), 0.999);
         assert_eq!(ema_decay(&TrainConfig { ema_warmup: false, ..t }, 0), 0.999);
+    }
+
+    #[test]
+    fn pruning_keeps_the_newest_and_every_milestone() {
+        let root = std::env::temp_dir().join(format!("modar-prune-{}", std::process::id()));
+        let run = RunDir::new(&root);
+        std::fs::create_dir_all(run.checkpoints()).unwrap();
+        let steps = [500, 1000, 1337, 1800, 2000, 2400, 2900, 3100];
+        for s in steps {
+            std::fs::write(run.at_step(s), b"x").unwrap();
+        }
+        std::fs::write(run.best(), b"x").unwrap();
+        let left = |run: &RunDir| run.periodic().unwrap().into_iter().map(|(s, _)| s).collect::<Vec<_>>();
+        // Milestones every 1,000 steps survive; of the others the newest 2 stay.
+        run.prune(2, 1000).unwrap();
+        assert_eq!(left(&run), [1000, 2000, 2900, 3100]);
+        // Without milestones only the newest 2 stay; best.safetensors is never touched.
+        run.prune(2, 0).unwrap();
+        assert_eq!(left(&run), [2900, 3100]);
+        assert!(run.best().is_file());
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     fn entry(task: &str, i: usize) -> EpisodeEntry {
