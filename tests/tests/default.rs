@@ -36,14 +36,12 @@ fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
         assert!(ok, "{err}");
         let e = errors(&out);
         assert_eq!(e.keys().map(String::as_str).collect::<Vec<_>>(), ["actions", "depth", "rgb", "tracks"], "{out}");
-        for (stream, (model, mean)) in &e {
-            assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
-        }
         // Every stream it predicts, tracks included, by a margin: the default measured
         // 0.26-0.43x the data mean on tracks, 0.09-0.25x on depth, 0.25-0.34x on rgb and
         // 0.07-0.19x on actions on these episodes (docs/results.md). A model that predicts
         // no motion, the layout without the scene, or the mean itself fails this.
         for (stream, (model, mean)) in &e {
+            assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
             assert!(*model < 0.6 * mean, "{task} {stream}: model {model} vs data mean {mean}");
         }
     }

@@ -75,7 +75,7 @@ impl Attention {
     /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]`.
     /// On the CPU in f32, scale, mask and softmax are one pass (`nn::softmax`).
     fn probs(&self, q: &Tensor, k: &Tensor) -> candle_core::Result<Tensor> {
-        if q.device().is_cpu() && q.dtype() == candle_core::DType::F32 {
+        if crate::nn::composed::fused(q) {
             let s = q.matmul(&k.t()?)?;
             let mask = self.mask.as_ref().map(|m| m.to_dtype(candle_core::DType::F32)).transpose()?;
             return crate::nn::softmax::masked_softmax(&s, mask.as_ref(), self.scale as f32);
