@@ -20,6 +20,9 @@ pub enum ModarError {
     /// A batch is inconsistent with the model or formulation.
     #[error("invalid batch: {0}")]
     Batch(String),
+    /// Modalities given to the sampler in place of generated ones do not fit the model.
+    #[error("cannot condition on the given modalities: {0}")]
+    Given(String),
     /// An episode file is unreadable or inconsistent.
     #[error("{path}: {location}{reason}")]
     Episode { path: PathBuf, location: Location, reason: String },

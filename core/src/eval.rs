@@ -87,6 +87,124 @@ pub fn stream_errors(streams: &BTreeMap<Stream, Tensor>, batch: &Batch) -> Resul
     Ok(out)
 }
 
+/// Mean per-stream errors over held-out frames ([`heldout`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ErrorTable {
+    /// Frames each stream's mean is over (actions: labeled frames only).
+    pub frames: BTreeMap<Stream, usize>,
+    /// The model's sample.
+    pub model: BTreeMap<Stream, f64>,
+    /// The data-mean predictor (empty without training statistics).
+    pub data_mean: BTreeMap<Stream, f64>,
+    /// The actions sampled with every generated modality given as ground truth
+    /// ([`crate::sampling::sample_given`]); empty unless asked for.
+    pub actions_given_futures: Option<f64>,
+}
+
+/// What [`heldout`] measured: over all frames and per task.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HeldoutReport {
+    pub overall: ErrorTable,
+    pub by_task: BTreeMap<String, ErrorTable>,
+}
+
+#[derive(Default)]
+struct Sums {
+    model: BTreeMap<Stream, (f64, usize)>,
+    mean: BTreeMap<Stream, (f64, usize)>,
+    given: (f64, usize),
+}
+
+impl Sums {
+    fn add(&mut self, model: &BTreeMap<Stream, StreamError>, mean: &BTreeMap<Stream, StreamError>, given: Option<f64>) {
+        for (map, errs) in [(&mut self.model, model), (&mut self.mean, mean)] {
+            for (&s, e) in errs {
+                let a = map.entry(s).or_default();
+                a.0 += e.value;
+                a.1 += 1;
+            }
+        }
+        if let Some(g) = given {
+            self.given.0 += g;
+            self.given.1 += 1;
+        }
+    }
+
+    fn table(&self) -> ErrorTable {
+        let avg = |m: &BTreeMap<Stream, (f64, usize)>| m.iter().map(|(&s, a)| (s, a.0 / a.1 as f64)).collect();
+        ErrorTable {
+            frames: self.model.iter().map(|(&s, a)| (s, a.1)).collect(),
+            model: avg(&self.model),
+            data_mean: avg(&self.mean),
+            actions_given_futures: (self.given.1 > 0).then(|| self.given.0 / self.given.1 as f64),
+        }
+    }
+}
+
+/// `k` frames spread evenly over an episode of `n` frames (each the middle of one of `k`
+/// equal parts; fewer when the episode is shorter).
+pub fn spread_frames(n: usize, k: usize) -> Vec<usize> {
+    let mut out: Vec<usize> = (0..k).map(|i| ((2 * i + 1) * n) / (2 * k)).filter(|&t| t < n).collect();
+    out.dedup();
+    out
+}
+
+/// Samples `frames_per_episode` frames of each episode (spread evenly over it, the k-th
+/// frame overall with noise seed `opts.seed + k`) and averages each stream's error, the
+/// data-mean predictor's beside it. With `given_futures`, each frame's actions are also
+/// sampled with the ground-truth future modalities as context (ModAR only): how much of
+/// the action error the generated futures cause. `progress(done, total)` after each frame.
+pub fn heldout(
+    model: &Wam,
+    tasks: &[String],
+    episodes: &[crate::data::EpisodeEntry],
+    frames_per_episode: usize,
+    opts: crate::sampling::SampleOptions,
+    given_futures: bool,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<HeldoutReport> {
+    use crate::sampling::{NoObserver, sample, sample_given};
+    let cfg = model.config();
+    if given_futures && cfg.objective.formulation != crate::Formulation::ModAr {
+        return Err(ModarError::Given(format!(
+            "the {} formulation does not generate the futures in phases of their own; \
+             ground-truth futures apply to ModAR checkpoints",
+            cfg.objective.formulation.name()
+        )));
+    }
+    let device = model.device();
+    let total: usize = episodes.iter().map(|e| spread_frames(e.frames, frames_per_episode).len()).sum();
+    let (mut all, mut by_task) = (Sums::default(), BTreeMap::<String, Sums>::new());
+    let mut k = 0;
+    for entry in episodes {
+        let path = &entry.path;
+        let ep = crate::data::episode::read_episode(path)?;
+        for t in spread_frames(ep.frames.len(), frames_per_episode) {
+            let batch = crate::data::frame_batch(&ep, path, t, &cfg.model, tasks, device)?;
+            let o = crate::sampling::SampleOptions { seed: opts.seed + k as u64, ..opts };
+            let out = sample(model, &batch.obs, o, &mut NoObserver)?;
+            let errs = stream_errors(&out.streams, &batch)?;
+            let mean = match model.normalizer().stats() {
+                Some(_) => stream_errors(&data_mean_prediction(model, 1)?, &batch)?,
+                None => BTreeMap::new(),
+            };
+            let given = if given_futures && errs.contains_key(&Stream::Actions) {
+                let truth: BTreeMap<Modality, Tensor> =
+                    cfg.modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect();
+                let out = sample_given(model, &batch.obs, &truth, o, &mut NoObserver)?;
+                stream_errors(&out.streams, &batch)?.get(&Stream::Actions).map(|e| e.value)
+            } else {
+                None
+            };
+            all.add(&errs, &mean, given);
+            by_task.entry(ep.meta.task.clone()).or_default().add(&errs, &mean, given);
+            k += 1;
+            progress(k, total);
+        }
+    }
+    Ok(HeldoutReport { overall: all.table(), by_task: by_task.iter().map(|(t, s)| (t.clone(), s.table())).collect() })
+}
+
 fn check(s: Stream, pred: &Tensor, gt: &Tensor) -> Result<()> {
     if pred.dims() != gt.dims() {
         return Err(ModarError::Shape {
@@ -130,5 +248,25 @@ mod tests {
         let visible = vis.to_dtype(DType::F32).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(visible > 0.0, "the batch has no visible track point");
         assert!((e[&Stream::Modality(Modality::Tracks)].value - 5.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn frames_spread_over_the_episode_without_repeats() {
+        assert_eq!(spread_frames(48, 4), vec![6, 18, 30, 42]);
+        assert_eq!(spread_frames(2, 4), vec![0, 1]);
+        assert_eq!(spread_frames(5, 1), vec![2]);
+        assert!(spread_frames(0, 3).is_empty());
+    }
+
+    #[test]
+    fn ground_truth_futures_need_a_modar_checkpoint() {
+        let mut cfg = Config::tiny();
+        cfg.objective.formulation = crate::Formulation::Unified;
+        let m = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
+        let opts = crate::sampling::SampleOptions::from_config(&m, 0);
+        let e = heldout(&m, &[], &[], 2, opts, true, &mut |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("unified") && e.to_string().contains("ModAR"), "{e}");
+        let r = heldout(&m, &[], &[], 2, opts, false, &mut |_, _| {}).unwrap();
+        assert_eq!(r, HeldoutReport::default());
     }
 }

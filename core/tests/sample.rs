@@ -8,8 +8,8 @@ use std::collections::BTreeMap;
 use candle_core::Device;
 use common::{fast_alloc, max_abs_diff, randomize};
 use modar_core::data::synthetic;
-use modar_core::sampling::{DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, sample};
-use modar_core::{Config, Formulation, Stream, Wam};
+use modar_core::sampling::{DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, sample, sample_given};
+use modar_core::{Config, Formulation, Modality, ModarError, Stream, Wam};
 
 /// (step, global step, tau, x_hat dims) of one event.
 type Event = (usize, usize, f64, Vec<usize>);
@@ -313,4 +313,70 @@ fn bf16_mixed_precision_samples_close_to_f32() {
         // Not the same computation: bf16 rounding shows.
         assert!(d > 0.0, "{s}: bf16 gave f32's result bit for bit");
     }
+}
+
+/// Conditioning on given modalities: giving the sampler its own generated futures back
+/// reproduces its actions (the same random draws), giving other futures (the batch's
+/// ground truth) changes them, and giving only the first modality makes the later ones
+/// follow it. Given modalities are not denoised and not in the result. With and without
+/// the KV cache.
+#[test]
+fn given_modalities_stand_in_for_the_generated_ones() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let m = model(Formulation::ModAr);
+    let order = m.config().modalities();
+    let batch = synthetic::batch(m.config(), 1, 2, &dev).unwrap();
+    for kv_cache in [true, false] {
+        let opts = SampleOptions { kv_cache, ..SampleOptions::from_config(&m, 3) };
+        let free = sample(&m, &batch.obs, opts, &mut NoObserver).unwrap();
+        let own: BTreeMap<Modality, _> =
+            order.iter().map(|&o| (o, free.streams[&Stream::Modality(o)].clone())).collect();
+        let again = sample_given(&m, &batch.obs, &own, opts, &mut NoObserver).unwrap();
+        assert_eq!(again.streams.keys().copied().collect::<Vec<_>>(), vec![Stream::Actions]);
+        assert_eq!(again.evaluations, opts.steps_per_stream, "only the actions are denoised");
+        let d = max_abs_diff(&again.streams[&Stream::Actions], &free.streams[&Stream::Actions]);
+        assert!(d < 1e-4, "own futures given back changed the actions by {d} (kv cache {kv_cache})");
+
+        let truth: BTreeMap<Modality, _> = order.iter().map(|&o| (o, batch.targets[&o].clone())).collect();
+        let given = sample_given(&m, &batch.obs, &truth, opts, &mut NoObserver).unwrap();
+        let d = max_abs_diff(&given.streams[&Stream::Actions], &free.streams[&Stream::Actions]);
+        assert!(d > 1e-3, "the actions ignore the given futures ({d})");
+
+        let first: BTreeMap<Modality, _> = [(order[0], truth[&order[0]].clone())].into();
+        let part = sample_given(&m, &batch.obs, &first, opts, &mut NoObserver).unwrap();
+        assert!(!part.streams.contains_key(&Stream::Modality(order[0])));
+        for &later in &order[1..] {
+            let s = Stream::Modality(later);
+            let d = max_abs_diff(&part.streams[&s], &free.streams[&s]);
+            assert!(d > 1e-4, "{later} was not generated from the given {} ({d})", order[0]);
+        }
+    }
+}
+
+/// A given modality needs a phase of its own, must be one the model generates and must
+/// have the observation's batch; each mistake is an error saying which.
+#[test]
+fn given_modalities_that_do_not_fit_are_errors() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let m = model(Formulation::Unified);
+    let batch = synthetic::batch(m.config(), 1, 2, &dev).unwrap();
+    let tracks: BTreeMap<Modality, _> = [(Modality::Tracks, batch.targets[&Modality::Tracks].clone())].into();
+    let opts = SampleOptions::from_config(&m, 3);
+    let e = sample_given(&m, &batch.obs, &tracks, opts, &mut NoObserver).unwrap_err();
+    assert!(matches!(e, ModarError::Given(_)) && e.to_string().contains("unified"), "{e}");
+
+    let mut cfg = Config::tiny();
+    cfg.model.modalities = vec![Modality::Tracks, Modality::Depth];
+    let m = Wam::new(&cfg, 0, &dev).unwrap();
+    let batch = synthetic::batch(m.config(), 2, 2, &dev).unwrap();
+    let rgb: BTreeMap<Modality, _> = [(Modality::Rgb, batch.targets[&Modality::Depth].clone())].into();
+    let e = sample_given(&m, &batch.obs, &rgb, opts, &mut NoObserver).unwrap_err();
+    assert!(e.to_string().contains("rgb is not one of"), "{e}");
+
+    let one = batch.targets[&Modality::Depth].narrow(0, 0, 1).unwrap();
+    let depth: BTreeMap<Modality, _> = [(Modality::Depth, one)].into();
+    let e = sample_given(&m, &batch.obs, &depth, opts, &mut NoObserver).unwrap_err();
+    assert!(e.to_string().contains("batch 1"), "{e}");
 }

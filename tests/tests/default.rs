@@ -47,6 +47,54 @@ fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
     }
 }
 
+/// `modar heldout` over every default episode: the per-stream means beat the data mean,
+/// each task has its rows, and the actions sampled with ground-truth futures are a second,
+/// different measurement (sampling that ignored the given futures would repeat the
+/// generated-futures error exactly, same seeds); the JSON file holds the same numbers.
+#[test]
+fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
+    let dir = std::env::temp_dir().join(format!("modar-heldout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("heldout.jsonl");
+    let (ok, out, err) = run_modar(&[
+        "heldout",
+        "--checkpoint",
+        &asset("tiny-sim.safetensors"),
+        "--data",
+        &asset(""),
+        "--all-episodes",
+        "--frames",
+        "3",
+        "--given-futures",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("3 episodes x 3 frames") && out.contains("with the ground-truth futures"), "{out}");
+    let line = std::fs::read_to_string(&json).unwrap();
+    let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    assert_eq!(v["step"], 6311, "{v}");
+    let overall = &v["overall"];
+    for stream in ["tracks", "depth", "rgb", "actions"] {
+        let s = &overall["streams"][stream];
+        assert_eq!(s["frames"], 9, "{stream}: {s}");
+        let (model, mean) = (s["model"].as_f64().unwrap(), s["data_mean"].as_f64().unwrap());
+        assert!(model.is_finite() && model < 0.7 * mean, "{stream}: model {model} vs data mean {mean}");
+    }
+    let generated = overall["streams"]["actions"]["model"].as_f64().unwrap();
+    let given = overall["actions_given_futures"].as_f64().unwrap();
+    let mean = overall["streams"]["actions"]["data_mean"].as_f64().unwrap();
+    assert!(given.is_finite() && given < 0.7 * mean, "with ground-truth futures {given} vs data mean {mean}");
+    assert!((given - generated).abs() > 1e-6, "the given futures changed nothing ({given} vs {generated})");
+    let tasks: Vec<&str> = v["by_task"].as_object().unwrap().keys().map(String::as_str).collect();
+    assert_eq!(tasks, ["lift", "place_in_bin", "press_buttons"]);
+
+    // Bad input names the problem.
+    let (ok, _, err) = run_modar(&["heldout", "--checkpoint", &asset("tiny-sim.safetensors"), "--data", &asset("")]);
+    assert!(!ok && err.contains("holds out no episode") && err.contains("--all-episodes"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_main_job_writes_a_recording_of_the_default_episode() {
     let dir = std::env::temp_dir().join(format!("modar-default-{}", std::process::id()));

@@ -5,6 +5,7 @@ mod bench;
 mod data;
 mod export;
 mod gui;
+mod heldout;
 mod info;
 mod inspect;
 mod loss;
@@ -43,6 +44,10 @@ enum Command {
     /// One inference (a checkpoint's EMA weights, or random init for a preset) on an
     /// episode frame or a generated observation: each stream's wall time and evaluations.
     Sample(sample::SampleArgs),
+    /// Each stream's prediction error over held-out frames of a data folder, for one or
+    /// several checkpoints on the same frames, beside the data-mean predictor; with
+    /// --given-futures also the actions conditioned on the ground-truth futures.
+    Heldout(heldout::HeldoutArgs),
     /// Inference latency: median over repetitions (after one warm-up) with and without
     /// the KV cache, on a generated observation at batch 1.
     Bench(bench::BenchArgs),
@@ -126,6 +131,7 @@ pub fn run() -> Result<()> {
         Command::Loss(args) => loss::run(&args),
         Command::Sample(args) => sample::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Heldout(args) => heldout::run(&args),
         Command::Train(args) => train::train(&args),
         Command::Inspect(args) => inspect::inspect(&args),
         Command::Compare(args) => inspect::compare(&args),

@@ -21,7 +21,7 @@ use crate::model::sequence::{Segment, Sequence, attention_mask};
 use crate::model::tokens;
 use crate::model::{Observation, Wam};
 use crate::nn::rope::RopeTables;
-use crate::stream::Stream;
+use crate::stream::{Modality, Stream};
 
 mod observer;
 
@@ -55,6 +55,10 @@ pub struct Sample {
     pub streams: BTreeMap<Stream, Tensor>,
     /// Network evaluations (trunk passes over a phase's tokens).
     pub evaluations: usize,
+}
+
+fn names(modalities: &[Modality]) -> String {
+    modalities.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(", ")
 }
 
 /// Converts a stream's network-space tokens to modality space (physical units).
@@ -123,6 +127,24 @@ pub fn sample(
     opts: SampleOptions,
     observer: &mut dyn DenoiseObserver,
 ) -> Result<Sample> {
+    sample_given(model, obs, &BTreeMap::new(), opts, observer)
+}
+
+/// [`sample`] with some modalities given instead of generated: each given modality
+/// (modality space, shaped like a batch's targets) enters as clean context where its
+/// phase would have generated it, and the later phases condition on it. With ground
+/// truth given, the actions show what the action expert does with correct futures, the
+/// split between world-model and action errors. The random draws are those of [`sample`]
+/// (a given phase still draws its noise), so giving a sample's own generated futures
+/// back reproduces its actions. A given modality must have a phase of its own (ModAR);
+/// it is left out of the result.
+pub fn sample_given(
+    model: &Wam,
+    obs: &Observation,
+    given: &BTreeMap<Modality, Tensor>,
+    opts: SampleOptions,
+    observer: &mut dyn DenoiseObserver,
+) -> Result<Sample> {
     if opts.steps_per_stream == 0 {
         return Err(ModarError::config("sampling.steps_per_stream", "must be at least 1"));
     }
@@ -148,12 +170,55 @@ pub fn sample(
     let mut streams = BTreeMap::new();
     let mut evaluations = 0;
     let mut global_step = 0;
+    for modality in given.keys() {
+        if !order.contains(modality) {
+            return Err(ModarError::Given(format!(
+                "{modality} is not one of the model's generated modalities ({})",
+                names(&order)
+            )));
+        }
+    }
     for (phase, members) in formulation.sampling_phases(&order).into_iter().enumerate() {
         let mut x: BTreeMap<Stream, Tensor> = BTreeMap::new();
         for &s in &members {
             let shape = (b, m.stream_tokens(s), m.token_dim(s));
             let v: Vec<f32> = (0..shape.0 * shape.1 * shape.2).map(|_| StandardNormal.sample(&mut rng)).collect();
             x.insert(s, Tensor::from_vec(v, shape, device)?);
+        }
+        let given_here: Vec<Modality> =
+            members.iter().filter_map(|s| s.modality()).filter(|m| given.contains_key(m)).collect();
+        if !given_here.is_empty() {
+            if given_here.len() != members.len() {
+                return Err(ModarError::Given(format!(
+                    "the {} formulation generates {} together with {} in one phase; only a modality \
+                         generated in a phase of its own (ModAR) can be given",
+                    formulation.name(),
+                    names(&given_here),
+                    members.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+                )));
+            }
+            for modality in given_here {
+                let s = Stream::Modality(modality);
+                let frames = tokens::check_frames(
+                    m,
+                    modality,
+                    &format!("given {modality}"),
+                    &given[&modality],
+                    m.future_times.len(),
+                )?;
+                if frames != b {
+                    return Err(ModarError::Given(format!("{modality} has batch {frames}, the observation {b}")));
+                }
+                let clean = model.normalizer().normalize(s, &tokens::to_tokens(m, modality, &given[&modality])?)?;
+                let seg = PrefixSegment {
+                    role: Role::Context(modality),
+                    tokens: model.embed(s, &clean)?.detach(),
+                    tau: full(opts.context_tau)?,
+                    stream: Some(s),
+                };
+                prefix.push(model, &base, seg)?;
+            }
+            continue;
         }
         for i in 0..n {
             if observer.cancelled() {

@@ -1,0 +1,153 @@
+//! `modar heldout`: each stream's prediction error over held-out frames of a data folder,
+//! for one or several checkpoints on the same frames and seeds, beside the data-mean
+//! predictor; optionally the actions again with ground-truth futures as context, which
+//! splits a policy's action error into what the generated futures cause and what the
+//! action expert does with correct ones.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use modar_core::Stream;
+use modar_core::eval::{ErrorTable, HeldoutReport, heldout, metric};
+use modar_core::train::split_validation;
+
+use super::bar;
+use crate::session::{ModelSpec, load_model};
+
+#[derive(Debug, Args)]
+pub struct HeldoutArgs {
+    /// A checkpoint from `modar train`; repeat to measure several on the same frames.
+    #[arg(long, required = true)]
+    checkpoint: Vec<PathBuf>,
+    /// Folder of episodes (`.mcap`), e.g. the one the checkpoints were trained on.
+    #[arg(long)]
+    data: PathBuf,
+    /// Measure every episode of --data instead of the validation split (the episodes the
+    /// checkpoint's train.val_fraction held out of training).
+    #[arg(long)]
+    all_episodes: bool,
+    /// Frames per episode, spread evenly over it.
+    #[arg(long, default_value_t = 4)]
+    frames: usize,
+    /// Also sample each frame's actions with the ground-truth futures as context (ModAR
+    /// checkpoints): the action error a perfect world model would leave.
+    #[arg(long)]
+    given_futures: bool,
+    /// Euler steps per stream (default: each checkpoint's config).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Noise seed of the first frame (the k-th frame uses seed + k).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write the results as JSON lines (one per checkpoint) to this file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+pub fn run(args: &HeldoutArgs) -> Result<()> {
+    anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    let entries = modar_core::data::index_dir(&args.data)?;
+    let mut lines = String::new();
+    for path in &args.checkpoint {
+        let (model, tasks) = load_model(&ModelSpec::new(Some(path.clone()), "paper"))?;
+        let cfg = model.config();
+        let episodes = if args.all_episodes {
+            entries.clone()
+        } else {
+            let (_, val) = split_validation(entries.clone(), cfg.train.val_fraction);
+            anyhow::ensure!(
+                !val.is_empty(),
+                "{}: the checkpoint's train.val_fraction {} holds out no episode of {}; pass --all-episodes",
+                path.display(),
+                cfg.train.val_fraction,
+                args.data.display()
+            );
+            val
+        };
+        let mut opts = modar_core::sampling::SampleOptions::from_config(&model, args.seed);
+        if let Some(s) = args.steps {
+            opts.steps_per_stream = s;
+        }
+        let step = modar_core::checkpoint::Checkpoint::load(path).map(|c| c.state.step).unwrap_or(0);
+        println!(
+            "{} (step {step}, {} formulation): {} {}episodes x {} frames, {} steps per stream",
+            path.display(),
+            cfg.objective.formulation.name(),
+            episodes.len(),
+            if args.all_episodes { "" } else { "held-out " },
+            args.frames,
+            opts.steps_per_stream
+        );
+        let pb = bar(0);
+        let report = heldout(&model, &tasks, &episodes, args.frames, opts, args.given_futures, &mut |done, total| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+        })
+        .with_context(|| format!("measuring {} on {}", path.display(), args.data.display()))?;
+        pb.finish_and_clear();
+        print_report(&report);
+        let json = serde_json::json!({
+            "checkpoint": path.display().to_string(),
+            "step": step,
+            "formulation": cfg.objective.formulation.name(),
+            "context_noise_beta": cfg.objective.context_noise_beta,
+            "data": args.data.display().to_string(),
+            "episodes": episodes.len(),
+            "frames_per_episode": args.frames,
+            "steps_per_stream": opts.steps_per_stream,
+            "seed": args.seed,
+            "overall": table_json(&report.overall),
+            "by_task": report.by_task.iter().map(|(t, e)| (t.clone(), table_json(e))).collect::<BTreeMap<_, _>>(),
+        });
+        lines.push_str(&json.to_string());
+        lines.push('\n');
+    }
+    if let Some(out) = &args.json {
+        std::fs::write(out, lines).with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn print_report(r: &HeldoutReport) {
+    let e = &r.overall;
+    println!("  {:<8} {:>7} {:>10} {:>10} {:>6}  metric", "stream", "frames", "model", "data mean", "ratio");
+    for (&s, &v) in &e.model {
+        let mean = e.data_mean.get(&s).copied();
+        let ratio = mean.filter(|m| *m > 0.0).map(|m| format!("{:.2}", v / m)).unwrap_or_else(|| "-".into());
+        let mean = mean.map(|m| format!("{m:.4}")).unwrap_or_else(|| "-".into());
+        println!("  {:<8} {:>7} {:>10.4} {:>10} {:>6}  {}", s.name(), e.frames[&s], v, mean, ratio, metric(s));
+    }
+    if let Some(g) = e.actions_given_futures {
+        println!("  {:<8} {:>7} {:>10.4}  actions with the ground-truth futures as context", "actions*", "", g);
+    }
+    let act = Stream::Actions;
+    if r.by_task.len() > 1 && r.by_task.values().any(|t| t.model.contains_key(&act)) {
+        for (task, t) in &r.by_task {
+            let Some(v) = t.model.get(&act) else { continue };
+            let given =
+                t.actions_given_futures.map(|g| format!(", {g:.4} with ground-truth futures")).unwrap_or_default();
+            let mean = t.data_mean.get(&act).map(|m| format!(" (data mean {m:.4})")).unwrap_or_default();
+            println!("  actions on {task}: {v:.4}{mean}{given}");
+        }
+    }
+}
+
+fn table_json(e: &ErrorTable) -> serde_json::Value {
+    let streams: BTreeMap<&str, serde_json::Value> = e
+        .model
+        .iter()
+        .map(|(&s, &v)| {
+            let j = serde_json::json!({
+                "frames": e.frames[&s],
+                "model": v,
+                "data_mean": e.data_mean.get(&s),
+                "metric": metric(s),
+            });
+            (s.name(), j)
+        })
+        .collect();
+    serde_json::json!({ "streams": streams, "actions_given_futures": e.actions_given_futures })
+}
