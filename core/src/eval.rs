@@ -99,6 +99,21 @@ pub struct ErrorTable {
     /// The actions sampled with every generated modality given as ground truth
     /// ([`crate::sampling::sample_given`]); empty unless asked for.
     pub actions_given_futures: Option<f64>,
+    /// Per action dimension (the episodes' joint names), the RMSE over every valid step
+    /// of every labeled frame: the model's, and with ground-truth futures when asked for.
+    /// A joint whose target depends on where the object is (an arm's base yaw) shows
+    /// here whether the policy follows the scene or plays back the average motion.
+    pub joints: Vec<JointError>,
+}
+
+/// One action dimension's error in [`ErrorTable::joints`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointError {
+    pub name: String,
+    pub model: f64,
+    pub given_futures: Option<f64>,
+    /// The data-mean predictor's (when the model has statistics).
+    pub data_mean: Option<f64>,
 }
 
 /// What [`heldout`] measured: over all frames and per task.
@@ -113,6 +128,21 @@ struct Sums {
     model: BTreeMap<Stream, (f64, usize)>,
     mean: BTreeMap<Stream, (f64, usize)>,
     given: (f64, usize),
+    /// Joint names and, per joint, summed squared errors (model, given, data mean) and
+    /// the number of valid steps.
+    joint_names: Vec<String>,
+    joint_sq: Vec<[f64; 3]>,
+    joint_n: f64,
+}
+
+/// Per action dimension, summed squared errors over valid steps of labeled samples and
+/// the number of those steps (`[D]`, n).
+pub fn joint_squared_errors(pred: &Tensor, batch: &Batch) -> Result<(Vec<f64>, f64)> {
+    check(Stream::Actions, pred, &batch.actions)?;
+    let w = batch.action_valid.broadcast_mul(&batch.labeled.unsqueeze(1)?)?;
+    let n = scalar(w.sum_all()?)?;
+    let sq = (pred - &batch.actions)?.sqr()?.broadcast_mul(&w.unsqueeze(2)?)?.sum((0, 1))?;
+    Ok((sq.to_dtype(DType::F64)?.to_vec1::<f64>()?, n))
 }
 
 impl Sums {
@@ -130,13 +160,64 @@ impl Sums {
         }
     }
 
+    fn add_joints(&mut self, names: &[String], errors: [Option<&(Vec<f64>, f64)>; 3]) {
+        let Some((model, n)) = errors[0] else { return };
+        if self.joint_sq.is_empty() {
+            self.joint_names = names.to_vec();
+            self.joint_sq = vec![[0.0; 3]; model.len()];
+        }
+        for (k, e) in errors.iter().enumerate() {
+            if let Some((sq, _)) = e {
+                for (acc, v) in self.joint_sq.iter_mut().zip(sq) {
+                    acc[k] += v;
+                }
+            }
+        }
+        self.joint_n += n;
+    }
+
     fn table(&self) -> ErrorTable {
         let avg = |m: &BTreeMap<Stream, (f64, usize)>| m.iter().map(|(&s, a)| (s, a.0 / a.1 as f64)).collect();
+        let rms = |sq: f64| (sq / self.joint_n).sqrt();
+        let joints = if self.joint_n > 0.0 {
+            self.joint_sq
+                .iter()
+                .enumerate()
+                .map(|(j, sq)| JointError {
+                    name: self.joint_names.get(j).cloned().unwrap_or_else(|| format!("joint_{j}")),
+                    model: rms(sq[0]),
+                    given_futures: (self.given.1 > 0).then(|| rms(sq[1])),
+                    data_mean: (!self.mean.is_empty()).then(|| rms(sq[2])),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         ErrorTable {
+            joints,
             frames: self.model.iter().map(|(&s, a)| (s, a.1)).collect(),
             model: avg(&self.model),
             data_mean: avg(&self.mean),
             actions_given_futures: (self.given.1 > 0).then(|| self.given.0 / self.given.1 as f64),
+        }
+    }
+}
+
+/// Which frames of each episode [`heldout`] samples.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Frames {
+    /// This many, spread evenly over the episode ([`spread_frames`]).
+    Spread(usize),
+    /// These frame indices (those past an episode's end are skipped).
+    At(Vec<usize>),
+}
+
+impl Frames {
+    /// The frames of an episode of `n` frames.
+    pub fn pick(&self, n: usize) -> Vec<usize> {
+        match self {
+            Frames::Spread(k) => spread_frames(n, *k),
+            Frames::At(list) => list.iter().copied().filter(|&t| t < n).collect(),
         }
     }
 }
@@ -149,8 +230,8 @@ pub fn spread_frames(n: usize, k: usize) -> Vec<usize> {
     out
 }
 
-/// Samples `frames_per_episode` frames of each episode (spread evenly over it, the k-th
-/// frame overall with noise seed `opts.seed + k`) and averages each stream's error, the
+/// Samples `frames` of each episode (the k-th frame overall with noise seed
+/// `opts.seed + k`) and averages each stream's error, the
 /// data-mean predictor's beside it. With `given_futures`, each frame's actions are also
 /// sampled with the ground-truth future modalities as context (ModAR only): how much of
 /// the action error the generated futures cause. `progress(done, total)` after each frame.
@@ -158,7 +239,7 @@ pub fn heldout(
     model: &Wam,
     tasks: &[String],
     episodes: &[crate::data::EpisodeEntry],
-    frames_per_episode: usize,
+    frames: &Frames,
     opts: crate::sampling::SampleOptions,
     given_futures: bool,
     progress: &mut dyn FnMut(usize, usize),
@@ -173,31 +254,45 @@ pub fn heldout(
         )));
     }
     let device = model.device();
-    let total: usize = episodes.iter().map(|e| spread_frames(e.frames, frames_per_episode).len()).sum();
+    let total: usize = episodes.iter().map(|e| frames.pick(e.frames).len()).sum();
     let (mut all, mut by_task) = (Sums::default(), BTreeMap::<String, Sums>::new());
+    let mean_pred = model.normalizer().stats().map(|_| data_mean_prediction(model, 1)).transpose()?;
     let mut k = 0;
     for entry in episodes {
         let path = &entry.path;
         let ep = crate::data::episode::read_episode(path)?;
-        for t in spread_frames(ep.frames.len(), frames_per_episode) {
+        for t in frames.pick(ep.frames.len()) {
             let batch = crate::data::frame_batch(&ep, path, t, &cfg.model, tasks, device)?;
             let o = crate::sampling::SampleOptions { seed: opts.seed + k as u64, ..opts };
             let out = sample(model, &batch.obs, o, &mut NoObserver)?;
             let errs = stream_errors(&out.streams, &batch)?;
-            let mean = match model.normalizer().stats() {
-                Some(_) => stream_errors(&data_mean_prediction(model, 1)?, &batch)?,
+            let mean = match &mean_pred {
+                Some(p) => stream_errors(p, &batch)?,
                 None => BTreeMap::new(),
             };
-            let given = if given_futures && errs.contains_key(&Stream::Actions) {
+            let labeled = errs.contains_key(&Stream::Actions);
+            let (mut given, mut given_joints) = (None, None);
+            if given_futures && labeled {
                 let truth: BTreeMap<Modality, Tensor> =
                     cfg.modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect();
                 let out = sample_given(model, &batch.obs, &truth, o, &mut NoObserver)?;
-                stream_errors(&out.streams, &batch)?.get(&Stream::Actions).map(|e| e.value)
+                given = stream_errors(&out.streams, &batch)?.get(&Stream::Actions).map(|e| e.value);
+                given_joints = Some(joint_squared_errors(&out.streams[&Stream::Actions], &batch)?);
+            }
+            let (model_joints, mean_joints) = if labeled {
+                let mean_joints = match &mean_pred {
+                    Some(p) => Some(joint_squared_errors(&p[&Stream::Actions], &batch)?),
+                    None => None,
+                };
+                (Some(joint_squared_errors(&out.streams[&Stream::Actions], &batch)?), mean_joints)
             } else {
-                None
+                (None, None)
             };
-            all.add(&errs, &mean, given);
-            by_task.entry(ep.meta.task.clone()).or_default().add(&errs, &mean, given);
+            let joints = [model_joints.as_ref(), given_joints.as_ref(), mean_joints.as_ref()];
+            for sums in [&mut all, by_task.entry(ep.meta.task.clone()).or_default()] {
+                sums.add(&errs, &mean, given);
+                sums.add_joints(&ep.meta.joint_names, joints);
+            }
             k += 1;
             progress(k, total);
         }
@@ -256,6 +351,8 @@ mod tests {
         assert_eq!(spread_frames(2, 4), vec![0, 1]);
         assert_eq!(spread_frames(5, 1), vec![2]);
         assert!(spread_frames(0, 3).is_empty());
+        assert_eq!(Frames::At(vec![0, 16, 60]).pick(48), vec![0, 16]);
+        assert_eq!(Frames::Spread(1).pick(48), vec![24]);
     }
 
     #[test]
@@ -264,9 +361,30 @@ mod tests {
         cfg.objective.formulation = crate::Formulation::Unified;
         let m = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
         let opts = crate::sampling::SampleOptions::from_config(&m, 0);
-        let e = heldout(&m, &[], &[], 2, opts, true, &mut |_, _| {}).unwrap_err();
+        let e = heldout(&m, &[], &[], &Frames::Spread(2), opts, true, &mut |_, _| {}).unwrap_err();
         assert!(e.to_string().contains("unified") && e.to_string().contains("ModAR"), "{e}");
-        let r = heldout(&m, &[], &[], 2, opts, false, &mut |_, _| {}).unwrap();
+        let r = heldout(&m, &[], &[], &Frames::Spread(2), opts, false, &mut |_, _| {}).unwrap();
         assert_eq!(r, HeldoutReport::default());
+    }
+
+    #[test]
+    fn joint_errors_are_per_dimension_over_valid_labeled_steps() {
+        let cfg = Config::tiny();
+        let mut batch = synthetic::batch(&cfg, 2, 0, &Device::Cpu).unwrap();
+        let (b, h, d) = batch.actions.dims3().unwrap();
+        // Offset joint 3 by 0.5 on every step; mark the second half of the horizon invalid.
+        let mut off = vec![0f32; d];
+        off[3] = 0.5;
+        let pred = batch.actions.broadcast_add(&Tensor::new(off, &Device::Cpu).unwrap()).unwrap();
+        let valid: Vec<f32> = (0..b * h).map(|i| if i % h < h / 2 { 1.0 } else { 0.0 }).collect();
+        batch.action_valid = Tensor::from_vec(valid, (b, h), &Device::Cpu).unwrap();
+        batch.labeled = Tensor::ones(b, DType::F32, &Device::Cpu).unwrap();
+        let (sq, n) = joint_squared_errors(&pred, &batch).unwrap();
+        assert_eq!(n, (b * h / 2) as f64);
+        assert_eq!(sq.len(), d);
+        for (j, v) in sq.iter().enumerate() {
+            let expected = if j == 3 { 0.25 * n } else { 0.0 };
+            assert!((v - expected).abs() < 1e-4, "joint {j}: {v} vs {expected}");
+        }
     }
 }

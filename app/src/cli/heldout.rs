@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use modar_core::Stream;
-use modar_core::eval::{ErrorTable, HeldoutReport, heldout, metric};
+use modar_core::eval::{ErrorTable, Frames, HeldoutReport, heldout, metric};
 use modar_core::train::split_validation;
 
 use super::bar;
@@ -31,6 +31,10 @@ pub struct HeldoutArgs {
     /// Frames per episode, spread evenly over it.
     #[arg(long, default_value_t = 4)]
     frames: usize,
+    /// Sample these frames of every episode instead (e.g. `0` for the first chunk a
+    /// closed-loop rollout executes, decided from the initial scene alone).
+    #[arg(long, value_delimiter = ',', conflicts_with = "frames")]
+    at: Vec<usize>,
     /// Also sample each frame's actions with the ground-truth futures as context (ModAR
     /// checkpoints): the action error a perfect world model would leave.
     #[arg(long)]
@@ -48,6 +52,11 @@ pub struct HeldoutArgs {
 
 pub fn run(args: &HeldoutArgs) -> Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    let frames = if args.at.is_empty() { Frames::Spread(args.frames) } else { Frames::At(args.at.clone()) };
+    let frames_text = match &frames {
+        Frames::Spread(k) => format!("{k} frames"),
+        Frames::At(list) => format!("frames {}", list.iter().map(|t| t.to_string()).collect::<Vec<_>>().join(",")),
+    };
     let entries = modar_core::data::index_dir(&args.data)?;
     let mut lines = String::new();
     for path in &args.checkpoint {
@@ -72,16 +81,15 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
         }
         let step = modar_core::checkpoint::Checkpoint::load(path).map(|c| c.state.step).unwrap_or(0);
         println!(
-            "{} (step {step}, {} formulation): {} {}episodes x {} frames, {} steps per stream",
+            "{} (step {step}, {} formulation): {} {}episodes x {frames_text}, {} steps per stream",
             path.display(),
             cfg.objective.formulation.name(),
             episodes.len(),
             if args.all_episodes { "" } else { "held-out " },
-            args.frames,
             opts.steps_per_stream
         );
         let pb = bar(0);
-        let report = heldout(&model, &tasks, &episodes, args.frames, opts, args.given_futures, &mut |done, total| {
+        let report = heldout(&model, &tasks, &episodes, &frames, opts, args.given_futures, &mut |done, total| {
             pb.set_length(total as u64);
             pb.set_position(done as u64);
         })
@@ -95,7 +103,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
             "context_noise_beta": cfg.objective.context_noise_beta,
             "data": args.data.display().to_string(),
             "episodes": episodes.len(),
-            "frames_per_episode": args.frames,
+            "frames": match &frames { Frames::Spread(k) => serde_json::json!({ "spread": k }), Frames::At(l) => serde_json::json!({ "at": l }) },
             "steps_per_stream": opts.steps_per_stream,
             "seed": args.seed,
             "overall": table_json(&report.overall),
@@ -123,6 +131,18 @@ fn print_report(r: &HeldoutReport) {
     if let Some(g) = e.actions_given_futures {
         println!("  {:<8} {:>7} {:>10.4}  actions with the ground-truth futures as context", "actions*", "", g);
     }
+    if !e.joints.is_empty() {
+        let given = e.joints.iter().any(|j| j.given_futures.is_some());
+        println!(
+            "  actions per joint, RMSE over valid steps: model{}, data mean",
+            if given { ", with ground-truth futures" } else { "" }
+        );
+        for j in &e.joints {
+            let g = j.given_futures.map(|g| format!(" {g:>8.4}")).unwrap_or_default();
+            let m = j.data_mean.map(|m| format!("{m:>8.4}")).unwrap_or_else(|| "       -".into());
+            println!("    {:<22} {:>8.4}{g} {m}", j.name, j.model);
+        }
+    }
     let act = Stream::Actions;
     if r.by_task.len() > 1 && r.by_task.values().any(|t| t.model.contains_key(&act)) {
         for (task, t) in &r.by_task {
@@ -149,5 +169,18 @@ fn table_json(e: &ErrorTable) -> serde_json::Value {
             (s.name(), j)
         })
         .collect();
-    serde_json::json!({ "streams": streams, "actions_given_futures": e.actions_given_futures })
+    let joints: Vec<serde_json::Value> = e
+        .joints
+        .iter()
+        .map(|j| {
+            serde_json::json!({
+                "name": j.name, "model": j.model, "given_futures": j.given_futures, "data_mean": j.data_mean,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "streams": streams,
+        "actions_given_futures": e.actions_given_futures,
+        "actions_by_joint": joints,
+    })
 }
