@@ -95,6 +95,59 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `modar compare --futures generated,ground-truth`: the same checkpoint, frame and seed
+/// twice, the second with the episode's futures as context, so only the actions are
+/// sampled there (and they differ); a formulation that generates the futures jointly
+/// cannot be given them, and says so.
+#[test]
+fn compare_puts_generated_and_ground_truth_futures_side_by_side() {
+    let dir = std::env::temp_dir().join(format!("modar-futures-{}", std::process::id()));
+    let rrd = dir.join("futures.rrd");
+    let ckpt = asset("tiny-sim.safetensors");
+    let ep = asset("lift_00099.mcap");
+    let (ok, out, err) = run_modar(&[
+        "compare",
+        "--checkpoint",
+        &ckpt,
+        "--futures",
+        "generated,ground-truth",
+        "--episode",
+        &ep,
+        "--frame",
+        "0",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let row = |root: &str| -> Vec<String> {
+        let line = out.lines().find(|l| l.starts_with(root)).unwrap_or_else(|| panic!("no {root} row:\n{out}"));
+        line.split_whitespace().map(str::to_string).collect()
+    };
+    let (generated, given) = (row("run_0"), row("run_1"));
+    assert!(given.contains(&"futures=ground-truth".to_string()), "{out}");
+    // columns: ... tracks depth rgb actions secs
+    let n = given.len();
+    assert_eq!(&given[n - 5..n - 2], ["-", "-", "-"], "the given run generated futures:\n{out}");
+    let (a0, a1): (f64, f64) = (generated[generated.len() - 2].parse().unwrap(), given[n - 2].parse().unwrap());
+    assert!(a0.is_finite() && a1.is_finite() && (a0 - a1).abs() > 1e-6, "{out}");
+    assert!(std::fs::metadata(&rrd).unwrap().len() > 100_000);
+
+    let (ok, _, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        &ckpt,
+        "--formulation",
+        "unified",
+        "--episode",
+        &ep,
+        "--given-futures",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("apply to ModAR checkpoints") && err.contains("unified"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_main_job_writes_a_recording_of_the_default_episode() {
     let dir = std::env::temp_dir().join(format!("modar-default-{}", std::process::id()));

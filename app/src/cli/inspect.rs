@@ -48,6 +48,11 @@ pub struct ObservationArgs {
     /// The robot drawn in 3D (default: assets/urdf/bimanual.urdf).
     #[arg(long)]
     urdf: Option<PathBuf>,
+    /// Sample the actions with the episode's ground-truth futures as context (ModAR
+    /// checkpoints): the futures are not generated, the action chunk shows what the action
+    /// expert does with correct ones.
+    #[arg(long)]
+    given_futures: bool,
 }
 
 #[derive(Debug, Args)]
@@ -97,6 +102,10 @@ pub struct CompareArgs {
     /// Comma-separated formulations, one run each (weights must fit).
     #[arg(long)]
     formulations: Option<String>,
+    /// Comma-separated futures the actions are conditioned on, one run each: `generated`
+    /// (sampled, as in a rollout) and `ground-truth` (the episode's, ModAR checkpoints).
+    #[arg(long, conflicts_with = "given_futures")]
+    futures: Option<String>,
     /// auto, cpu, cuda or cuda:N (auto: the first GPU of a CUDA build, else the CPU).
     #[arg(long, default_value = "auto")]
     device: modar_core::device::DeviceChoice,
@@ -130,6 +139,7 @@ impl ObservationArgs {
             x_tau: !self.no_x_tau,
             attention: self.attention,
             urdf: self.urdf.clone(),
+            given_futures: self.given_futures,
         }
     }
 }
@@ -242,6 +252,17 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         None => vec![None],
         Some(t) => t.split(',').map(|f| Formulation::parse(f.trim()).map(Some)).collect::<modar_core::Result<_>>()?,
     };
+    let futures: Vec<bool> = match &args.futures {
+        None => vec![obs.given_futures],
+        Some(t) => t
+            .split(',')
+            .map(|v| match v.trim() {
+                "generated" => Ok(false),
+                "ground-truth" => Ok(true),
+                other => Err(anyhow::anyhow!("--futures: `{other}` is neither `generated` nor `ground-truth`")),
+            })
+            .collect::<Result<_>>()?,
+    };
     let sources: Vec<Option<PathBuf>> =
         if args.checkpoints.is_empty() { vec![None] } else { args.checkpoints.iter().cloned().map(Some).collect() };
     let mut runs = Vec::new();
@@ -249,21 +270,23 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         for f in &formulations {
             for s in &steps {
                 for seed in &seeds {
-                    runs.push((src.clone(), *f, *s, seed.unwrap_or(0)));
+                    for &given in &futures {
+                        runs.push((src.clone(), *f, *s, seed.unwrap_or(0), given));
+                    }
                 }
             }
         }
     }
     anyhow::ensure!(
         runs.len() >= 2,
-        "nothing to compare: give two or more --checkpoint, or lists in --steps/--seeds/--formulations"
+        "nothing to compare: give two or more --checkpoint, or lists in --steps/--seeds/--formulations/--futures"
     );
     let sink = args.sink.sink()?;
     let rec = recording(&sink, "modar_compare")?;
     let mut rows = Vec::new();
     let mut roots = Vec::new();
     let mut shape = None;
-    for (i, (src, f, steps, seed)) in runs.iter().enumerate() {
+    for (i, (src, f, steps, seed, given)) in runs.iter().enumerate() {
         let (model, tasks) =
             load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f).with_device(args.device))?;
         let cfg = model.config();
@@ -277,7 +300,11 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
             cfg.objective.formulation.name(),
             steps.unwrap_or(cfg.sampling.steps_per_stream)
         ));
+        if *given {
+            label.push_str(" futures=ground-truth");
+        }
         let root = format!("run_{i}");
+        let obs = ObservationSpec { given_futures: *given, ..obs.clone() };
         let logged = log_inference(&rec, &root, &model, &tasks, &obs, *steps, *seed, &robot)?;
         rows.push((root.clone(), label, logged.errors, logged.secs));
         roots.push(root);

@@ -250,6 +250,7 @@ fn inspected_frames(val: &[EpisodeEntry], tasks: &[String], max: usize) -> Vec<(
                 x_tau: false,
                 attention: AttentionSteps::Last,
                 urdf: None,
+                given_futures: false,
             };
             (inspect_root(&stem, frame), obs)
         })

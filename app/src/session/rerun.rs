@@ -10,10 +10,11 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use candle_core::Tensor;
 use modar_core::data::episode_batch;
 use modar_core::eval::stream_errors;
-use modar_core::sampling::{SampleOptions, sample};
-use modar_core::{Stream, Wam};
+use modar_core::sampling::{SampleOptions, sample_given};
+use modar_core::{Formulation, Modality, Stream, Wam};
 use modar_views::rerun_log::{AttentionSteps, RerunObserver, blueprint, log_action_chunk, log_robot_chunk};
 use modar_views::robot::RobotModel;
 
@@ -42,6 +43,9 @@ pub struct ObservationSpec {
     pub attention: AttentionSteps,
     /// The robot drawn in 3D (`None`: the bundled bimanual URDF).
     pub urdf: Option<PathBuf>,
+    /// Sample the actions with the episode's ground-truth futures as context instead of
+    /// generated ones (ModAR checkpoints): what the action expert does with correct futures.
+    pub given_futures: bool,
 }
 
 /// One inference: which model, which observation, how many Euler steps, which seed.
@@ -229,8 +233,18 @@ pub fn log_inference(
     let mut observer = RerunObserver::new(rec, root, model, &batch)?;
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
+    let given: BTreeMap<Modality, Tensor> = if obs.given_futures {
+        anyhow::ensure!(
+            cfg.objective.formulation == Formulation::ModAr,
+            "ground-truth futures apply to ModAR checkpoints; this one is {}",
+            cfg.objective.formulation.name()
+        );
+        cfg.modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect()
+    } else {
+        BTreeMap::new()
+    };
     let t = Instant::now();
-    let out = sample(model, &batch.obs, opts, &mut observer)?;
+    let out = sample_given(model, &batch.obs, &given, opts, &mut observer)?;
     let secs = t.elapsed().as_secs_f64();
     anyhow::ensure!(observer.failures() == 0, "{} events could not be logged", observer.failures());
     let pred = out.streams.get(&Stream::Actions).context("no action chunk sampled")?.get(0)?;

@@ -101,6 +101,7 @@ impl RunSettings {
                 x_tau: self.x_tau,
                 attention: self.attention,
                 urdf: None,
+                given_futures: false,
             },
             steps: Some(self.steps),
             seed: self.seed,
