@@ -20,6 +20,7 @@ use safetensors::{Dtype, SafeTensors, View};
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
+use crate::data::episode::CameraInfo;
 use crate::error::{ModarError, Result};
 use crate::model::NormStats;
 use crate::model::Wam;
@@ -56,6 +57,10 @@ pub struct Checkpoint {
     pub stats: Option<NormStats>,
     /// Task names; a task's id is its index.
     pub tasks: Vec<String>,
+    /// The camera every training episode was seen through, when they agree (a closed-loop
+    /// evaluation renders through the same one); `None` for mixed or camera-less data and
+    /// for checkpoints written before it was recorded.
+    pub camera: Option<CameraInfo>,
     pub state: TrainState,
     pub weights: TensorSet,
     /// EMA weights (training checkpoints).
@@ -133,6 +138,9 @@ impl Checkpoint {
         if let Some(s) = &self.stats {
             meta.insert("stats".to_string(), json(s)?);
         }
+        if let Some(c) = &self.camera {
+            meta.insert("camera".to_string(), json(c)?);
+        }
         safetensors::serialize(data.iter().map(|(n, b)| (n.as_str(), b)), Some(meta))
             .map_err(|e| ModarError::Batch(format!("serialising a checkpoint: {e}")))
     }
@@ -168,6 +176,10 @@ impl Checkpoint {
             Some(s) => Some(serde_json::from_str(s).map_err(|e| bad(format!("embedded statistics: {e}")))?),
             None => None,
         };
+        let camera = match meta.get("camera") {
+            Some(s) => Some(serde_json::from_str(s).map_err(|e| bad(format!("embedded camera: {e}")))?),
+            None => None,
+        };
         let mut sets: [TensorSet; 4] = Default::default();
         for (name, view) in st.iter() {
             let Some(k) = PREFIXES.iter().position(|p| name.starts_with(p)) else {
@@ -191,7 +203,7 @@ impl Checkpoint {
             (false, false) => Some((m, v)),
             _ => return Err(bad("has only one of the AdamW moments".into())),
         };
-        Ok(Self { config, stats, tasks, state, weights, ema, adam })
+        Ok(Self { config, stats, tasks, camera, state, weights, ema, adam })
     }
 
     /// The model with the chosen weights, on `device`, with the checkpoint's

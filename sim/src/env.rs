@@ -10,7 +10,7 @@ use mujoco_rs::renderer::MjRenderer;
 use crate::error::{Result, SimError};
 use crate::math::{M3, V3, add, mat_vec, normalize, scale};
 use crate::robot::{ACTION_DIM, RobotDescription};
-use crate::scene::{CONTROL_HZ, HEAD_CAMERA, IMAGE_HEIGHT, IMAGE_WIDTH, TIMESTEP_SECS};
+use crate::scene::{CONTROL_HZ, HEAD_CAMERA, HeadCamera, IMAGE_HEIGHT, IMAGE_WIDTH, TIMESTEP_SECS};
 
 /// A joint-target command: left arm (6), left gripper, right arm (6), right gripper.
 pub type Action = [f64; ACTION_DIM];
@@ -68,7 +68,20 @@ fn scene_err(name: &str, reason: impl std::fmt::Display) -> SimError {
 
 impl SimEnv {
     /// Compiles `xml` (named `name` in errors); `render` opens the offscreen renderer.
+    /// The scene's camera `head` must be [`HEAD_CAMERA`].
     pub fn new(xml: &str, name: &str, robot: RobotDescription, render: bool) -> Result<Self> {
+        Self::with_camera(xml, name, robot, render, &HEAD_CAMERA)
+    }
+
+    /// [`SimEnv::new`] for a scene whose camera `head` is `head` (as
+    /// [`crate::scene::scene_xml_with_camera`] writes it).
+    pub fn with_camera(
+        xml: &str,
+        name: &str,
+        robot: RobotDescription,
+        render: bool,
+        head: &HeadCamera,
+    ) -> Result<Self> {
         let model = Arc::new(MjModel::from_xml_string(xml).map_err(|e| scene_err(name, e))?);
         let data = MjData::new(model.clone());
         let mut qpos_adr = Vec::with_capacity(ACTION_DIM);
@@ -98,7 +111,7 @@ impl SimEnv {
         } else {
             None
         };
-        let camera = HEAD_CAMERA.info(IMAGE_WIDTH, IMAGE_HEIGHT);
+        let camera = head.info(IMAGE_WIDTH, IMAGE_HEIGHT);
         let pixel_rays = pixel_rays(&camera);
         let mut env = Self {
             model,
@@ -192,6 +205,12 @@ impl SimEnv {
         Ok(())
     }
 
+    /// Where the camera is in the world (the translation of its pose).
+    pub fn camera_origin(&self) -> V3 {
+        let w = &self.camera.world_from_camera;
+        [w[3], w[7], w[11]]
+    }
+
     /// Renders the head camera.
     pub fn render(&mut self) -> Result<CameraFrame> {
         let r = self
@@ -208,7 +227,7 @@ impl SimEnv {
     /// Body id seen through every pixel (`[H, W]` row-major; -1 where the ray hits
     /// nothing), by casting MuJoCo rays from the camera centre through pixel centres.
     pub fn segmentation(&mut self) -> Vec<i32> {
-        let origin = HEAD_CAMERA.pos;
+        let origin = self.camera_origin();
         let (geoms, _) = self.data.multi_ray(&origin, &self.pixel_rays, None, true, None, 10.0, None);
         let body = self.model.geom_bodyid();
         geoms.into_iter().map(|g| g.map_or(-1, |g| body[g])).collect()
@@ -217,7 +236,7 @@ impl SimEnv {
     /// The body hit by the ray through pixel (x, y), and the hit point in the world.
     pub fn ray_through_pixel(&mut self, xy_in_image: [f64; 2]) -> Option<(usize, V3)> {
         let dir = pixel_ray(&self.camera, xy_in_image);
-        let origin = HEAD_CAMERA.pos;
+        let origin = self.camera_origin();
         let (geom, dist) = self.data.ray(&origin, &dir, None, true, None, None);
         let g = geom?;
         Some((self.model.geom_bodyid()[g] as usize, add(origin, scale(dir, dist))))

@@ -19,6 +19,9 @@ pub enum SimError {
     /// An unknown task name.
     #[error("unknown task `{name}` (tasks: {known})")]
     UnknownTask { name: String, known: String },
+    /// An unknown camera name.
+    #[error("unknown camera `{name}` (cameras: {known})")]
+    UnknownCamera { name: String, known: String },
     /// A policy returned something the simulator cannot execute.
     #[error("policy: {0}")]
     Policy(String),

@@ -41,6 +41,8 @@ pub struct ModelPolicy {
     execute: usize,
     /// The last predicted chunk, whole.
     last: Vec<Action>,
+    /// The scene camera the checkpoint's training episodes were recorded with.
+    camera: crate::scene::HeadCamera,
 }
 
 impl ModelPolicy {
@@ -57,8 +59,36 @@ impl ModelPolicy {
                 path.display()
             )));
         }
+        // Checkpoints from before cameras were recorded were all trained on `head` episodes.
+        let camera = match &ckpt.camera {
+            None => crate::scene::HEAD_CAMERA,
+            Some(info) => crate::scene::HeadCamera::matching(info).ok_or_else(|| {
+                SimError::Policy(format!(
+                    "{}: trained on episodes from a camera that is none of the simulator's ({}); its \
+                     policy cannot be evaluated here",
+                    path.display(),
+                    crate::scene::CAMERAS.iter().map(|c| c.name).collect::<Vec<_>>().join(", ")
+                ))
+            })?,
+        };
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
-        Ok(Self { dino: None, model, task: id as u32, label, seed: 0, calls: 0, execute: CHUNK, last: Vec::new() })
+        Ok(Self {
+            dino: None,
+            model,
+            task: id as u32,
+            label,
+            seed: 0,
+            calls: 0,
+            execute: CHUNK,
+            last: Vec::new(),
+            camera,
+        })
+    }
+
+    /// The scene camera to evaluate the policy through: the one its training episodes
+    /// were recorded with.
+    pub fn camera(&self) -> crate::scene::HeadCamera {
+        self.camera
     }
 
     /// Whether the model observes DINO features (and so needs [`Self::with_dino`]).

@@ -15,17 +15,50 @@ pub const IMAGE_WIDTH: usize = 224;
 pub const TIMESTEP_SECS: f64 = 0.002;
 pub const CONTROL_HZ: f64 = 10.0;
 
-/// The fixed head camera: above and behind the robot, looking down at the table.
-#[derive(Debug, Clone, Copy)]
+/// A fixed scene camera (MuJoCo camera `head`): where it is, where it looks, its
+/// vertical field of view.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HeadCamera {
+    /// The name `--camera` takes.
+    pub name: &'static str,
     pub pos: V3,
     pub target: V3,
     pub fovy_deg: f64,
 }
 
-pub const HEAD_CAMERA: HeadCamera = HeadCamera { pos: [-0.22, 0.0, 0.78], target: [0.34, 0.0, 0.0], fovy_deg: 55.0 };
+/// Above and behind the robot, looking down at the whole table: arms, bases and objects.
+/// The camera of every episode recorded before camera choices existed.
+pub const HEAD_CAMERA: HeadCamera =
+    HeadCamera { name: "head", pos: [-0.22, 0.0, 0.78], target: [0.34, 0.0, 0.0], fovy_deg: 55.0 };
+
+/// Framing the strip where the objects are placed (x 0.27-0.40 m, y -0.26-0.26 m) from
+/// above and slightly behind, so the objects cover several times more pixels of a
+/// downscaled frame (a 4 cm cube is about 2x2 px of a 56x56 `head` frame).
+pub const WORKSPACE_CAMERA: HeadCamera =
+    HeadCamera { name: "workspace", pos: [-0.02, 0.0, 0.72], target: [0.30, 0.0, 0.04], fovy_deg: 46.0 };
+
+/// Every camera the simulator offers, the default first.
+pub const CAMERAS: [HeadCamera; 2] = [HEAD_CAMERA, WORKSPACE_CAMERA];
 
 impl HeadCamera {
+    /// The camera called `name`.
+    pub fn by_name(name: &str) -> crate::error::Result<Self> {
+        CAMERAS.iter().copied().find(|c| c.name == name).ok_or_else(|| crate::error::SimError::UnknownCamera {
+            name: name.to_string(),
+            known: CAMERAS.iter().map(|c| c.name).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// The camera whose frames `info` describes (an episode's or a checkpoint's record of
+    /// the camera), if it is one of [`CAMERAS`].
+    pub fn matching(info: &CameraInfo) -> Option<Self> {
+        CAMERAS.iter().copied().find(|c| {
+            let mine = c.info(info.width, info.height);
+            mine.world_from_camera.iter().zip(&info.world_from_camera).all(|(a, b)| (a - b).abs() < 1e-6)
+                && (mine.fy - info.fy).abs() < 1e-6 * mine.fy
+        })
+    }
+
     /// (right, up, forward) unit vectors in the world.
     pub fn axes(&self) -> (V3, V3, V3) {
         let forward = normalize(sub(self.target, self.pos));
@@ -58,7 +91,17 @@ impl HeadCamera {
 /// The whole scene for a task whose objects are `objects` (MJCF bodies) and whose extra
 /// assets are `assets`.
 pub fn scene_xml(task: &str, robot: &RobotDescription, objects: &str) -> crate::error::Result<String> {
-    let cam = HEAD_CAMERA;
+    scene_xml_with_camera(task, robot, objects, &HEAD_CAMERA)
+}
+
+/// [`scene_xml`] seen through `cam`.
+pub fn scene_xml_with_camera(
+    task: &str,
+    robot: &RobotDescription,
+    objects: &str,
+    cam: &HeadCamera,
+) -> crate::error::Result<String> {
+    let cam = *cam;
     let (r, u, _) = cam.axes();
     let bodies = robot.mjcf_bodies([0.0, 0.0, 0.0])?;
     let mut x = String::new();

@@ -9,7 +9,7 @@ use crate::env::{Action, SimEnv};
 use crate::error::Result;
 use crate::ik::{Arm, Ik};
 use crate::robot::RobotDescription;
-use crate::scene::scene_xml;
+use crate::scene::{HEAD_CAMERA, HeadCamera, scene_xml_with_camera};
 use crate::tasks::{GRIPPER_OPEN, Plan, Task, home_targets};
 
 /// Arm-joint noise (radians) added to the home pose at every reset.
@@ -29,12 +29,17 @@ pub struct World {
 impl World {
     /// Builds the scene of `task` with the robot of `urdf`; `render` opens the camera.
     pub fn new(task: &str, urdf: &Path, render: bool) -> Result<Self> {
+        Self::with_camera(task, urdf, render, &HEAD_CAMERA)
+    }
+
+    /// [`World::new`] seen through `camera`.
+    pub fn with_camera(task: &str, urdf: &Path, render: bool, camera: &HeadCamera) -> Result<Self> {
         let task = Task::by_name(task)?;
         let robot = RobotDescription::load(urdf)?;
-        let xml = scene_xml(task.name, &robot, &task.objects_xml())?;
+        let xml = scene_xml_with_camera(task.name, &robot, &task.objects_xml(), camera)?;
         let limits = robot.limits();
         let actuated = robot.actuated.clone();
-        let env = SimEnv::new(&xml, task.name, robot, render)?;
+        let env = SimEnv::with_camera(&xml, task.name, robot, render, camera)?;
         let mut ik = Ik::new(env.model.clone(), &actuated, &limits)?;
         // Home: tool-down poses solved from a bent-elbow seed.
         let mut home = [0.0, 0.3, 1.3, 0.0, 1.2, 0.0, GRIPPER_OPEN, 0.0, 0.3, 1.3, 0.0, 1.2, 0.0, GRIPPER_OPEN];

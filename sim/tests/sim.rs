@@ -299,3 +299,52 @@ fn observed_rollouts_are_unchanged_and_a_recorded_one_replays_its_commands() {
     assert!(!solids.iter().any(|s| s.name.contains("hand") || s.name.contains("finger")));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The workspace camera frames the objects: the cube covers several times the pixels it
+/// covers through the head camera (same seed, same scene), and the episode metadata and
+/// `HeadCamera::matching` tell the two cameras apart.
+#[test]
+fn the_workspace_camera_shows_the_object_larger_and_is_recorded() {
+    use modar_sim::scene::{CAMERAS, HEAD_CAMERA, HeadCamera, WORKSPACE_CAMERA};
+    let mut pixels = Vec::new();
+    for cam in [HEAD_CAMERA, WORKSPACE_CAMERA] {
+        let mut world = World::with_camera("lift", &default_urdf(), true, &cam).unwrap();
+        world.reset(3).unwrap();
+        let cube = world.env.body_id("cube").unwrap() as i32;
+        pixels.push(world.env.segmentation().iter().filter(|&&b| b == cube).count());
+        assert_eq!(HeadCamera::matching(&world.env.camera), Some(cam), "{}", cam.name);
+    }
+    assert!(pixels[0] > 0, "the head camera sees the cube");
+    assert!(pixels[1] > 2 * pixels[0], "cube pixels: head {} vs workspace {}", pixels[0], pixels[1]);
+    let mut moved = HEAD_CAMERA.info(224, 168);
+    moved.world_from_camera[3] += 0.01;
+    assert_eq!(HeadCamera::matching(&moved), None);
+    let e = HeadCamera::by_name("wrist").unwrap_err().to_string();
+    assert!(e.contains("wrist") && CAMERAS.iter().all(|c| e.contains(c.name)), "{e}");
+}
+
+/// A checkpoint keeps the camera of its training episodes, and the policy built from it
+/// renders through that camera; one from a camera the simulator does not have is refused.
+#[test]
+fn a_policy_evaluates_through_the_camera_it_was_trained_on() {
+    use modar_sim::model_policy::ModelPolicy;
+    use modar_sim::scene::{HEAD_CAMERA, WORKSPACE_CAMERA};
+    let root = std::path::PathBuf::from(env!("MODAR_ROOT"));
+    let default = root.join("assets/default/tiny-sim.safetensors");
+    let dir = std::env::temp_dir().join(format!("modar-sim-camera-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    assert_eq!(ModelPolicy::load(&default, "lift").unwrap().camera(), HEAD_CAMERA, "checkpoints without a camera");
+    let mut ckpt = modar_core::Checkpoint::load(&default).unwrap();
+    ckpt.camera = Some(WORKSPACE_CAMERA.info(224, 168));
+    let ws = dir.join("ws.safetensors");
+    ckpt.save(&ws).unwrap();
+    assert_eq!(modar_core::Checkpoint::load(&ws).unwrap().camera, ckpt.camera, "the camera survives a save");
+    assert_eq!(ModelPolicy::load(&ws, "lift").unwrap().camera(), WORKSPACE_CAMERA);
+    let mut odd = WORKSPACE_CAMERA.info(224, 168);
+    odd.fy *= 2.0;
+    ckpt.camera = Some(odd);
+    ckpt.save(&ws).unwrap();
+    let e = ModelPolicy::load(&ws, "lift").err().unwrap().to_string();
+    assert!(e.contains("none of the simulator's") && e.contains("workspace"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -9,6 +9,7 @@ use modar_sim::World;
 use modar_sim::record::{RecordOptions, RolloutRecorder, record_episode};
 use modar_sim::robot::default_urdf;
 use modar_sim::rollout::{ExpertPolicy, Policy, RolloutObserver, rollout_observed};
+use modar_sim::scene::HeadCamera;
 use modar_sim::tasks::{TASKS, describe};
 use modar_views::rollout_log::{RolloutLog, rollout_blueprint, rollout_root};
 
@@ -43,6 +44,11 @@ pub enum SimCommand {
         /// Record without actions and proprio (video-only demonstrations).
         #[arg(long)]
         actionless: bool,
+        /// The scene camera: head (the whole table, the default) or workspace (framing the
+        /// objects, several times larger in a downscaled frame). Episodes record it, a
+        /// checkpoint keeps its training episodes', and `sim eval` renders through that one.
+        #[arg(long, default_value = "head")]
+        camera: String,
         /// Track query grids, e.g. 12x16,4x4 (the paper's and the tiny preset's).
         #[arg(long, default_value = DEFAULT_GRIDS)]
         grids: String,
@@ -67,6 +73,9 @@ pub enum SimCommand {
         /// Frames on the sheet.
         #[arg(long, default_value_t = 4)]
         panels: usize,
+        /// The scene camera (head or workspace).
+        #[arg(long, default_value = "head")]
+        camera: String,
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,
@@ -94,6 +103,11 @@ pub enum SimCommand {
         /// First seed (default: held-out seeds from 1,000,000).
         #[arg(long, default_value_t = EVAL_SEED)]
         seed: u64,
+        /// The scene camera for the scripted expert (head or workspace). A checkpoint is
+        /// evaluated through the camera its training episodes were recorded with; naming
+        /// another one is an error.
+        #[arg(long)]
+        camera: Option<String>,
         #[arg(long)]
         urdf: Option<PathBuf>,
         /// Write every rollout as an episode file into this folder (the camera, joints,
@@ -147,7 +161,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::Record { task, episodes, out, seed, actionless, grids, urdf, dino_weights, dino_pca } => {
+        SimCommand::Record { task, episodes, out, seed, actionless, camera, grids, urdf, dino_weights, dino_pca } => {
+            let camera = HeadCamera::by_name(&camera)?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             let opts = RecordOptions { grids: parse_grids(&grids).context("--grids")?, actionless };
             let urdf = urdf.unwrap_or_else(default_urdf);
@@ -157,7 +172,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 .transpose()?;
             let mut dino_secs = 0.0;
             for name in tasks_of(&task)? {
-                let mut world = World::new(name, &urdf, true)?;
+                let mut world = World::with_camera(name, &urdf, true, &camera)?;
                 let pb = bar(episodes as u64);
                 pb.set_message(name);
                 let (mut written, mut tried, mut s) = (0, 0, seed);
@@ -201,9 +216,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::Snapshot { task, seed, panels, out } => {
+        SimCommand::Snapshot { task, seed, panels, camera, out } => {
             let name = modar_sim::tasks::Task::by_name(&task)?.name;
-            let mut world = World::new(name, &default_urdf(), true)?;
+            let mut world = World::with_camera(name, &default_urdf(), true, &HeadCamera::by_name(&camera)?)?;
             let (w, h, rgb, success) = modar_sim::record::contact_sheet(&mut world, seed, panels)?;
             image::save_buffer(&out, &rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
                 .with_context(|| format!("writing {}", out.display()))?;
@@ -221,12 +236,14 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             task,
             episodes,
             seed,
+            camera,
             urdf,
             record,
             dino_weights,
             dino_pca,
             sink,
         } => {
+            let asked = camera.as_deref().map(HeadCamera::by_name).transpose()?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             anyhow::ensure!(
                 (1..=modar_sim::rollout::CHUNK).contains(&replan_every),
@@ -274,11 +291,22 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             for (k, path) in policies.iter().enumerate() {
                 let prefix = prefix(k, path);
                 for &name in &tasks {
-                    let mut world = World::new(name, &urdf, true)?;
+                    let mut view = asked.unwrap_or(modar_sim::scene::HEAD_CAMERA);
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
                             let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
+                            if let Some(a) = asked
+                                && a != p.camera()
+                            {
+                                anyhow::bail!(
+                                    "{} was trained on `{}` camera episodes; --camera {} would show it another scene",
+                                    path.display(),
+                                    p.camera().name,
+                                    a.name
+                                );
+                            }
+                            view = p.camera();
                             if p.observes_dino() {
                                 let d = live_dino.clone().with_context(|| {
                                     format!(
@@ -291,6 +319,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             Box::new(p.replanning_every(replan_every))
                         }
                     };
+                    let mut world = World::with_camera(name, &urdf, true, &view)?;
                     let mut recorder =
                         record.as_ref().map(|d| RolloutRecorder::new(&d.join(&prefix), &grids, replan_every));
                     let mut logger = match (&rec, &robot) {

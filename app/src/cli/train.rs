@@ -16,7 +16,7 @@ use modar_core::checkpoint::{Checkpoint, write_atomic};
 use modar_core::data::{Dataset, EpisodeEntry, Prefetcher, index_dir, task_names};
 use modar_core::device::{DeviceChoice, Precision};
 use modar_core::model::NormStats;
-use modar_core::train::{RunDir, StepReport, Trainer, evaluate, split_validation};
+use modar_core::train::{RunDir, StepReport, Trainer, common_camera, evaluate, split_validation};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream};
 use modar_views::rerun_log::AttentionSteps;
 use modar_views::robot::RobotModel;
@@ -314,7 +314,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         let stats = NormStats::compute(&files)?;
         stats.save(&args.out.join("stats.json"))?;
         write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
-        Trainer::new(&cfg, Some(stats), tasks, &dev)?
+        let mut t = Trainer::new(&cfg, Some(stats), tasks, &dev)?;
+        t.set_camera(common_camera(&train_entries));
+        t
     };
     trainer.set_compute_dtype(args.precision.dtype());
     if args.gpus > 1 {

@@ -25,6 +25,8 @@ pub struct EpisodeEntry {
     pub task: String,
     pub labeled: bool,
     pub frames: usize,
+    /// The camera the episode was recorded with (its metadata's).
+    pub camera: Option<crate::data::episode::CameraInfo>,
 }
 
 /// Bytes of decoded episodes kept in memory (least recently used go first), unless
@@ -123,7 +125,7 @@ fn index_episode(path: &Path) -> Result<EpisodeEntry> {
     // Every per-frame channel has one message per frame; a rollout's sparse
     // `/policy/chunk` has fewer, so the longest channel counts the frames.
     let frames = stats.channel_message_counts.values().copied().max().unwrap_or(0) as usize;
-    Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames })
+    Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames, camera: meta.camera })
 }
 
 /// Indexes every `.mcap` file in `dir` (sorted by name) from the MCAP summaries.

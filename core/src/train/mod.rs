@@ -63,7 +63,15 @@ pub struct Trainer {
     replicas: Vec<Trainer>,
     reduce: Option<Box<dyn parallel::GradReduce>>,
     tasks: Vec<String>,
+    /// The training episodes' camera, written into checkpoints ([`Trainer::set_camera`]).
+    camera: Option<crate::data::episode::CameraInfo>,
     state: TrainState,
+}
+
+/// The camera all of `entries` were recorded with, if they agree.
+pub fn common_camera(entries: &[EpisodeEntry]) -> Option<crate::data::episode::CameraInfo> {
+    let first = entries.first()?.camera.clone()?;
+    entries.iter().all(|e| e.camera.as_ref() == Some(&first)).then_some(first)
 }
 
 /// Learning rate after `samples` training samples: linear warmup, then constant.
@@ -114,7 +122,15 @@ impl Trainer {
         ema.set_stats(ckpt.stats.as_ref())?;
         let mut state = ckpt.state.clone();
         state.seed = seed;
-        Self::assemble(model, ema, Some((adam, path)), ckpt.tasks.clone(), state)
+        let mut t = Self::assemble(model, ema, Some((adam, path)), ckpt.tasks.clone(), state)?;
+        t.camera = ckpt.camera.clone();
+        Ok(t)
+    }
+
+    /// The camera the training episodes were seen through, kept in every checkpoint so a
+    /// closed-loop evaluation can render through the same one.
+    pub fn set_camera(&mut self, camera: Option<crate::data::episode::CameraInfo>) {
+        self.camera = camera;
     }
 
     fn assemble(
@@ -165,6 +181,7 @@ impl Trainer {
             v,
             decay,
             tasks,
+            camera: None,
             state,
             keeps_ema: true,
             replicas: Vec::new(),
@@ -391,6 +408,7 @@ impl Trainer {
             config: self.config().clone(),
             stats: self.model.normalizer().stats().cloned(),
             tasks: self.tasks.clone(),
+            camera: self.camera.clone(),
             state: self.state.clone(),
             weights,
             ema: Some(ema),
@@ -560,12 +578,23 @@ mod tests {
         std::fs::remove_dir_all(&root).unwrap();
     }
 
+    #[test]
+    fn the_common_camera_is_the_one_every_episode_shares() {
+        let cam = |f: f64| Some(crate::data::episode::CameraInfo::centred(56, 56, f));
+        let with = |c: Option<crate::data::episode::CameraInfo>| EpisodeEntry { camera: c, ..entry("lift", 0) };
+        assert_eq!(common_camera(&[with(cam(50.0)), with(cam(50.0))]), cam(50.0));
+        assert_eq!(common_camera(&[with(cam(50.0)), with(cam(60.0))]), None, "mixed cameras");
+        assert_eq!(common_camera(&[with(cam(50.0)), with(None)]), None);
+        assert_eq!(common_camera(&[]), None);
+    }
+
     fn entry(task: &str, i: usize) -> EpisodeEntry {
         EpisodeEntry {
             path: PathBuf::from(format!("{task}-{i:03}.mcap")),
             task: task.into(),
             labeled: true,
             frames: 10,
+            camera: None,
         }
     }
 
