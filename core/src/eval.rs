@@ -203,6 +203,27 @@ impl Sums {
     }
 }
 
+/// Errors unless `model` generates each future modality in a phase of its own (ModAR), the
+/// precondition of giving it ground-truth futures.
+pub fn futures_can_be_given(model: &Wam) -> Result<()> {
+    let f = model.config().objective.formulation;
+    if f != crate::Formulation::ModAr {
+        return Err(ModarError::Given(format!(
+            "the {} formulation does not generate the futures in phases of their own; \
+             ground-truth futures apply to ModAR checkpoints",
+            f.name()
+        )));
+    }
+    Ok(())
+}
+
+/// The batch's ground-truth futures of every modality `model` generates, for
+/// [`crate::sampling::sample_given`] (ModAR models only).
+pub fn ground_truth_futures(model: &Wam, batch: &Batch) -> Result<BTreeMap<Modality, Tensor>> {
+    futures_can_be_given(model)?;
+    Ok(model.config().modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect())
+}
+
 /// Which frames of each episode [`heldout`] samples.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Frames {
@@ -246,12 +267,8 @@ pub fn heldout(
 ) -> Result<HeldoutReport> {
     use crate::sampling::{NoObserver, sample, sample_given};
     let cfg = model.config();
-    if given_futures && cfg.objective.formulation != crate::Formulation::ModAr {
-        return Err(ModarError::Given(format!(
-            "the {} formulation does not generate the futures in phases of their own; \
-             ground-truth futures apply to ModAR checkpoints",
-            cfg.objective.formulation.name()
-        )));
+    if given_futures {
+        futures_can_be_given(model)?;
     }
     let device = model.device();
     let total: usize = episodes.iter().map(|e| frames.pick(e.frames).len()).sum();
@@ -273,8 +290,7 @@ pub fn heldout(
             let labeled = errs.contains_key(&Stream::Actions);
             let (mut given, mut given_joints) = (None, None);
             if given_futures && labeled {
-                let truth: BTreeMap<Modality, Tensor> =
-                    cfg.modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect();
+                let truth = ground_truth_futures(model, &batch)?;
                 let out = sample_given(model, &batch.obs, &truth, o, &mut NoObserver)?;
                 given = stream_errors(&out.streams, &batch)?.get(&Stream::Actions).map(|e| e.value);
                 given_joints = Some(joint_squared_errors(&out.streams[&Stream::Actions], &batch)?);

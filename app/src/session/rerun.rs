@@ -10,11 +10,10 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use candle_core::Tensor;
 use modar_core::data::episode_batch;
-use modar_core::eval::stream_errors;
+use modar_core::eval::{ground_truth_futures, stream_errors};
 use modar_core::sampling::{SampleOptions, sample_given};
-use modar_core::{Formulation, Modality, Stream, Wam};
+use modar_core::{Stream, Wam};
 use modar_views::rerun_log::{AttentionSteps, RerunObserver, blueprint, log_action_chunk, log_robot_chunk};
 use modar_views::robot::RobotModel;
 
@@ -233,16 +232,7 @@ pub fn log_inference(
     let mut observer = RerunObserver::new(rec, root, model, &batch)?;
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
-    let given: BTreeMap<Modality, Tensor> = if obs.given_futures {
-        anyhow::ensure!(
-            cfg.objective.formulation == Formulation::ModAr,
-            "ground-truth futures apply to ModAR checkpoints; this one is {}",
-            cfg.objective.formulation.name()
-        );
-        cfg.modalities().iter().filter_map(|m| Some((*m, batch.targets.get(m)?.clone()))).collect()
-    } else {
-        BTreeMap::new()
-    };
+    let given = if obs.given_futures { ground_truth_futures(model, &batch)? } else { BTreeMap::new() };
     let t = Instant::now();
     let out = sample_given(model, &batch.obs, &given, opts, &mut observer)?;
     let secs = t.elapsed().as_secs_f64();
