@@ -35,7 +35,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let batch = synthetic::batch(&cfg, 1, 1, &dev)?;
     let obs = batch.obs.clone();
     println!(
-        "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, on {} in {}, {} threads, mkl {}",
+        "{} preset, {} formulation, streams {}, {} steps per stream, batch 1, on {} in {}, {} threads, mkl {}, fused kernels {}",
         cfg.preset,
         cfg.objective.formulation.name(),
         cfg.streams().iter().map(|s| s.name()).collect::<Vec<_>>().join(","),
@@ -44,6 +44,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         args.model.precision,
         candle_core::utils::get_num_threads(),
         if candle_core::utils::has_mkl() { "on" } else { "off" },
+        modar_core::nn::simd::level(),
     );
     let settings: &[bool] = if args.cached_only { &[true] } else { &[true, false] };
     let mut runs: Vec<(&str, bool)> =

@@ -13,6 +13,7 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::nn::cpu::{F32s, f32_slice};
+use crate::nn::simd::{lane_dot, lane_sum, lane_sum_map, wide};
 
 /// Variance epsilon of the layer norm.
 pub const LN_EPS: f32 = 1e-6;
@@ -73,12 +74,43 @@ impl Dims {
     }
 }
 
-/// Mean and 1 / sqrt(var + eps) of one row (two passes: exact enough at any offset).
+/// Mean and 1 / sqrt(var + eps) of one row (two passes: exact enough at any offset), the
+/// sums over vector lanes.
+#[inline(always)]
 fn moments(row: &[f32]) -> (f32, f32) {
     let d = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / d;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    let mean = lane_sum(row) / d;
+    let var = lane_sum_map(row, |v| (v - mean) * (v - mean)) / d;
     (mean, 1.0 / (var + LN_EPS).sqrt())
+}
+
+/// One row of the forward: `o = (x - mean) * inv * (1 + scale) + shift`.
+#[inline(always)]
+fn ln_modulate_row(x: &[f32], shift: &[f32], scale: &[f32], o: &mut [f32]) {
+    let (mean, inv) = moments(x);
+    for (o, ((x, sh), sc)) in o.iter_mut().zip(x.iter().zip(shift).zip(scale)) {
+        *o = (x - mean) * inv * (1.0 + sc) + sh;
+    }
+}
+
+/// One row of the backward. With n = (x - mean) * inv and dn = g (1 + scale):
+/// dx = inv (dn - mean(dn) - n mean(dn n)), dscale = g n (dshift = g is the caller's).
+#[inline(always)]
+fn ln_modulate_row_grad(x: &[f32], g: &[f32], scale: &[f32], dx: &mut [f32], dscale: &mut [f32]) {
+    let d = x.len() as f32;
+    let (mean, inv) = moments(x);
+    // dx holds dn and dscale holds n until the last pass.
+    for (((dn, n), (x, g)), sc) in dx.iter_mut().zip(dscale.iter_mut()).zip(x.iter().zip(g)).zip(scale) {
+        *n = (x - mean) * inv;
+        *dn = g * (1.0 + sc);
+    }
+    let mean_dn = lane_sum(dx) / d;
+    let mean_dn_n = lane_dot(dx, dscale) / d;
+    for ((dx, n), g) in dx.iter_mut().zip(dscale.iter_mut()).zip(g) {
+        let dn = *dx;
+        *dx = inv * (dn - mean_dn - *n * mean_dn_n);
+        *n *= g;
+    }
 }
 
 /// Sums `[B, N, D]` over N when the modulation was per sample.
@@ -109,12 +141,11 @@ impl CustomOp3 for LnModulate {
         let d = dims.d;
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(d).zip(x.par_chunks(d)).enumerate().for_each(|(r, (o, xr))| {
-            let (mean, inv) = moments(xr);
             let m = dims.m_row(r);
-            let (sh, sc) = (&shift[m..m + d], &scale[m..m + d]);
-            for i in 0..d {
-                o[i] = (xr[i] - mean) * inv * (1.0 + sc[i]) + sh[i];
-            }
+            wide(
+                #[inline(always)]
+                || ln_modulate_row(xr, &shift[m..m + d], &scale[m..m + d], o),
+            )
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -138,25 +169,12 @@ impl CustomOp3 for LnModulate {
         let mut dx = vec![0f32; xv.len()];
         let mut dscale = vec![0f32; xv.len()];
         dx.par_chunks_mut(d).zip(dscale.par_chunks_mut(d)).enumerate().for_each(|(r, (dxr, dsr))| {
-            let xr = &xv[r * d..(r + 1) * d];
-            let gr = &g[r * d..(r + 1) * d];
+            let rows = (&xv[r * d..(r + 1) * d], &g[r * d..(r + 1) * d]);
             let m = dims.m_row(r);
-            let scr = &sc[m..m + d];
-            let (mean, inv) = moments(xr);
-            let (mut sum_dn, mut sum_dn_n) = (0f32, 0f32);
-            for i in 0..d {
-                let n = (xr[i] - mean) * inv;
-                let dn = gr[i] * (1.0 + scr[i]);
-                sum_dn += dn;
-                sum_dn_n += dn * n;
-                dsr[i] = gr[i] * n;
-            }
-            let (mean_dn, mean_dn_n) = (sum_dn / d as f32, sum_dn_n / d as f32);
-            for i in 0..d {
-                let n = (xr[i] - mean) * inv;
-                let dn = gr[i] * (1.0 + scr[i]);
-                dxr[i] = inv * (dn - mean_dn - n * mean_dn_n);
-            }
+            wide(
+                #[inline(always)]
+                || ln_modulate_row_grad(rows.0, rows.1, &sc[m..m + d], dxr, dsr),
+            )
         });
         let dev = x.device();
         let dx = Tensor::from_vec(dx, x.shape(), dev)?;
@@ -195,9 +213,14 @@ impl CustomOp3 for GatedResidual {
             let (xr, yr) = (&x[r * d..(r + 1) * d], &y[r * d..(r + 1) * d]);
             let m = dims.m_row(r);
             let gr = &gate[m..m + d];
-            for i in 0..d {
-                o[i] = xr[i] + gr[i] * yr[i];
-            }
+            wide(
+                #[inline(always)]
+                || {
+                    for (o, ((x, y), g)) in o.iter_mut().zip(xr.iter().zip(yr).zip(gr)) {
+                        *o = x + g * y;
+                    }
+                },
+            )
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -220,11 +243,18 @@ impl CustomOp3 for GatedResidual {
         let mut dgate = vec![0f32; yv.len()];
         dy.par_chunks_mut(d).zip(dgate.par_chunks_mut(d)).enumerate().for_each(|(r, (dyr, dgr))| {
             let m = dims.m_row(r);
-            for i in 0..d {
-                let gi = g[r * d + i];
-                dyr[i] = gi * gv[m + i];
-                dgr[i] = gi * yv[r * d + i];
-            }
+            let (gr, yr, gate) = (&g[r * d..(r + 1) * d], &yv[r * d..(r + 1) * d], &gv[m..m + d]);
+            wide(
+                #[inline(always)]
+                || {
+                    for (((dy, dg), (g, y)), gate) in
+                        dyr.iter_mut().zip(dgr.iter_mut()).zip(gr.iter().zip(yr)).zip(gate)
+                    {
+                        *dy = g * gate;
+                        *dg = g * y;
+                    }
+                },
+            )
         });
         let dev = y.device();
         let dy = Tensor::from_vec(dy, y.shape(), dev)?;

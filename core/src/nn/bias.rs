@@ -45,11 +45,16 @@ impl CustomOp2 for AddBias {
         }
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(out_dim * ROWS_PER_TASK).zip(x.par_chunks(out_dim * ROWS_PER_TASK)).for_each(|(o, xs)| {
-            for (orow, xrow) in o.chunks_exact_mut(out_dim).zip(xs.chunks_exact(out_dim)) {
-                for ((o, x), b) in orow.iter_mut().zip(xrow).zip(bias) {
-                    *o = x + b;
-                }
-            }
+            crate::nn::simd::wide(
+                #[inline(always)]
+                || {
+                    for (orow, xrow) in o.chunks_exact_mut(out_dim).zip(xs.chunks_exact(out_dim)) {
+                        for ((o, x), b) in orow.iter_mut().zip(xrow).zip(bias) {
+                            *o = x + b;
+                        }
+                    }
+                },
+            )
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }

@@ -22,11 +22,13 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 }
 
 // 0.5 (1 + tanh(z)) = sigmoid(2 z): one exp per element instead of a tanh (and expm1).
+#[inline(always)]
 fn gelu_scalar(x: f32) -> f32 {
     let z2 = 2.0 * SQRT_2_OVER_PI * (x + COEFF * x * x * x);
     x / (1.0 + crate::nn::fastmath::exp(-z2))
 }
 
+#[inline(always)]
 fn gelu_derivative(x: f32) -> f32 {
     let x2 = x * x;
     let s = 1.0 / (1.0 + crate::nn::fastmath::exp(-2.0 * SQRT_2_OVER_PI * x * (1.0 + COEFF * x2)));
@@ -36,13 +38,23 @@ fn gelu_derivative(x: f32) -> f32 {
 /// Elements per parallel chunk: large enough to amortise a task, small enough to balance.
 const PAR_CHUNK: usize = 1 << 14;
 
-fn par_map(x: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
+/// `f(x[i], y[i])` for every element (`y` None: `f(x[i], 0)`), in parallel chunks
+/// compiled for the widest vectors (`f` must be `#[inline(always)]`).
+#[inline(always)]
+fn par_map(x: &[f32], y: Option<&[f32]>, f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     use rayon::prelude::*;
     let mut out = vec![0f32; x.len()];
     out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).enumerate().for_each(|(c, (o, xs))| {
-        for (i, (o, &v)) in o.iter_mut().zip(xs).enumerate() {
-            *o = f(c * PAR_CHUNK + i, v);
-        }
+        crate::nn::simd::wide(
+            #[inline(always)]
+            || match y {
+                Some(y) => {
+                    let ys = &y[c * PAR_CHUNK..c * PAR_CHUNK + xs.len()];
+                    o.iter_mut().zip(xs.iter().zip(ys)).for_each(|(o, (&x, &y))| *o = f(x, y))
+                }
+                None => o.iter_mut().zip(xs).for_each(|(o, &x)| *o = f(x, 0.0)),
+            },
+        )
     });
     out
 }
@@ -56,7 +68,15 @@ impl CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice("gelu", s, l)?;
-        Ok((CpuStorage::F32(par_map(x, |_, v| gelu_scalar(v))), l.shape().clone()))
+        Ok((
+            CpuStorage::F32(par_map(
+                x,
+                None,
+                #[inline(always)]
+                |v, _| gelu_scalar(v),
+            )),
+            l.shape().clone(),
+        ))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
@@ -83,7 +103,12 @@ impl CustomOp2 for GeluGrad {
         if x.len() != g.len() {
             candle_core::bail!("gelu backward: {} values vs {} gradients", x.len(), g.len());
         }
-        let out = par_map(x, |i, x| g[i] * gelu_derivative(x));
+        let out = par_map(
+            x,
+            Some(g),
+            #[inline(always)]
+            |x, g| g * gelu_derivative(x),
+        );
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }

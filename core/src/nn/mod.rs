@@ -12,4 +12,5 @@ pub mod gelu;
 pub mod layers;
 pub mod params;
 pub mod rope;
+pub mod simd;
 mod softmax;

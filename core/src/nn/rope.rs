@@ -95,11 +95,16 @@ impl CustomOp1 for Rotate {
         out.par_chunks_mut(2 * half).zip(x.par_chunks(2 * half)).enumerate().for_each(|(r, (o, xr))| {
             let t = (r % n) * half;
             let (cos, sin) = (&cos[t..t + half], &sin[t..t + half]);
-            for i in 0..half {
-                let (x0, x1, c, s) = (xr[2 * i], xr[2 * i + 1], cos[i], sign * sin[i]);
-                o[2 * i] = x0 * c - x1 * s;
-                o[2 * i + 1] = x0 * s + x1 * c;
-            }
+            crate::nn::simd::wide(
+                #[inline(always)]
+                || {
+                    for (((o, x), c), s) in o.chunks_exact_mut(2).zip(xr.chunks_exact(2)).zip(cos).zip(sin) {
+                        let s = sign * s;
+                        o[0] = x[0] * c - x[1] * s;
+                        o[1] = x[0] * s + x[1] * c;
+                    }
+                },
+            )
         });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }

@@ -11,10 +11,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::nn::cpu::f32_slice;
+use crate::nn::simd::{lane_max, lane_sum, wide};
 
-/// Lanes of the max and sum reductions: independent accumulators LLVM keeps in vector
-/// registers (a plain f32 fold is sequential without fast-math).
-const LANES: usize = 16;
 /// Logits this far below the row's maximum get probability exactly 0 (as candle's softmax
 /// gives masked entries). Without it a masked logit's e^-87 divided by the row sum is a
 /// denormal, and the GEMMs that read the probabilities slow down many times over on
@@ -38,30 +36,8 @@ struct MaskedSoftmax {
     scale: f32,
 }
 
-fn lane_max(x: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; LANES];
-    let mut chunks = x.chunks_exact(LANES);
-    for c in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a = if v > *a { v } else { *a };
-        }
-    }
-    let tail = chunks.remainder().iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
-    acc.iter().fold(tail, |a, &v| a.max(v))
-}
-
-fn lane_sum(x: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut chunks = x.chunks_exact(LANES);
-    for c in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v;
-        }
-    }
-    chunks.remainder().iter().sum::<f32>() + acc.iter().sum::<f32>()
-}
-
 /// One row: `out = softmax(s * scale + mask)`, `out` used as the scratch for the logits.
+#[inline(always)]
 fn row(s: &[f32], mask: Option<&[f32]>, scale: f32, out: &mut [f32]) {
     match mask {
         Some(m) => out.iter_mut().zip(s.iter().zip(m)).for_each(|(o, (&x, &m))| *o = x * scale + m),
@@ -95,10 +71,15 @@ impl MaskedSoftmax {
         let rows_per_task = (PAR_ELEMS / nk).max(1);
         out.par_chunks_mut(rows_per_task * nk).zip(s.par_chunks(rows_per_task * nk)).enumerate().for_each(
             |(t, (o, x))| {
-                for (r, (o, x)) in o.chunks_mut(nk).zip(x.chunks(nk)).enumerate() {
-                    let q = (t * rows_per_task + r) % nq;
-                    row(x, mask.map(|(m, _)| &m[q * nk..(q + 1) * nk]), self.scale, o);
-                }
+                wide(
+                    #[inline(always)]
+                    || {
+                        for (r, (o, x)) in o.chunks_mut(nk).zip(x.chunks(nk)).enumerate() {
+                            let q = (t * rows_per_task + r) % nq;
+                            row(x, mask.map(|(m, _)| &m[q * nk..(q + 1) * nk]), self.scale, o);
+                        }
+                    },
+                )
             },
         );
         Ok(CpuStorage::F32(out))
