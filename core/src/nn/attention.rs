@@ -151,7 +151,7 @@ impl CustomOp3 for Attention {
         out: &Tensor,
         grad_out: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let shape = q.dims().to_vec();
+        let (q_shape, k_shape) = (q.dims().to_vec(), k.dims().to_vec());
         let (q, k, v) = (flat3(&q.detach())?, flat3(&k.detach())?, flat3(&v.detach())?);
         let (o, go) = (flat3(&out.detach())?, flat3(&grad_out.detach().contiguous()?)?);
         let (bh, n, _) = q.dims3()?;
@@ -169,8 +169,9 @@ impl CustomOp3 for Attention {
             dq.push(ds.matmul(&kc)?);
             dk.push(ds.t()?.matmul(&qc)?);
         }
-        let join = |parts: Vec<Tensor>| Tensor::cat(&parts, 0)?.reshape(shape.clone());
-        Ok((Some(join(dq)?), Some(join(dk)?), Some(join(dv)?)))
+        // dq has q's shape; dk and dv have the keys' (more keys than queries under a prefix).
+        let join = |parts: Vec<Tensor>, shape: &[usize]| Tensor::cat(&parts, 0)?.reshape(shape);
+        Ok((Some(join(dq, &q_shape)?), Some(join(dk, &k_shape)?), Some(join(dv, &k_shape)?)))
     }
 }
 
@@ -227,6 +228,21 @@ mod tests {
         let mk = || Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap()).unwrap();
         let mask: Vec<f32> = (0..n * n).map(|i| if (i % n) > (i / n) + 2 { -1e9 } else { 0.0 }).collect();
         (mk(), mk(), mk(), Tensor::from_vec(mask, (n, n), &dev).unwrap())
+    }
+
+    #[test]
+    fn more_keys_than_queries_give_gradients_of_the_keys_shape() {
+        let dev = Device::Cpu;
+        let mk = |n| Var::from_tensor(&Tensor::randn(0f32, 1.0, (1, 2, n, 8), &dev).unwrap()).unwrap();
+        let (q, k, v) = (mk(5), mk(9), mk(9));
+        let w = Tensor::randn(0f32, 1.0, (1, 2, 5, 8), &dev).unwrap();
+        let g1 = (attention(&q, &k, &v, None).unwrap() * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (reference(&q, &k, &v, None) * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, x) in [("q", &q), ("k", &k), ("v", &v)] {
+            let (a, b) = (g1.get(x).unwrap(), g2.get(x).unwrap());
+            assert_eq!(a.dims(), x.dims(), "d{name}");
+            assert!(max_diff(a, b) < 1e-4, "d{name} differs by {}", max_diff(a, b));
+        }
     }
 
     #[test]

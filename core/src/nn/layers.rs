@@ -159,15 +159,20 @@ impl Block {
         let q = rope.apply(&qkv.get(0)?.contiguous()?)?;
         let k = rope.apply(&qkv.get(1)?.contiguous()?)?;
         let v = qkv.get(2)?.contiguous()?;
-        let (k_all, v_all) = match prefix {
-            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
-            None => (k.clone(), v.clone()),
-        };
         if let Some(w) = weights {
+            let k_all = match prefix {
+                Some((pk, _)) => Tensor::cat(&[pk, &k], 2)?,
+                None => k.clone(),
+            };
             let p = crate::nn::attention::probabilities(&q, &k_all, mask)?;
             w.push(p.to_dtype(candle_core::DType::F32)?.mean(1)?);
         }
-        let a = crate::nn::attention::attention(&q, &k_all, &v_all, mask)?;
+        // The cached prefix is read in place (no concatenation) by the tiled inference
+        // kernel; with gradients this is the differentiable attention op.
+        let a = match prefix {
+            Some(prefix) => crate::nn::tiled::attention_over_parts(&q, &[prefix, (&k, &v)], mask)?,
+            None => crate::nn::tiled::attention_over_parts(&q, &[(&k, &v)], mask)?,
+        };
         Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))
     }
 }

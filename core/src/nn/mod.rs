@@ -14,3 +14,4 @@ pub mod params;
 pub mod rope;
 pub mod simd;
 mod softmax;
+pub mod tiled;

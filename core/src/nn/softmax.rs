@@ -43,6 +43,22 @@ fn row(s: &[f32], mask: Option<&[f32]>, scale: f32, out: &mut [f32]) {
         Some(m) => out.iter_mut().zip(s.iter().zip(m)).for_each(|(o, (&x, &m))| *o = x * scale + m),
         None => out.iter_mut().zip(s).for_each(|(o, &x)| *o = x * scale),
     }
+    normalise(out);
+}
+
+/// One row in place: `s = softmax(s * scale + mask)`.
+#[inline(always)]
+pub(crate) fn row_in_place(s: &mut [f32], mask: Option<&[f32]>, scale: f32) {
+    match mask {
+        Some(m) => s.iter_mut().zip(m).for_each(|(x, &m)| *x = *x * scale + m),
+        None => s.iter_mut().for_each(|x| *x *= scale),
+    }
+    normalise(s);
+}
+
+/// Logits to probabilities in place: exp(x - max), cut off below [`CUTOFF`], over the sum.
+#[inline(always)]
+fn normalise(out: &mut [f32]) {
     let max = lane_max(out);
     out.iter_mut().for_each(|o| {
         let d = *o - max;

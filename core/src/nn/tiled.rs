@@ -1,0 +1,266 @@
+//! Inference attention as one CPU pass per (sample, head, query tile), over keys and values
+//! held in parts: the KV cache's prefix and the new tokens, read where they lie.
+//!
+//! Sampling with the cache attends each phase's tokens to everything before them. Built
+//! from tensor ops that meant, per block and Euler step: concatenating the whole cached
+//! prefix with the new keys and values (a copy of the cache), a `[heads, queries, keys]`
+//! score tensor, a second one of probabilities, and two batched matmuls over them. Here a
+//! task takes `TILE` query rows of one head: their scores against every part land in one
+//! `[TILE, keys]` scratch row block (L2-sized, reused), the masked softmax runs on it in
+//! place, and the output rows accumulate `P_part V_part` part by part. Nothing of size
+//! `[heads, queries, keys]` and no copy of the cache is made.
+//!
+//! Forward only (sampling records no graph); training keeps `nn::attention`, whose
+//! backward recomputes probabilities. The GEMMs are the `gemm` crate's (candle's CPU matmul
+//! backend), called on slices with explicit strides.
+
+use candle_core::{D, Tensor};
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::nn::softmax::row_in_place;
+
+/// Query rows per task: the scratch `[TILE, keys]` block stays in L2 for the paper's
+/// 4,000-key phases (512 KB), and a phase's heads x tiles give both cores work.
+const TILE: usize = 32;
+
+/// softmax(q k^T / sqrt(d) + mask) v for q `[B, heads, Nq, d]` over keys/values given as
+/// parts `[B, heads, N_i, d]` in order (the concatenation along dim 2 is the key axis);
+/// `mask` additive `[Nq, sum N_i]`. f32 CPU tensors that need no gradient take the tiled
+/// kernel; anything else concatenates and runs `nn::attention::attention`.
+pub fn attention_over_parts(q: &Tensor, parts: &[(&Tensor, &Tensor)], mask: Option<&Tensor>) -> Result<Tensor> {
+    let tracked = q.track_op() || parts.iter().any(|(k, v)| k.track_op() || v.track_op());
+    if !crate::nn::composed::fused(q) || tracked || parts.is_empty() {
+        let (k, v) = concat(parts)?;
+        return crate::nn::attention::attention(q, &k, &v, mask);
+    }
+    let (b, h, nq, d) = q.dims4()?;
+    let mut keys = 0;
+    for (k, v) in parts {
+        let (kb, kh, n, kd) = k.dims4()?;
+        if (kb, kh, kd) != (b, h, d) || v.dims4()? != (kb, kh, n, kd) {
+            return Err(crate::error::ModarError::Batch(format!(
+                "attention: q is {:?}, a key/value part is {:?}/{:?}",
+                q.dims(),
+                k.dims(),
+                v.dims()
+            )));
+        }
+        keys += n;
+    }
+    if let Some(m) = mask
+        && m.dims() != [nq, keys]
+    {
+        return Err(crate::error::ModarError::Batch(format!(
+            "attention: mask {:?} does not match {nq} queries x {keys} keys",
+            m.dims()
+        )));
+    }
+    let q = q.contiguous()?;
+    let parts: Vec<(Tensor, Tensor)> =
+        parts.iter().map(|(k, v)| Ok((k.contiguous()?, v.contiguous()?))).collect::<candle_core::Result<_>>()?;
+    let mask = mask.map(|m| m.to_dtype(candle_core::DType::F32)?.contiguous()).transpose()?;
+    let out = {
+        let qv = crate::nn::cpu::F32s::of("attention", &q)?;
+        let kv: Vec<_> = parts
+            .iter()
+            .map(|(k, v)| Ok((crate::nn::cpu::F32s::of("attention", k)?, crate::nn::cpu::F32s::of("attention", v)?)))
+            .collect::<candle_core::Result<_>>()?;
+        let mv = mask.as_ref().map(|m| crate::nn::cpu::F32s::of("attention", m)).transpose()?;
+        let slices: Vec<(&[f32], &[f32], usize)> = kv
+            .iter()
+            .zip(&parts)
+            .map(|((k, v), (kt, _))| Ok((k.slice()?, v.slice()?, kt.dim(2)?)))
+            .collect::<candle_core::Result<_>>()?;
+        let mask = mv.as_ref().map(|m| m.slice()).transpose()?;
+        run(qv.slice()?, &slices, mask, Shape { bh: b * h, nq, keys, d })
+    };
+    Ok(Tensor::from_vec(out, (b, h, nq, d), q.device())?)
+}
+
+fn concat(parts: &[(&Tensor, &Tensor)]) -> Result<(Tensor, Tensor)> {
+    let ks: Vec<&Tensor> = parts.iter().map(|p| p.0).collect();
+    let vs: Vec<&Tensor> = parts.iter().map(|p| p.1).collect();
+    Ok((Tensor::cat(&ks, D::Minus2)?, Tensor::cat(&vs, D::Minus2)?))
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Shape {
+    bh: usize,
+    nq: usize,
+    keys: usize,
+    d: usize,
+}
+
+/// The kernel over flat slices: q `[bh, nq, d]`, parts (k, v `[bh, n, d]`, n), mask
+/// `[nq, keys]`; returns `[bh, nq, d]`.
+fn run(q: &[f32], parts: &[(&[f32], &[f32], usize)], mask: Option<&[f32]>, s: Shape) -> Vec<f32> {
+    let Shape { bh, nq, keys, d } = s;
+    let scale = 1.0 / (d as f32).sqrt();
+    let mut out = vec![0f32; bh * nq * d];
+    if nq == 0 || d == 0 {
+        return out;
+    }
+    // Tasks: (head row, first query) with their disjoint output rows.
+    let mut tasks: Vec<(usize, usize, &mut [f32])> = Vec::with_capacity(bh * nq.div_ceil(TILE));
+    for (i, head) in out.chunks_mut(nq * d).enumerate() {
+        for (t, rows) in head.chunks_mut(TILE * d).enumerate() {
+            tasks.push((i, t * TILE, rows));
+        }
+    }
+    tasks.into_par_iter().for_each_init(Vec::new, |scratch: &mut Vec<f32>, (i, r0, o)| {
+        let rows = o.len() / d;
+        scratch.resize(rows * keys, 0.0);
+        let sc = &mut scratch[..rows * keys];
+        let qt = &q[(i * nq + r0) * d..(i * nq + r0 + rows) * d];
+        // Scores against every part, side by side in the scratch block.
+        let mut col = 0;
+        for &(k, _, n) in parts {
+            if n > 0 {
+                let kh = &k[i * n * d..(i + 1) * n * d];
+                // K^T: element (dim c, key j) is kh[j * d + c].
+                gemm_into(rows, n, d, &mut sc[col..], keys, qt, d, kh, 1, d, false);
+            }
+            col += n;
+        }
+        crate::nn::simd::wide(
+            #[inline(always)]
+            || {
+                for (r, srow) in sc.chunks_exact_mut(keys).enumerate() {
+                    row_in_place(srow, mask.map(|m| &m[(r0 + r) * keys..(r0 + r + 1) * keys]), scale);
+                }
+            },
+        );
+        // Output rows: sum over parts of P_part V_part.
+        let (mut col, mut written) = (0, false);
+        for &(_, v, n) in parts {
+            if n > 0 {
+                let vh = &v[i * n * d..(i + 1) * n * d];
+                gemm_into(rows, d, n, o, d, &sc[col..], keys, vh, d, 1, written);
+                written = true;
+            }
+            col += n;
+        }
+    });
+    out
+}
+
+/// `dst[r * dst_rs + c] (+)= sum_j lhs[r * lhs_rs + j] * rhs[j * rhs_rs + c * rhs_cs]` for
+/// r < m, c < n, j < k (unit column stride for dst and lhs), single-threaded (the caller
+/// parallelises over tasks). `accumulate` adds to dst instead of overwriting it.
+#[allow(clippy::too_many_arguments)]
+fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    rhs_cs: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // Every index the GEMM touches is inside its slice; this is what makes the call sound.
+    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm_into: dst too short");
+    assert!(k == 0 || (m - 1) * lhs_rs + k <= lhs.len(), "gemm_into: lhs too short");
+    assert!(k == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(), "gemm_into: rhs too short");
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                dst[r * dst_rs..r * dst_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    #[allow(unsafe_code)]
+    // SAFETY: the asserts above bound every element the GEMM reads (lhs, rhs) and writes
+    // (dst) by the slices' lengths; dst is borrowed mutably, so nothing else aliases it.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            1,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    fn randn(shape: (usize, usize, usize, usize)) -> Tensor {
+        Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
+    }
+
+    /// A block-causal-like mask: query r sees keys up to `prefix + r + 2`.
+    fn mask(nq: usize, keys: usize) -> Tensor {
+        let prefix = keys - nq;
+        let m: Vec<f32> = (0..nq * keys).map(|i| if i % keys > prefix + i / keys + 2 { -1e9 } else { 0.0 }).collect();
+        Tensor::from_vec(m, (nq, keys), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn parts_match_the_concatenated_attention_on_odd_shapes() {
+        // Queries below, at and above a tile; parts of odd lengths, an empty one; one part.
+        for (b, h, nq, lens, d) in [
+            (1, 1, 1, vec![1], 4),
+            (2, 3, 7, vec![5, 7], 8),
+            (1, 2, 33, vec![0, 40, 33], 16),
+            (1, 6, 70, vec![300, 70], 64),
+        ] {
+            let q = randn((b, h, nq, d));
+            let parts: Vec<(Tensor, Tensor)> =
+                lens.iter().map(|&n| (randn((b, h, n, d)), randn((b, h, n, d)))).collect();
+            let refs: Vec<(&Tensor, &Tensor)> = parts.iter().map(|(k, v)| (k, v)).collect();
+            let keys: usize = lens.iter().sum();
+            let (k, v) = concat(&refs).unwrap();
+            let m = mask(nq, keys);
+            for mk in [None, Some(&m)] {
+                let ours = attention_over_parts(&q, &refs, mk).unwrap();
+                let theirs = crate::nn::attention::attention(&q, &k, &v, mk).unwrap();
+                let diff = max_diff(&ours, &theirs);
+                assert!(diff < 1e-5, "{b}x{h}x{nq} over {lens:?}, mask {}: {diff}", mk.is_some());
+            }
+        }
+    }
+
+    #[test]
+    fn tracked_inputs_take_the_differentiable_op_and_bad_shapes_are_errors() {
+        let q = Var::from_tensor(&randn((1, 2, 5, 8))).unwrap();
+        let (k1, v1, k2, v2) = (randn((1, 2, 3, 8)), randn((1, 2, 3, 8)), randn((1, 2, 5, 8)), randn((1, 2, 5, 8)));
+        let out = attention_over_parts(&q, &[(&k1, &v1), (&k2, &v2)], None).unwrap();
+        let grads = out.sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(&q).is_some(), "the gradient reaches q");
+        let wrong = randn((1, 2, 4, 7));
+        assert!(attention_over_parts(q.as_tensor(), &[(&wrong, &wrong)], None).is_err());
+        let bad_mask = Tensor::zeros((5, 9), candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(attention_over_parts(q.as_tensor(), &[(&k1, &v1), (&k2, &v2)], Some(&bad_mask)).is_err());
+    }
+}
