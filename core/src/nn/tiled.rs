@@ -5,8 +5,8 @@
 //! from tensor ops that meant, per block and Euler step: concatenating the whole cached
 //! prefix with the new keys and values (a copy of the cache), a `[heads, queries, keys]`
 //! score tensor, a second one of probabilities, and two batched matmuls over them. Here a
-//! task takes `TILE` query rows of one head: their scores against every part land in one
-//! `[TILE, keys]` scratch row block (L2-sized, reused), the masked softmax runs on it in
+//! task takes `TILE` (128) query rows of one head: their scores against every part land in one
+//! `[TILE, keys]` scratch block (reused across tasks), the masked softmax runs on it in
 //! place, and the output rows accumulate `P_part V_part` part by part. Nothing of size
 //! `[heads, queries, keys]` and no copy of the cache is made.
 //!
@@ -20,9 +20,11 @@ use rayon::prelude::*;
 use crate::error::Result;
 use crate::nn::softmax::row_in_place;
 
-/// Query rows per task: the scratch `[TILE, keys]` block stays in L2 for the paper's
-/// 4,000-key phases (512 KB), and a phase's heads x tiles give both cores work.
-const TILE: usize = 32;
+/// Query rows per task. Each task packs its keys and values for the GEMMs again, so fewer,
+/// larger tiles pack less: measured on the paper inference, 32 rows were 4-7 % slower than
+/// 64, 128 or 256 (all within 1 % of each other); 128 keeps the `[TILE, keys]` scratch at
+/// 2 MB for the paper's 4,000-key phases and still gives every core tasks.
+const TILE: usize = 128;
 
 /// softmax(q k^T / sqrt(d) + mask) v for q `[B, heads, Nq, d]` over keys/values given as
 /// parts `[B, heads, N_i, d]` in order (the concatenation along dim 2 is the key axis);
@@ -228,12 +230,14 @@ mod tests {
 
     #[test]
     fn parts_match_the_concatenated_attention_on_odd_shapes() {
-        // Queries below, at and above a tile; parts of odd lengths, an empty one; one part.
+        // Queries in one partial tile, exactly one, and over several (TILE is 128); parts of
+        // odd lengths, an empty one, a single one.
         for (b, h, nq, lens, d) in [
             (1, 1, 1, vec![1], 4),
             (2, 3, 7, vec![5, 7], 8),
             (1, 2, 33, vec![0, 40, 33], 16),
-            (1, 6, 70, vec![300, 70], 64),
+            (1, 1, TILE, vec![TILE], 8),
+            (1, 2, 2 * TILE + 3, vec![300, 2 * TILE + 3], 64),
         ] {
             let q = randn((b, h, nq, d));
             let parts: Vec<(Tensor, Tensor)> =
