@@ -14,7 +14,7 @@ use modar_core::eval::{ErrorTable, Frames, HeldoutReport, heldout, metric};
 use modar_core::train::split_validation;
 
 use super::bar;
-use crate::session::{ModelSpec, load_model};
+use crate::session::{ModelSpec, model_from_checkpoint};
 
 #[derive(Debug, Args)]
 pub struct HeldoutArgs {
@@ -60,7 +60,10 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
     let entries = modar_core::data::index_dir(&args.data)?;
     let mut lines = String::new();
     for path in &args.checkpoint {
-        let (model, tasks) = load_model(&ModelSpec::new(Some(path.clone()), "paper"))?;
+        let ckpt = modar_core::checkpoint::Checkpoint::load(path)?;
+        let (model, tasks) = model_from_checkpoint(&ckpt, path, &ModelSpec::new(Some(path.clone()), "paper"))?;
+        let step = ckpt.state.step;
+        drop(ckpt);
         let cfg = model.config();
         let episodes = if args.all_episodes {
             entries.clone()
@@ -79,7 +82,6 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
         if let Some(s) = args.steps {
             opts.steps_per_stream = s;
         }
-        let step = modar_core::checkpoint::Checkpoint::load(path).map(|c| c.state.step).unwrap_or(0);
         println!(
             "{} (step {step}, {} formulation): {} {}episodes x {frames_text}, {} steps per stream",
             path.display(),

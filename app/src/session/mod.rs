@@ -101,13 +101,21 @@ impl ModelSpec {
 /// A model and its task names: the checkpoint's EMA weights, else random init (seed 0).
 pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
     let dev = spec.device.open()?;
-    let (model, tasks) = match &spec.checkpoint {
-        Some(path) => {
-            let ckpt = Checkpoint::load(path)?;
-            let cfg = spec.overrides(ckpt.config.clone())?;
-            (ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?, ckpt.tasks.clone())
-        }
-        None => (Wam::new(&spec.config()?, 0, &dev)?, Vec::new()),
-    };
-    Ok((model.with_compute_dtype(spec.precision.dtype()), tasks))
+    match &spec.checkpoint {
+        Some(path) => model_from_checkpoint(&Checkpoint::load(path)?, path, spec),
+        None => Ok((Wam::new(&spec.config()?, 0, &dev)?.with_compute_dtype(spec.precision.dtype()), Vec::new())),
+    }
+}
+
+/// As [`load_model`] for a checkpoint already read from `path` (for callers that also
+/// need its header: the training step, the camera).
+pub fn model_from_checkpoint(
+    ckpt: &Checkpoint,
+    path: &std::path::Path,
+    spec: &ModelSpec,
+) -> Result<(Wam, Vec<String>)> {
+    let dev = spec.device.open()?;
+    let cfg = spec.overrides(ckpt.config.clone())?;
+    let model = ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?;
+    Ok((model.with_compute_dtype(spec.precision.dtype()), ckpt.tasks.clone()))
 }
