@@ -616,6 +616,25 @@ mod tests {
     }
 
     #[test]
+    fn shipped_configs_load_and_keep_the_tiny_token_grid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let cfg = Config::from_toml_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                // Every shipped recipe is the tiny trunk on a 4x4 patch grid: the results
+                // compare them at the same token count.
+                assert_eq!((cfg.model.grid_rows(), cfg.model.grid_cols()), (4, 4), "{}", path.display());
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "found {n} configs in {}", dir.display());
+        let hi = Config::from_toml_file(&dir.join("tiny-sim-112.toml")).unwrap();
+        assert_eq!((hi.model.image_height, hi.model.patch), (112, 28));
+    }
+
+    #[test]
     fn partial_toml_overlays_the_named_preset() {
         let cfg = Config::from_toml_str("preset = \"tiny\"\n[model]\ndepth = 1\nmodalities = [\"dino\"]\n").unwrap();
         assert_eq!(cfg.model.depth, 1);
