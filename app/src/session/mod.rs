@@ -100,10 +100,12 @@ impl ModelSpec {
 
 /// A model and its task names: the checkpoint's EMA weights, else random init (seed 0).
 pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
-    let dev = spec.device.open()?;
     match &spec.checkpoint {
         Some(path) => model_from_checkpoint(&Checkpoint::load(path)?, path, spec),
-        None => Ok((Wam::new(&spec.config()?, 0, &dev)?.with_compute_dtype(spec.precision.dtype()), Vec::new())),
+        None => {
+            let model = Wam::new(&spec.config()?, 0, &spec.device.open()?)?;
+            Ok((model.with_compute_dtype(spec.precision.dtype()), Vec::new()))
+        }
     }
 }
 
