@@ -159,20 +159,16 @@ impl Block {
         let q = rope.apply(&qkv.get(0)?.contiguous()?)?;
         let k = rope.apply(&qkv.get(1)?.contiguous()?)?;
         let v = qkv.get(2)?.contiguous()?;
+        // Keys and values in order: the cached prefix (if any), then these tokens'.
+        let parts: Vec<(&Tensor, &Tensor)> = prefix.into_iter().chain([(&k, &v)]).collect();
         if let Some(w) = weights {
-            let k_all = match prefix {
-                Some((pk, _)) => Tensor::cat(&[pk, &k], 2)?,
-                None => k.clone(),
-            };
-            let p = crate::nn::attention::probabilities(&q, &k_all, mask)?;
+            let keys: Vec<&Tensor> = parts.iter().map(|p| p.0).collect();
+            let p = crate::nn::attention::probabilities(&q, &Tensor::cat(&keys, 2)?, mask)?;
             w.push(p.to_dtype(candle_core::DType::F32)?.mean(1)?);
         }
         // The cached prefix is read in place (no concatenation) by the tiled inference
         // kernel; with gradients this is the differentiable attention op.
-        let a = match prefix {
-            Some(prefix) => crate::nn::tiled::attention_over_parts(&q, &[prefix, (&k, &v)], mask)?,
-            None => crate::nn::tiled::attention_over_parts(&q, &[(&k, &v)], mask)?,
-        };
+        let a = crate::nn::tiled::attention_over_parts(&q, &parts, mask)?;
         Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))
     }
 }
