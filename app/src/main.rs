@@ -28,9 +28,16 @@ fn keep_freed_pages() {
 /// Thread-pool settings for a 2-core machine, unless the user set them: candle's barrier
 /// pool and Intel OpenMP otherwise spin-wait for work and steal the core the other pool
 /// needs (paper-preset inference with MKL: 10.2 s -> 8.9 s).
+///
+/// And the thread count itself, fixed once in `RAYON_NUM_THREADS`: without it candle asks
+/// for its default (the physical cores, from /proc/cpuinfo, read and parsed anew) on every
+/// matrix product, which was 11 % of a tiny-preset inference's samples on a 2-core VM.
 #[allow(unsafe_code)]
 fn tune_thread_pools() {
-    for (key, value) in [("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0"), ("KMP_BLOCKTIME", "0")] {
+    let threads = candle_core::utils::get_num_threads().to_string();
+    for (key, value) in
+        [("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0"), ("KMP_BLOCKTIME", "0"), ("RAYON_NUM_THREADS", threads.as_str())]
+    {
         if std::env::var_os(key).is_none() {
             // SAFETY: called first thing in main, before any thread exists, so nothing
             // reads the environment concurrently.

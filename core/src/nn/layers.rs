@@ -161,14 +161,13 @@ impl Block {
         let v = qkv.get(2)?.contiguous()?;
         // Keys and values in order: the cached prefix (if any), then these tokens'.
         let parts: Vec<(&Tensor, &Tensor)> = prefix.into_iter().chain([(&k, &v)]).collect();
-        if let Some(w) = weights {
-            let keys: Vec<&Tensor> = parts.iter().map(|p| p.0).collect();
-            let p = crate::nn::attention::probabilities(&q, &Tensor::cat(&keys, 2)?, mask)?;
-            w.push(p.to_dtype(candle_core::DType::F32)?.mean(1)?);
-        }
         // The cached prefix is read in place (no concatenation) by the tiled inference
-        // kernel; with gradients this is the differentiable attention op.
-        let a = crate::nn::tiled::attention_over_parts(&q, &parts, mask)?;
+        // kernel, which also averages the probabilities over heads when inspection asks;
+        // with gradients this is the differentiable attention op.
+        let (a, p) = crate::nn::tiled::attention_and_weights(&q, &parts, mask, weights.is_some())?;
+        if let (Some(w), Some(p)) = (weights, p) {
+            w.push(p);
+        }
         Ok((a.transpose(1, 2)?.reshape((b, n, width))?, k, v))
     }
 }

@@ -31,10 +31,31 @@ const TILE: usize = 128;
 /// `mask` additive `[Nq, sum N_i]`. f32 CPU tensors that need no gradient take the tiled
 /// kernel; anything else concatenates and runs `nn::attention::attention`.
 pub fn attention_over_parts(q: &Tensor, parts: &[(&Tensor, &Tensor)], mask: Option<&Tensor>) -> Result<Tensor> {
+    Ok(attention_and_weights(q, parts, mask, false)?.0)
+}
+
+/// As [`attention_over_parts`], and with `weights` also the head-averaged attention
+/// probabilities `[B, Nq, sum N_i]` in f32 (what inspection draws). The tiled kernel keeps
+/// each tile's probabilities where the softmax left them and averages them over heads in
+/// one pass, instead of recomputing the scores and reducing `[B, heads, Nq, Nk]` with
+/// tensor ops (which cost 12 % of a paper-preset inference at the default of one
+/// attention capture per phase).
+pub fn attention_and_weights(
+    q: &Tensor,
+    parts: &[(&Tensor, &Tensor)],
+    mask: Option<&Tensor>,
+    weights: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
     let tracked = q.track_op() || parts.iter().any(|(k, v)| k.track_op() || v.track_op());
     if !crate::nn::composed::fused(q) || tracked || parts.is_empty() {
         let (k, v) = concat(parts)?;
-        return crate::nn::attention::attention(q, &k, &v, mask);
+        let w = if weights {
+            let p = crate::nn::attention::probabilities(q, &k, mask)?;
+            Some(p.to_dtype(candle_core::DType::F32)?.mean(1)?)
+        } else {
+            None
+        };
+        return Ok((crate::nn::attention::attention(q, &k, &v, mask)?, w));
     }
     let (b, h, nq, d) = q.dims4()?;
     let mut keys = 0;
@@ -75,9 +96,36 @@ pub fn attention_over_parts(q: &Tensor, parts: &[(&Tensor, &Tensor)], mask: Opti
             .map(|((k, v), (kt, _))| Ok((k.slice()?, v.slice()?, kt.dim(2)?)))
             .collect::<candle_core::Result<_>>()?;
         let mask = mv.as_ref().map(|m| m.slice()).transpose()?;
-        run(qv.slice()?, &slices, mask, Shape { bh: b * h, nq, keys, d })
+        run(qv.slice()?, &slices, mask, Shape { bh: b * h, nq, keys, d }, weights)
     };
-    Ok(Tensor::from_vec(out, (b, h, nq, d), q.device())?)
+    let w = match out.1 {
+        Some(p) => Some(Tensor::from_vec(head_mean(&p, b, h, nq * keys), (b, nq, keys), q.device())?),
+        None => None,
+    };
+    Ok((Tensor::from_vec(out.0, (b, h, nq, d), q.device())?, w))
+}
+
+/// The mean over heads of probabilities `[b, h, n]` (n = queries x keys): `[b, n]`, in
+/// parallel over row blocks, adding the heads in order.
+fn head_mean(p: &[f32], b: usize, h: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; b * n];
+    const BLOCK: usize = 1 << 14;
+    let inv = 1.0 / h as f32;
+    out.par_chunks_mut(n.max(1)).enumerate().for_each(|(bb, row)| {
+        row.par_chunks_mut(BLOCK).enumerate().for_each(|(c, o)| {
+            let at = c * BLOCK;
+            for hh in 0..h {
+                let src = &p[(bb * h + hh) * n + at..(bb * h + hh) * n + at + o.len()];
+                for (d, &v) in o.iter_mut().zip(src) {
+                    *d += v;
+                }
+            }
+            for d in o.iter_mut() {
+                *d *= inv;
+            }
+        });
+    });
+    out
 }
 
 fn concat(parts: &[(&Tensor, &Tensor)]) -> Result<(Tensor, Tensor)> {
@@ -94,26 +142,45 @@ struct Shape {
     d: usize,
 }
 
+/// One task of [`run`]: head row, first query, its output rows and (when kept) its rows of
+/// probabilities.
+type Task<'a> = (usize, usize, &'a mut [f32], Option<&'a mut [f32]>);
+
 /// The kernel over flat slices: q `[bh, nq, d]`, parts (k, v `[bh, n, d]`, n), mask
-/// `[nq, keys]`; returns `[bh, nq, d]`.
-fn run(q: &[f32], parts: &[(&[f32], &[f32], usize)], mask: Option<&[f32]>, s: Shape) -> Vec<f32> {
+/// `[nq, keys]`; returns `[bh, nq, d]`, and with `keep` the probabilities `[bh, nq, keys]`.
+fn run(
+    q: &[f32],
+    parts: &[(&[f32], &[f32], usize)],
+    mask: Option<&[f32]>,
+    s: Shape,
+    keep: bool,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let Shape { bh, nq, keys, d } = s;
     let scale = 1.0 / (d as f32).sqrt();
     let mut out = vec![0f32; bh * nq * d];
+    // Kept probabilities: each task's tile is its scratch block.
+    let mut probs = if keep { vec![0f32; bh * nq * keys] } else { Vec::new() };
     if nq == 0 || d == 0 {
-        return out;
+        return (out, keep.then_some(probs));
     }
-    // Tasks: (head row, first query) with their disjoint output rows.
-    let mut tasks: Vec<(usize, usize, &mut [f32])> = Vec::with_capacity(bh * nq.div_ceil(TILE));
+    // Tasks: (head row, first query) with their disjoint output rows (and probability rows).
+    let mut tasks: Vec<Task> = Vec::with_capacity(bh * nq.div_ceil(TILE));
+    let mut kept_heads = probs.chunks_mut((nq * keys).max(1));
     for (i, head) in out.chunks_mut(nq * d).enumerate() {
+        let mut kept_rows = if keep { kept_heads.next().map(|p| p.chunks_mut((TILE * keys).max(1))) } else { None };
         for (t, rows) in head.chunks_mut(TILE * d).enumerate() {
-            tasks.push((i, t * TILE, rows));
+            tasks.push((i, t * TILE, rows, kept_rows.as_mut().and_then(Iterator::next)));
         }
     }
-    tasks.into_par_iter().for_each_init(Vec::new, |scratch: &mut Vec<f32>, (i, r0, o)| {
+    tasks.into_par_iter().for_each_init(Vec::new, |scratch: &mut Vec<f32>, (i, r0, o, kept)| {
         let rows = o.len() / d;
-        scratch.resize(rows * keys, 0.0);
-        let sc = &mut scratch[..rows * keys];
+        let sc = match kept {
+            Some(p) => p,
+            None => {
+                scratch.resize(rows * keys, 0.0);
+                &mut scratch[..rows * keys]
+            }
+        };
         let qt = &q[(i * nq + r0) * d..(i * nq + r0 + rows) * d];
         // Scores against every part, side by side in the scratch block.
         let mut col = 0;
@@ -144,7 +211,7 @@ fn run(q: &[f32], parts: &[(&[f32], &[f32], usize)], mask: Option<&[f32]>, s: Sh
             col += n;
         }
     });
-    out
+    (out, keep.then_some(probs))
 }
 
 /// `dst[r * dst_rs + c] (+)= sum_j lhs[r * lhs_rs + j] * rhs[j * rhs_rs + c * rhs_cs]` for
@@ -253,6 +320,51 @@ mod tests {
                 assert!(diff < 1e-5, "{b}x{h}x{nq} over {lens:?}, mask {}: {diff}", mk.is_some());
             }
         }
+    }
+
+    #[test]
+    fn kept_weights_are_the_head_mean_of_the_probabilities_and_leave_the_output_alone() {
+        for (b, h, nq, lens, d) in [
+            (1, 1, 1, vec![1], 4),
+            (2, 3, 7, vec![5, 7], 8),
+            (1, 2, 33, vec![0, 40, 33], 16),
+            (2, 6, TILE + 5, vec![200, TILE + 5], 32),
+        ] {
+            let q = randn((b, h, nq, d));
+            let parts: Vec<(Tensor, Tensor)> =
+                lens.iter().map(|&n| (randn((b, h, n, d)), randn((b, h, n, d)))).collect();
+            let refs: Vec<(&Tensor, &Tensor)> = parts.iter().map(|(k, v)| (k, v)).collect();
+            let keys: usize = lens.iter().sum();
+            let (k, _) = concat(&refs).unwrap();
+            let m = mask(nq, keys);
+            for mk in [None, Some(&m)] {
+                let (out, w) = attention_and_weights(&q, &refs, mk, true).unwrap();
+                let w = w.unwrap();
+                assert_eq!(w.dims(), [b, nq, keys]);
+                let theirs = crate::nn::attention::probabilities(&q, &k, mk).unwrap().mean(1).unwrap();
+                let diff = max_diff(&w, &theirs);
+                assert!(diff < 1e-6, "{b}x{h}x{nq} over {lens:?}, mask {}: weights off by {diff}", mk.is_some());
+                // Rows are distributions; masked keys get nothing.
+                let sums = w.sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5), "row sums {sums:?}");
+                if mk.is_some() {
+                    let wv = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    let mv = m.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    for (i, &x) in wv.iter().enumerate() {
+                        assert!(mv[i % (nq * keys)] == 0.0 || x == 0.0, "a masked key has weight {x}");
+                    }
+                }
+                // Keeping the weights changes nothing in the output, bit for bit.
+                let plain = attention_over_parts(&q, &refs, mk).unwrap();
+                assert_eq!(max_diff(&out, &plain), 0.0);
+            }
+        }
+        // The differentiable path gives the same weights.
+        let q = Var::from_tensor(&randn((1, 2, 5, 8))).unwrap();
+        let (k1, v1) = (randn((1, 2, 9, 8)), randn((1, 2, 9, 8)));
+        let (_, tracked) = attention_and_weights(&q, &[(&k1, &v1)], None, true).unwrap();
+        let (_, fused) = attention_and_weights(q.as_tensor(), &[(&k1, &v1)], None, true).unwrap();
+        assert!(max_diff(&tracked.unwrap(), &fused.unwrap()) < 1e-6);
     }
 
     #[test]
