@@ -288,6 +288,11 @@ mod tests {
         Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
     }
 
+    /// Random q `[b, h, nq, d]` and key/value parts of the given lengths.
+    fn case(b: usize, h: usize, nq: usize, lens: &[usize], d: usize) -> (Tensor, Vec<(Tensor, Tensor)>) {
+        (randn((b, h, nq, d)), lens.iter().map(|&n| (randn((b, h, n, d)), randn((b, h, n, d)))).collect())
+    }
+
     /// A block-causal-like mask: query r sees keys up to `prefix + r + 2`.
     fn mask(nq: usize, keys: usize) -> Tensor {
         let prefix = keys - nq;
@@ -306,9 +311,7 @@ mod tests {
             (1, 1, TILE, vec![TILE], 8),
             (1, 2, 2 * TILE + 3, vec![300, 2 * TILE + 3], 64),
         ] {
-            let q = randn((b, h, nq, d));
-            let parts: Vec<(Tensor, Tensor)> =
-                lens.iter().map(|&n| (randn((b, h, n, d)), randn((b, h, n, d)))).collect();
+            let (q, parts) = case(b, h, nq, &lens, d);
             let refs: Vec<(&Tensor, &Tensor)> = parts.iter().map(|(k, v)| (k, v)).collect();
             let keys: usize = lens.iter().sum();
             let (k, v) = concat(&refs).unwrap();
@@ -330,9 +333,7 @@ mod tests {
             (1, 2, 33, vec![0, 40, 33], 16),
             (2, 6, TILE + 5, vec![200, TILE + 5], 32),
         ] {
-            let q = randn((b, h, nq, d));
-            let parts: Vec<(Tensor, Tensor)> =
-                lens.iter().map(|&n| (randn((b, h, n, d)), randn((b, h, n, d)))).collect();
+            let (q, parts) = case(b, h, nq, &lens, d);
             let refs: Vec<(&Tensor, &Tensor)> = parts.iter().map(|(k, v)| (k, v)).collect();
             let keys: usize = lens.iter().sum();
             let (k, _) = concat(&refs).unwrap();
