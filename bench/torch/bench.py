@@ -1,6 +1,7 @@
 """Times the PyTorch peer the way `modar` is timed: one paper-preset inference (4 modalities
 + actions, 8 Euler steps each, KV cache, batch 1) or one training step (forward, backward,
-AdamW) at a batch size; fp32 eager or bf16 autocast. Prints one line:
+gradient clipping, AdamW, the EMA update: modar's recipe) at a batch size; fp32 eager or
+bf16 autocast. Prints one line:
 
     torch <what> <precision> batch <B>: <seconds> s (median of <reps> after a warm-up), peak RSS <GB> GB
 
@@ -30,6 +31,9 @@ def main():
     model = ModAR(cfg)
     batch = random_inputs(cfg, a.batch)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.1)
+    # modar's recipe keeps an EMA of the weights, updated after every step.
+    params = list(model.parameters())
+    ema = [p.detach().clone() for p in params] if a.what == "train" else []
 
     def once():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.bf16):
@@ -39,8 +43,10 @@ def main():
             loss = model.training_loss(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(ema, params, 1.0 - 0.999)
 
     once()  # warm-up
     secs = []

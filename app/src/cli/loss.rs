@@ -1,14 +1,15 @@
 //! `modar loss`: the training objective on a generated batch, per-stream losses and
-//! timings; with --train-steps, AdamW steps on that fixed batch (the loss must fall).
+//! timings; with --train-steps, steps of the training recipe (`modar train`'s: clipping,
+//! AdamW, EMA) on that fixed batch and noise (the loss must fall).
 
 use std::time::Instant;
 
 use anyhow::Result;
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use clap::Args;
+use modar_core::Stream;
 use modar_core::data::synthetic;
+use modar_core::train::Trainer;
 use modar_core::train::objective::{TrainingNoise, training_loss};
-use modar_core::{Stream, Wam};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -27,16 +28,21 @@ pub struct LossArgs {
     /// AdamW steps on the fixed batch (0 = one forward/backward pass only).
     #[arg(long, default_value_t = 0)]
     train_steps: usize,
-    /// AdamW learning rate for --train-steps.
+    /// Learning rate for --train-steps (constant: no warmup); the rest of the recipe is
+    /// the config's [train] table.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
 }
 
 pub fn run(args: &LossArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
-    let cfg = args.model.spec()?.config()?;
+    let mut cfg = args.model.spec()?.config()?;
+    cfg.train.seed = args.seed;
+    cfg.train.lr = args.lr;
+    cfg.train.warmup_samples = 0;
     let dev = args.model.device.open()?;
-    let model = Wam::new(&cfg, args.seed, &dev)?.with_compute_dtype(args.model.precision.dtype());
+    let mut trainer = Trainer::new(&cfg, None, Vec::new(), &dev)?;
+    trainer.set_compute_dtype(args.model.precision.dtype());
     let batch = synthetic::batch(&cfg, args.batch, args.seed.wrapping_add(1), &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(2));
     let noise = TrainingNoise::sample(&cfg, args.batch, &mut rng, &dev)?;
@@ -45,35 +51,39 @@ pub fn run(args: &LossArgs) -> Result<()> {
         cfg.preset,
         cfg.objective.formulation.name(),
         args.batch,
-        model.params().count(),
+        trainer.model().params().count(),
         modar_core::device::describe(&dev),
         args.model.precision,
     );
     let t0 = Instant::now();
-    let loss = training_loss(&model, &batch, &noise)?;
+    let loss = training_loss(trainer.model(), &batch, &noise)?;
     let forward_secs = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let grads = loss.total.backward()?;
     let backward_secs = t1.elapsed().as_secs_f64();
     drop(grads);
     print_loss("initial", loss.total.to_scalar::<f32>()?, &loss.per_stream);
+    drop(loss);
     println!("forward {forward_secs:.3} s, backward {backward_secs:.3} s");
     if args.train_steps == 0 {
         return Ok(());
     }
-    let vars = model.params().vars().into_iter().map(|(_, v)| v).collect();
-    let params = ParamsAdamW { lr: args.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.0 };
-    let mut opt = AdamW::new(vars, params)?;
     let t = Instant::now();
+    let mut optimizer_secs = 0.0;
     for step in 1..=args.train_steps {
-        let l = training_loss(&model, &batch, &noise)?;
-        opt.backward_step(&l.total)?;
+        let report = trainer.step_with_noise(&batch, &noise)?;
+        optimizer_secs += report.optimizer_secs;
         if step % 50 == 0 || step == args.train_steps {
-            print_loss(&format!("step {step}"), l.total.to_scalar::<f32>()?, &l.per_stream);
+            print_loss(&format!("step {step}"), report.loss, &report.per_stream);
         }
     }
-    let secs = t.elapsed().as_secs_f64() / args.train_steps as f64;
-    println!("train step (forward + backward + AdamW): {secs:.3} s at batch {}", args.batch);
+    let n = args.train_steps as f64;
+    let secs = t.elapsed().as_secs_f64() / n;
+    println!(
+        "train step (forward + backward + clip, AdamW, EMA): {secs:.3} s at batch {} (optimizer {:.3} s)",
+        args.batch,
+        optimizer_secs / n
+    );
     Ok(())
 }
 

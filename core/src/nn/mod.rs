@@ -6,7 +6,7 @@ pub mod adaln;
 pub mod attention;
 pub mod bias;
 pub mod composed;
-mod cpu;
+pub(crate) mod cpu;
 pub mod fastmath;
 pub mod gelu;
 pub mod layers;

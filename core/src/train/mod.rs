@@ -11,6 +11,7 @@
 //! (seed, n), and the data order is fixed by (seed, n) too, so training from a checkpoint
 //! at step n continues exactly as the uninterrupted run.
 
+mod adamw;
 pub mod objective;
 pub mod parallel;
 
@@ -44,6 +45,9 @@ pub struct StepReport {
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub lr: f64,
+    /// Seconds this rank spent in clipping, AdamW and the EMA (the rest of the step is the
+    /// forward and backward pass).
+    pub optimizer_secs: f64,
 }
 
 /// A model being trained, with its EMA copy and optimizer state.
@@ -162,7 +166,9 @@ impl Trainer {
                                 ),
                             });
                         }
-                        out.push(t.to_device(var.device())?);
+                        // A copy: the optimizer updates the moments in place, and
+                        // replicas resumed from one checkpoint must not share them.
+                        out.push(t.to_device(var.device())?.copy()?);
                     }
                 }
                 None => {
@@ -226,9 +232,18 @@ impl Trainer {
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, self.model.device())?;
+        self.step_with_noise(batch, &noise)
+    }
+
+    /// [`Trainer::step`] with the flow times and noise given instead of drawn from the
+    /// step's stream (on one device; a benchmark repeats one batch and its noise).
+    pub fn step_with_noise(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
+        if !self.replicas.is_empty() {
+            return Err(ModarError::Batch("given noise is for one device; data-parallel steps draw their own".into()));
+        }
         let batch = &batch.to_device(self.model.device())?;
-        let (value, per_stream, g) = self.gradients(batch, &noise)?;
-        self.apply(g, b, value, per_stream)
+        let (value, per_stream, g) = self.gradients(batch, noise)?;
+        self.apply(g, batch.batch_size()?, value, per_stream)
     }
 
     /// The loss of `batch` under `noise` (both on the model's device) and the gradient of
@@ -259,11 +274,12 @@ impl Trainer {
         loss: f32,
         per_stream: BTreeMap<Stream, f32>,
     ) -> Result<StepReport> {
+        let started = std::time::Instant::now();
         let t = self.config().train.clone();
         let step = self.state.step + 1;
         let mut sq = 0f64;
         for gi in g.iter().flatten() {
-            sq += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            sq += adamw::sum_squares(gi)?;
         }
         let grad_norm = sq.sqrt();
         if !grad_norm.is_finite() {
@@ -273,30 +289,34 @@ impl Trainer {
         let lr = learning_rate(&t, self.state.samples_seen + b as u64);
         self.state.adam_step += 1;
         let n = self.state.adam_step as i32;
-        let (scale_m, scale_v) = (1.0 / (1.0 - t.beta1.powi(n)), 1.0 / (1.0 - t.beta2.powi(n)));
+        let h = adamw::Hyper {
+            beta1: t.beta1,
+            beta2: t.beta2,
+            eps: t.eps,
+            lr,
+            scale_m: 1.0 / (1.0 - t.beta1.powi(n)),
+            scale_v: 1.0 / (1.0 - t.beta2.powi(n)),
+            clip,
+        };
         let d = ema_decay(&t, self.state.adam_step - 1);
         for (i, gi) in g.iter().enumerate() {
-            let theta = self.vars[i].as_tensor();
-            if let Some(gi) = gi {
-                let gi = if clip < 1.0 { (gi * clip)? } else { gi.clone() };
-                let m = ((&self.m[i] * t.beta1)? + (&gi * (1.0 - t.beta1))?)?;
-                let v = ((&self.v[i] * t.beta2)? + (gi.sqr()? * (1.0 - t.beta2))?)?;
-                let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + t.eps)?)?;
-                let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
-                let next = ((theta * (1.0 - lr * wd))? - (update * lr)?)?;
-                self.vars[i].set(&next)?;
-                self.m[i] = m;
-                self.v[i] = v;
-            }
-            if self.keeps_ema {
-                let e = self.ema_vars[i].as_tensor();
-                let next_ema = ((e * d)? + (self.vars[i].as_tensor() * (1.0 - d))?)?;
-                self.ema_vars[i].set(&next_ema)?;
+            let ema = self.keeps_ema.then(|| (&self.ema_vars[i], d));
+            match gi {
+                Some(gi) => {
+                    let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
+                    adamw::step(&self.vars[i], &mut self.m[i], &mut self.v[i], gi, wd, &h, ema)?;
+                }
+                // AdamW leaves a variable without a gradient alone; the EMA still follows it.
+                None => {
+                    if let Some((e, d)) = ema {
+                        adamw::ema(e, &self.vars[i], d)?;
+                    }
+                }
             }
         }
         self.state.step = step;
         self.state.samples_seen += b as u64;
-        Ok(StepReport { step, loss, per_stream, grad_norm, lr })
+        Ok(StepReport { step, loss, per_stream, grad_norm, lr, optimizer_secs: started.elapsed().as_secs_f64() })
     }
 
     /// Data-parallel training: this trainer (rank 0) and a replica per device in `devices`
