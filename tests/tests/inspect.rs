@@ -82,6 +82,9 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     assert_eq!(t["/run_0/pred/depth/t+8/x_hat"].len(), 8);
     assert_eq!(t["/run_1/pred/depth/t+8/x_hat"].len(), 8);
     assert!(!t.contains_key("/run_0/pred/depth/t+8/x_tau"), "--no-x-tau");
+    // each run's summary text leads its row of the side-by-side tab
+    assert!(t.contains_key("/run_0/summary") && t.contains_key("/run_1/summary"), "no run summaries");
+    assert!(rows[0].contains("seed=0") && rows[1].contains("seed=1") && rows[0].contains("beta="), "{out}");
 
     let (ok, _, err) = run_modar(&["inspect", "--preset", "tiny", "--episode", episode.to_str().unwrap()]);
     assert!(!ok && err.contains("--save"), "{err}");

@@ -373,7 +373,9 @@ pub fn log_robot_chunk(
 /// action curves, attention — one tab per run root.
 pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{ContainerLike, Tabs};
-    let mut tabs = inspection_tabs(roots, modalities, future_times);
+    let runs: Vec<(String, String)> =
+        roots.iter().map(|r| (r.clone(), if r.is_empty() { "run".to_string() } else { r.clone() })).collect();
+    let mut tabs = inspection_tabs(&runs, modalities, future_times);
     let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
     // Open on the denoising timeline at its last step (the final prediction of every
     // stream, following the data as it streams in); the user scrubs back through the steps.
@@ -384,9 +386,73 @@ pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usiz
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)
 }
 
-/// The inspection layout of [`blueprint`] as one container per root (named after it).
+/// The layout of a comparison: a first tab with every run's final predictions side by
+/// side (one row per run, led by its summary text at `{root}/summary`; the ground truth in
+/// the last row; every view follows the denoising timeline, so scrubbing it steps all runs
+/// at once), then one inspection tab per run named by its label. `runs` are (root, label)
+/// pairs. The side and time panels start collapsed to give the grid the room.
+pub fn compare_blueprint(
+    runs: &[(String, String)],
+    modalities: &[Modality],
+    future_times: &[usize],
+) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::components::PanelState;
+    use rerun::blueprint::{
+        BlueprintPanel, ContainerLike, Grid, SelectionPanel, Spatial2DView, Tabs, TextDocumentView, TimeSeriesView,
+    };
+    let mut tabs = inspection_tabs(runs, modalities, future_times);
+    let prefix = |root: &str| if root.is_empty() { String::new() } else { format!("{root}/") };
+    let mut cells: Vec<ContainerLike> = Vec::new();
+    for (root, label) in runs {
+        let r = prefix(root);
+        cells.push(TextDocumentView::new(label.as_str()).with_origin(format!("{r}summary")).into());
+        for m in modalities {
+            for (j, _) in future_times.iter().enumerate() {
+                let t = future_name(future_times, j);
+                let pred = format!("{r}pred/{m}/{t}");
+                let view = Spatial2DView::new(format!("{m} {t}: {label}"));
+                cells.push(if *m == Modality::Tracks {
+                    // tracks over the observation image logged beside them
+                    let contents = [format!("{pred}/image"), format!("{pred}/x_hat")];
+                    view.with_origin(pred).with_contents(contents).into()
+                } else {
+                    view.with_origin(format!("{pred}/x_hat")).into()
+                });
+            }
+        }
+        cells.push(TimeSeriesView::new(format!("actions: {label}")).with_origin(format!("{r}actions")).into());
+    }
+    if let Some((root, _)) = runs.first() {
+        let r = prefix(root);
+        cells.push(Spatial2DView::new("observation (the input)").with_origin(format!("{r}obs/rgb")).into());
+        for m in modalities {
+            for (j, _) in future_times.iter().enumerate() {
+                let t = future_name(future_times, j);
+                cells.push(
+                    Spatial2DView::new(format!("{m} {t}: ground truth")).with_origin(format!("{r}gt/{m}/{t}")).into(),
+                );
+            }
+        }
+        cells.push(Spatial2DView::new("observation depth").with_origin(format!("{r}obs/depth")).into());
+    }
+    let columns = modalities.len() * future_times.len() + 2;
+    let side = Grid::new(cells).with_grid_columns(columns as u32).with_name("side by side");
+    tabs.insert(0, side.into());
+    let time = rerun::blueprint::TimePanel::new()
+        .with_state(PanelState::Collapsed)
+        .with_timeline(DENOISE_STEP)
+        .with_fps(8.0)
+        .with_play_state(rerun::blueprint::components::PlayState::Following);
+    rerun::blueprint::Blueprint::new(Tabs::new(tabs))
+        .with_time_panel(time)
+        .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+}
+
+/// The inspection layout of [`blueprint`] as one container per run; `runs` are (root,
+/// the container's name) pairs.
 pub fn inspection_tabs(
-    roots: &[String],
+    runs: &[(String, String)],
     modalities: &[Modality],
     future_times: &[usize],
 ) -> Vec<rerun::blueprint::ContainerLike> {
@@ -394,7 +460,7 @@ pub fn inspection_tabs(
         ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView, TimeSeriesView, Vertical,
     };
     let mut tabs: Vec<ContainerLike> = Vec::new();
-    for root in roots {
+    for (root, name) in runs {
         let r = if root.is_empty() { String::new() } else { format!("{root}/") };
         let mut obs: Vec<ContainerLike> = vec![
             Spatial2DView::new("observation rgb").with_origin(format!("{r}obs/rgb")).into(),
@@ -438,9 +504,7 @@ pub fn inspection_tabs(
         let body =
             Horizontal::new([ContainerLike::from(left), Grid::new(preds).with_grid_columns(6).into(), right.into()])
                 .with_column_shares([1.0, 2.5, 1.5]);
-        tabs.push(
-            Vertical::new([ContainerLike::from(body)]).with_name(if root.is_empty() { "run" } else { root }).into(),
-        );
+        tabs.push(Vertical::new([ContainerLike::from(body)]).with_name(name.as_str()).into());
     }
     tabs
 }

@@ -141,7 +141,9 @@ pub fn train_blueprint(inspect: Option<(&[String], &[modar_core::Modality], &[us
         None => training.into(),
         Some((roots, modalities, future_times)) => {
             let mut tabs = vec![ContainerLike::from(training)];
-            tabs.extend(crate::rerun_log::inspection_tabs(roots, modalities, future_times));
+            let runs: Vec<(String, String)> =
+                roots.iter().map(|r| (r.clone(), if r.is_empty() { "run".to_string() } else { r.clone() })).collect();
+            tabs.extend(crate::rerun_log::inspection_tabs(&runs, modalities, future_times));
             Tabs::new(tabs).into()
         }
     };

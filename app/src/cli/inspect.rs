@@ -10,7 +10,7 @@ use modar_core::data::episode_batch;
 use modar_core::eval::metric;
 use modar_core::sampling::{NoObserver, SampleOptions, sample};
 use modar_core::{Formulation, Stream};
-use modar_views::rerun_log::{AttentionSteps, blueprint};
+use modar_views::rerun_log::{AttentionSteps, compare_blueprint};
 
 use super::ModelArgs;
 use crate::session::rerun::{finish, inspection, log_inference, recording, robot};
@@ -230,6 +230,21 @@ fn inspect_rerun(
     close(rec, &sink)
 }
 
+/// Each label with the words every label shares left out (what tells the runs apart, for
+/// the views' titles); a label left empty keeps all its words.
+fn distinct_words(labels: &[String]) -> Vec<String> {
+    let words: Vec<Vec<&str>> = labels.iter().map(|l| l.split_whitespace().collect()).collect();
+    let shared = |w: &str| words.iter().all(|ws| ws.contains(&w));
+    labels
+        .iter()
+        .zip(&words)
+        .map(|(label, ws)| {
+            let kept: Vec<&str> = ws.iter().copied().filter(|w| !shared(w)).collect();
+            if kept.is_empty() { label.clone() } else { kept.join(" ") }
+        })
+        .collect()
+}
+
 fn list<T: std::str::FromStr>(text: &Option<String>, flag: &str) -> Result<Vec<Option<T>>>
 where
     T::Err: std::fmt::Display,
@@ -296,8 +311,9 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
             None => cfg.preset.clone(),
         };
         label.push_str(&format!(
-            " {} steps={} seed={seed}",
+            " {} beta={} steps={} seed={seed}",
             cfg.objective.formulation.name(),
+            cfg.objective.context_noise_beta,
             steps.unwrap_or(cfg.sampling.steps_per_stream)
         ));
         if *given {
@@ -306,11 +322,20 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         let root = format!("run_{i}");
         let obs = ObservationSpec { given_futures: *given, ..obs.clone() };
         let logged = log_inference(&rec, &root, &model, &tasks, &obs, *steps, *seed, &robot)?;
+        // The run and its errors against ground truth (the units are in the console table).
+        let mut summary = format!("**{label}**\n\n");
+        for (s, e) in &logged.errors {
+            summary.push_str(&format!("- {} error {e:.4}\n", s.name()));
+        }
+        rec.log_static(format!("{root}/summary"), &rerun::TextDocument::from_markdown(summary))
+            .context("logging the run's summary")?;
         rows.push((root.clone(), label, logged.errors, logged.secs));
         roots.push(root);
     }
     if let Some((modalities, futures)) = shape {
-        blueprint(&roots, &modalities, &futures)
+        let labels: Vec<String> = rows.iter().map(|r| r.1.clone()).collect();
+        let runs: Vec<(String, String)> = roots.iter().cloned().zip(distinct_words(&labels)).collect();
+        compare_blueprint(&runs, &modalities, &futures)
             .send(&rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the blueprint")?;
     }
@@ -337,4 +362,18 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         streams.iter().map(|s| format!("{} = {}", s.name(), metric(*s))).collect::<Vec<_>>().join("; ")
     );
     close(rec, &sink)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::distinct_words;
+
+    #[test]
+    fn run_titles_keep_only_the_words_that_differ() {
+        let labels = ["tiny-sim modar beta=0.5 steps=8 seed=0", "tiny-sim-beta0 modar beta=0 steps=8 seed=0"];
+        let labels: Vec<String> = labels.iter().map(|s| s.to_string()).collect();
+        assert_eq!(distinct_words(&labels), ["tiny-sim beta=0.5", "tiny-sim-beta0 beta=0"]);
+        let same = vec!["a b".to_string(), "a b".to_string()];
+        assert_eq!(distinct_words(&same), same);
+    }
 }
