@@ -148,6 +148,72 @@ fn compare_puts_generated_and_ground_truth_futures_side_by_side() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The default's context-noise twin (`tiny-sim-beta0.safetensors`): the same model, data,
+/// seed and budget trained without context noise, which `modar info` tells apart by its
+/// objective; `modar compare` of the two (the demo's `out/compare.rrd`) labels each run with
+/// its beta, and the twin too beats the data-mean predictor on every stream.
+#[test]
+fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
+    let info = |name: &str| -> String {
+        let (ok, out, err) = run_modar(&["info", "--checkpoint", &asset(name)]);
+        assert!(ok, "{err}");
+        out
+    };
+    let (default, twin) = (info("tiny-sim.safetensors"), info("tiny-sim-beta0.safetensors"));
+    assert!(default.contains("context noise beta 0.5"), "{default}");
+    assert!(twin.contains("context noise beta 0 "), "{twin}");
+    for out in [&default, &twin] {
+        assert!(out.contains("step 6311,") && out.contains("formulation: modar"), "{out}");
+    }
+    // Everything but the objective line and the checkpoint's own header agrees.
+    let body = |out: &str| -> Vec<String> {
+        out.lines()
+            .filter(|l| l.starts_with("preset") || l.starts_with("parameters") || l.starts_with("trunk"))
+            .map(str::to_string)
+            .collect()
+    };
+    assert_eq!(body(&default), body(&twin));
+
+    // The twin measured 0.25-0.43x the data mean on tracks, 0.09-0.21x on depth, 0.22-0.35x
+    // on rgb and 0.05-0.19x on actions on these episodes.
+    for task in ["lift", "place_in_bin", "press_buttons"] {
+        let ep = asset(&format!("{task}_00099.mcap"));
+        let twin = asset("tiny-sim-beta0.safetensors");
+        let (ok, out, err) = run_modar(&["sample", "--checkpoint", &twin, "--episode", &ep, "--frame", "10"]);
+        assert!(ok, "{err}");
+        let e = errors(&out);
+        assert_eq!(e.len(), 4, "{out}");
+        for (stream, (model, mean)) in e {
+            assert!(
+                model.is_finite() && model < 0.6 * mean,
+                "twin, {task} {stream}: model {model} vs data mean {mean}"
+            );
+        }
+    }
+    let ep = asset("lift_00099.mcap");
+
+    let dir = std::env::temp_dir().join(format!("modar-twin-{}", std::process::id()));
+    let rrd = dir.join("compare.rrd");
+    let (ok, out, err) = run_modar(&[
+        "compare",
+        "--checkpoint",
+        &asset("tiny-sim.safetensors"),
+        "--checkpoint",
+        &asset("tiny-sim-beta0.safetensors"),
+        "--episode",
+        &ep,
+        "--frame",
+        "10",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let rows: Vec<&str> = out.lines().filter(|l| l.starts_with("run_")).collect();
+    assert!(rows.len() == 2 && rows[0].contains("beta=0.5") && rows[1].contains("beta=0 "), "{out}");
+    assert!(std::fs::metadata(&rrd).unwrap().len() > 100_000);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_main_job_writes_a_recording_of_the_default_episode() {
     let dir = std::env::temp_dir().join(format!("modar-default-{}", std::process::id()));
