@@ -46,30 +46,19 @@ pub(crate) fn sum_squares(g: &Tensor) -> Result<f64> {
     Ok(if x.len() <= CHUNK { chunk_sum(x) } else { x.par_chunks(CHUNK).map(chunk_sum).sum() })
 }
 
-/// One variable's step: its moments `m`, `v` and the weights `theta` (decayed by `wd`)
-/// from the gradient `g`, then the EMA copy towards the new weights with decay `ema.1`.
-/// In place and fused on the CPU in f32, [`step_reference`] elsewhere. `m` and `v` must
-/// own their storage (no other tensor shares it): the fused path writes into it.
-pub(crate) fn step(
-    theta: &Var,
-    m: &mut Tensor,
-    v: &mut Tensor,
-    g: &Tensor,
-    wd: f64,
-    h: &Hyper,
-    ema: Option<(&Var, f64)>,
-) -> Result<()> {
-    let owned = [theta.as_tensor(), &*m, &*v].iter().all(|t| crate::nn::composed::fused(t) && t.is_contiguous());
-    if !owned || !crate::nn::composed::fused(g) {
-        return step_reference(theta, m, v, g, wd, h, ema);
+/// One variable's AdamW step: its moments `m`, `v` and the weights `theta` (decayed by
+/// `wd`) from the gradient `g`. In place and fused on the CPU in f32, [`step_reference`]
+/// elsewhere. `m` and `v` must own their storage (no other tensor shares it): the fused
+/// path writes into it.
+pub(crate) fn step(theta: &Var, m: &mut Tensor, v: &mut Tensor, g: &Tensor, wd: f64, h: &Hyper) -> Result<()> {
+    let fusable = [theta.as_tensor(), &*m, &*v, g].iter().all(|t| crate::nn::composed::fused(t));
+    if !fusable || ![theta.as_tensor(), &*m, &*v].iter().all(|t| t.is_contiguous()) {
+        return step_reference(theta, m, v, g, wd, h);
     }
     let g = g.contiguous()?;
     m.inplace_op2(&g, &Moment { beta: h.beta1, clip: h.clip, square: false })?;
     v.inplace_op2(&g, &Moment { beta: h.beta2, clip: h.clip, square: true })?;
     theta.as_tensor().inplace_op3(&*m, &*v, &Weight { h: *h, wd })?;
-    if let Some((e, d)) = ema {
-        self::ema(e, theta, d)?;
-    }
     Ok(())
 }
 
@@ -93,7 +82,6 @@ pub(crate) fn step_reference(
     g: &Tensor,
     wd: f64,
     h: &Hyper,
-    ema: Option<(&Var, f64)>,
 ) -> Result<()> {
     let gi = if h.clip < 1.0 { (g * h.clip)? } else { g.clone() };
     let next_m = ((&*m * h.beta1)? + (&gi * (1.0 - h.beta1))?)?;
@@ -103,9 +91,6 @@ pub(crate) fn step_reference(
     theta.set(&next)?;
     *m = next_m;
     *v = next_v;
-    if let Some((e, d)) = ema {
-        ema_reference(e, theta, d)?;
-    }
     Ok(())
 }
 
@@ -339,8 +324,10 @@ mod tests {
                     let d = 0.5 + 0.1 * n as f64;
                     let [m0, m1] = &mut m;
                     let [v0, v1] = &mut v;
-                    step(&theta[0], m0, v0, &g, wd, &h, Some((&ema[0], d))).unwrap();
-                    step_reference(&theta[1], m1, v1, &g, wd, &h, Some((&ema[1], d))).unwrap();
+                    step(&theta[0], m0, v0, &g, wd, &h).unwrap();
+                    self::ema(&ema[0], &theta[0], d).unwrap();
+                    step_reference(&theta[1], m1, v1, &g, wd, &h).unwrap();
+                    ema_reference(&ema[1], &theta[1], d).unwrap();
                     let what = format!("{dims:?} clip {clip} wd {wd} step {n}");
                     assert_eq!(bits(theta[0].as_tensor()), bits(theta[1].as_tensor()), "weights, {what}");
                     assert_eq!(bits(&m[0]), bits(&m[1]), "first moment, {what}");

@@ -300,18 +300,13 @@ impl Trainer {
         };
         let d = ema_decay(&t, self.state.adam_step - 1);
         for (i, gi) in g.iter().enumerate() {
-            let ema = self.keeps_ema.then(|| (&self.ema_vars[i], d));
-            match gi {
-                Some(gi) => {
-                    let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
-                    adamw::step(&self.vars[i], &mut self.m[i], &mut self.v[i], gi, wd, &h, ema)?;
-                }
-                // AdamW leaves a variable without a gradient alone; the EMA still follows it.
-                None => {
-                    if let Some((e, d)) = ema {
-                        adamw::ema(e, &self.vars[i], d)?;
-                    }
-                }
+            // AdamW leaves a variable without a gradient alone; the EMA follows every one.
+            if let Some(gi) = gi {
+                let wd = if self.decay[i] { t.weight_decay } else { 0.0 };
+                adamw::step(&self.vars[i], &mut self.m[i], &mut self.v[i], gi, wd, &h)?;
+            }
+            if self.keeps_ema {
+                adamw::ema(&self.ema_vars[i], &self.vars[i], d)?;
             }
         }
         self.state.step = step;
