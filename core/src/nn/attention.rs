@@ -6,7 +6,8 @@
 //! and the output; its backward recomputes the probabilities chunk by chunk (the
 //! FlashAttention recipe, at tensor granularity). candle's own `sdpa` has no backward.
 
-use candle_core::{CpuStorage, CustomOp3, D, Device, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, D, Device, InplaceOp3, Layout, Shape, Tensor};
+use rayon::prelude::*;
 
 use crate::error::Result;
 
@@ -78,7 +79,8 @@ impl Attention {
         if crate::nn::composed::fused(q) {
             let s = q.matmul(&k.t()?)?;
             let mask = self.mask.as_ref().map(|m| m.to_dtype(candle_core::DType::F32)).transpose()?;
-            return crate::nn::softmax::masked_softmax(&s, mask.as_ref(), self.scale as f32);
+            crate::nn::softmax::masked_softmax_in_place(&s, mask.as_ref(), self.scale as f32)?;
+            return Ok(s);
         }
         let s = (q * self.scale)?.matmul(&k.t()?)?;
         let s = match &self.mask {
@@ -165,13 +167,63 @@ impl CustomOp3 for Attention {
             dv.push(p.t()?.matmul(&gc)?);
             let dp = gc.matmul(&vc.t()?)?;
             let delta = (&gc * &oc)?.sum_keepdim(D::Minus1)?;
-            let ds = ((p * dp.broadcast_sub(&delta)?)? * self.scale)?;
+            let ds = if crate::nn::composed::fused(&dp) {
+                // One pass over the [c, Nq, Nk] block, in dP's buffer, where the tensor
+                // expression makes three and allocates three blocks of that size.
+                dp.inplace_op3(&p, &delta, &SoftmaxBackward { scale: self.scale as f32 })?;
+                dp
+            } else {
+                ((p * dp.broadcast_sub(&delta)?)? * self.scale)?
+            };
             dq.push(ds.matmul(&kc)?);
             dk.push(ds.t()?.matmul(&qc)?);
         }
         // dq has q's shape; dk and dv have the keys' (more keys than queries under a prefix).
         let join = |parts: Vec<Tensor>, shape: &[usize]| Tensor::cat(&parts, 0)?.reshape(shape);
         Ok((Some(join(dq, &q_shape)?), Some(join(dk, &k_shape)?), Some(join(dv, &k_shape)?)))
+    }
+}
+
+/// The softmax backward through the scores, `dS = P * (dP - delta) * scale` per row (delta
+/// the row's `sum(dO * O)`), written over dP: the same operations in the same order as the
+/// tensor expression, so the same values.
+struct SoftmaxBackward {
+    scale: f32,
+}
+
+impl InplaceOp3 for SoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "modar-softmax-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut CpuStorage,
+        dst_l: &Layout,
+        p: &CpuStorage,
+        p_l: &Layout,
+        delta: &CpuStorage,
+        delta_l: &Layout,
+    ) -> candle_core::Result<()> {
+        let name = self.name();
+        let (p, delta) = (crate::nn::cpu::f32_slice(name, p, p_l)?, crate::nn::cpu::f32_slice(name, delta, delta_l)?);
+        let d = crate::nn::cpu::f32_slice_mut(name, dst, dst_l)?;
+        let cols = d.len() / delta.len().max(1);
+        if d.len() != p.len() || d.len() != cols * delta.len() {
+            candle_core::bail!("{name}: {} gradients, {} probabilities, {} row sums", d.len(), p.len(), delta.len());
+        }
+        let scale = self.scale;
+        d.par_chunks_mut(cols.max(1)).zip(p.par_chunks(cols.max(1))).zip(delta.par_iter()).for_each(|((d, p), &dl)| {
+            crate::nn::simd::wide(
+                #[inline(always)]
+                || {
+                    for (d, &p) in d.iter_mut().zip(p) {
+                        *d = (p * (*d - dl)) * scale;
+                    }
+                },
+            )
+        });
+        Ok(())
     }
 }
 
@@ -274,6 +326,26 @@ mod tests {
                 assert!(d < 1e-4, "d{name} differs by {d} with {rows} rows per chunk");
             }
         }
+    }
+
+    #[test]
+    fn the_in_place_softmax_backward_equals_its_tensor_expression() {
+        let dev = Device::Cpu;
+        let (c, nq, nk) = (3, 5, 11);
+        let p = candle_nn::ops::softmax_last_dim(&Tensor::randn(0f32, 1.0, (c, nq, nk), &dev).unwrap()).unwrap();
+        let dp = Tensor::randn(0f32, 1.0, (c, nq, nk), &dev).unwrap();
+        let delta = Tensor::randn(0f32, 1.0, (c, nq, 1), &dev).unwrap();
+        let expected = ((&p * dp.broadcast_sub(&delta).unwrap()).unwrap() * 0.125).unwrap();
+        let ours = dp.copy().unwrap();
+        ours.inplace_op3(&p, &delta, &SoftmaxBackward { scale: 0.125 }).unwrap();
+        assert_eq!(
+            ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            expected.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        // A row sum per row or an error naming the op, never a silent misread.
+        let bad = Tensor::zeros((c, nq + 1, 1), candle_core::DType::F32, &dev).unwrap();
+        let err = dp.copy().unwrap().inplace_op3(&p, &bad, &SoftmaxBackward { scale: 0.125 }).unwrap_err();
+        assert!(err.to_string().contains("modar-softmax-backward"), "{err}");
     }
 
     /// The paper's training sequence: 3,856 tokens (observation, context and prediction

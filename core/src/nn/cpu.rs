@@ -11,6 +11,19 @@ pub(crate) fn f32_slice<'a>(op: &str, s: &'a CpuStorage, layout: &Layout) -> can
     }
 }
 
+/// The contiguous f32 values of a storage an in-place op writes.
+pub(crate) fn f32_slice_mut<'a>(
+    op: &str,
+    dst: &'a mut CpuStorage,
+    layout: &Layout,
+) -> candle_core::Result<&'a mut [f32]> {
+    let Some((a, b)) = layout.contiguous_offsets() else { candle_core::bail!("{op} expects a contiguous destination") };
+    match dst {
+        CpuStorage::F32(d) => Ok(&mut d[a..b]),
+        _ => candle_core::bail!("{op} expects f32 tensors"),
+    }
+}
+
 /// A contiguous f32 CPU tensor's values, borrowed for as long as this lives.
 pub(crate) struct F32s<'a> {
     storage: StorageRef<'a>,

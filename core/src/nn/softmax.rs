@@ -5,12 +5,12 @@
 //! full-size temporary) and candle's softmax, whose libm `expf` is scalar: 25 % of the
 //! paper preset's inference in the profile. Forward only: it is used where nothing
 //! differentiates through it (inside the attention op's forward and its recomputing
-//! backward, and for inspection); candle refuses to backpropagate through it.
+//! backward, and for inspection); as an in-place op it records no gradient.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::nn::cpu::f32_slice;
+use crate::nn::cpu::{f32_slice, f32_slice_mut};
 use crate::nn::simd::{lane_max, lane_sum, wide};
 
 /// Logits this far below the row's maximum get probability exactly 0 (as candle's softmax
@@ -22,28 +22,20 @@ const CUTOFF: f32 = -60.0;
 /// Elements per parallel task, whole rows at a time.
 const PAR_ELEMS: usize = 1 << 15;
 
-/// softmax over the last dim of `scores * scale + mask`: `scores` `[.., Nq, Nk]`, `mask`
-/// additive `[Nq, Nk]` (broadcast over the leading dims). Contiguous f32 CPU tensors.
-pub(crate) fn masked_softmax(scores: &Tensor, mask: Option<&Tensor>, scale: f32) -> candle_core::Result<Tensor> {
-    let scores = scores.contiguous()?;
+/// softmax over the last dim of `scores * scale + mask`, written over `scores` (a freshly
+/// computed score block: the probabilities need no second block of its size, which at the
+/// paper's 3,856 tokens is 59 MB per head, allocated and page-cleared twice per block and
+/// step). `scores` `[.., Nq, Nk]` and `mask` additive `[Nq, Nk]` (broadcast over the leading
+/// dims), contiguous f32 CPU tensors.
+pub(crate) fn masked_softmax_in_place(scores: &Tensor, mask: Option<&Tensor>, scale: f32) -> candle_core::Result<()> {
     match mask {
-        Some(m) => scores.apply_op2_no_bwd(&m.contiguous()?, &MaskedSoftmax { scale }),
-        None => scores.apply_op1_no_bwd(&MaskedSoftmax { scale }),
+        Some(m) => scores.inplace_op2(&m.contiguous()?, &MaskedSoftmax { scale }),
+        None => scores.inplace_op1(&MaskedSoftmax { scale }),
     }
 }
 
 struct MaskedSoftmax {
     scale: f32,
-}
-
-/// One row: `out = softmax(s * scale + mask)`, `out` used as the scratch for the logits.
-#[inline(always)]
-fn row(s: &[f32], mask: Option<&[f32]>, scale: f32, out: &mut [f32]) {
-    match mask {
-        Some(m) => out.iter_mut().zip(s.iter().zip(m)).for_each(|(o, (&x, &m))| *o = x * scale + m),
-        None => out.iter_mut().zip(s).for_each(|(o, &x)| *o = x * scale),
-    }
-    normalise(out);
 }
 
 /// One row in place: `s = softmax(s * scale + mask)`.
@@ -69,7 +61,7 @@ fn normalise(out: &mut [f32]) {
 }
 
 impl MaskedSoftmax {
-    fn run(&self, s: &[f32], shape: &Shape, mask: Option<(&[f32], &Shape)>) -> candle_core::Result<CpuStorage> {
+    fn run(&self, s: &mut [f32], shape: &Shape, mask: Option<(&[f32], &Shape)>) -> candle_core::Result<()> {
         let dims = shape.dims();
         let (nq, nk) = match dims {
             [.., nq, nk] => (*nq, *nk),
@@ -80,54 +72,43 @@ impl MaskedSoftmax {
         {
             candle_core::bail!("masked softmax: mask {ms:?} does not match scores {shape:?}");
         }
-        let mut out = vec![0f32; s.len()];
         if nk == 0 {
-            return Ok(CpuStorage::F32(out));
+            return Ok(());
         }
         let rows_per_task = (PAR_ELEMS / nk).max(1);
-        out.par_chunks_mut(rows_per_task * nk).zip(s.par_chunks(rows_per_task * nk)).enumerate().for_each(
-            |(t, (o, x))| {
-                wide(
-                    #[inline(always)]
-                    || {
-                        for (r, (o, x)) in o.chunks_mut(nk).zip(x.chunks(nk)).enumerate() {
-                            let q = (t * rows_per_task + r) % nq;
-                            row(x, mask.map(|(m, _)| &m[q * nk..(q + 1) * nk]), self.scale, o);
-                        }
-                    },
-                )
-            },
-        );
-        Ok(CpuStorage::F32(out))
+        s.par_chunks_mut(rows_per_task * nk).enumerate().for_each(|(t, x)| {
+            wide(
+                #[inline(always)]
+                || {
+                    for (r, x) in x.chunks_mut(nk).enumerate() {
+                        let q = (t * rows_per_task + r) % nq;
+                        row_in_place(x, mask.map(|(m, _)| &m[q * nk..(q + 1) * nk]), self.scale);
+                    }
+                },
+            )
+        });
+        Ok(())
     }
 }
 
-impl CustomOp1 for MaskedSoftmax {
+impl InplaceOp1 for MaskedSoftmax {
     fn name(&self) -> &'static str {
         "modar-masked-softmax"
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = f32_slice("masked softmax", s, l)?;
-        Ok((self.run(x, l.shape(), None)?, l.shape().clone()))
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        self.run(f32_slice_mut("masked softmax", s, l)?, l.shape(), None)
     }
 }
 
-impl CustomOp2 for MaskedSoftmax {
+impl InplaceOp2 for MaskedSoftmax {
     fn name(&self) -> &'static str {
         "modar-masked-softmax"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = f32_slice("masked softmax", s1, l1)?;
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
         let m = f32_slice("masked softmax", s2, l2)?;
-        Ok((self.run(x, l1.shape(), Some((m, l2.shape())))?, l1.shape().clone()))
+        self.run(f32_slice_mut("masked softmax", s1, l1)?, l1.shape(), Some((m, l2.shape())))
     }
 }
 
@@ -136,6 +117,12 @@ impl CustomOp2 for MaskedSoftmax {
 mod tests {
     use super::*;
     use candle_core::{D, Device};
+
+    fn masked_softmax(s: &Tensor, mask: Option<&Tensor>, scale: f32) -> candle_core::Result<Tensor> {
+        let out = s.copy()?;
+        masked_softmax_in_place(&out, mask, scale)?;
+        Ok(out)
+    }
 
     fn reference(s: &Tensor, mask: Option<&Tensor>, scale: f64) -> Tensor {
         let s = (s * scale).unwrap();

@@ -15,7 +15,7 @@ use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
 use rayon::prelude::*;
 
 use crate::error::Result;
-use crate::nn::cpu::{F32s, f32_slice};
+use crate::nn::cpu::{F32s, f32_slice, f32_slice_mut};
 
 /// Elements per parallel task (below this a pass runs on the calling thread).
 const CHUNK: usize = 1 << 15;
@@ -105,15 +105,6 @@ fn ema_reference(e: &Var, theta: &Var, d: f64) -> Result<()> {
 #[inline(always)]
 fn affine(x: f32, mul: f32, add: f32) -> f32 {
     x * mul + add
-}
-
-/// The contiguous f32 values of a destination storage.
-fn f32_slice_mut<'a>(op: &str, dst: &'a mut CpuStorage, layout: &Layout) -> candle_core::Result<&'a mut [f32]> {
-    let Some((a, b)) = layout.contiguous_offsets() else { candle_core::bail!("{op} expects a contiguous variable") };
-    match dst {
-        CpuStorage::F32(d) => Ok(&mut d[a..b]),
-        _ => candle_core::bail!("{op} expects f32 tensors"),
-    }
 }
 
 fn same_len(op: &str, d: &[f32], s: &[f32]) -> candle_core::Result<()> {
