@@ -5,14 +5,31 @@
 //! 2 GB per block for the paper's 3,856-token training sequence. This op keeps only q, k, v
 //! and the output; its backward recomputes the probabilities chunk by chunk (the
 //! FlashAttention recipe, at tensor granularity). candle's own `sdpa` has no backward.
+//!
+//! Block-causal masks are mostly masked: the paper's training sequence lets 40 % of its
+//! (query, key) pairs attend. On the CPU in f32 the op reads the mask once (cached per mask
+//! tensor) into runs of query rows that share one mask row, and computes each run against
+//! only the keys it may see (gathered), so the masked 60 % of every score GEMM, softmax and
+//! gradient GEMM is never computed. This is exact: a masked key's probability in the dense
+//! computation is exactly 0 (below the softmax's cut-off), and it contributes nothing to
+//! any gradient.
 
-use candle_core::{CpuStorage, CustomOp3, D, Device, InplaceOp3, Layout, Shape, Tensor};
+use std::sync::{Arc, LazyLock, Mutex};
+
+use candle_core::{CpuStorage, CustomOp3, D, DType, Device, InplaceOp3, Layout, Shape, Tensor, TensorId};
 use rayon::prelude::*;
 
 use crate::error::Result;
 
 /// Upper bound on the bytes of one chunk's `[chunk, N, N]` probability tensor.
 const CHUNK_BYTES: usize = 64 << 20;
+/// Mask values at or below this are skipped keys (`model::sequence::MASKED` is -1e9): with
+/// at least one visible key in the row, such a logit is far below the softmax cut-off, so
+/// its probability is exactly 0 in the dense computation too.
+const SKIPPED: f32 = -1e8;
+/// Below this many query rows per run on average, runs are too short for their GEMMs to pay
+/// (a causal mask gives one row per run) and the op computes the dense masked product.
+const MIN_RUN: usize = 16;
 
 /// softmax(q k^T * scale + mask) v over `[B, heads, N, d]` tensors; `mask` is additive `[N, N]`.
 /// On the CPU the op needs f32; another dtype there (bf16) runs the same chunks as plain
@@ -31,7 +48,7 @@ pub fn probabilities(q: &Tensor, k: &Tensor, mask: Option<&Tensor>) -> Result<Te
     let (b, h, nq, d) = q.dims4()?;
     let nk = k.dim(2)?;
     let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned(), chunk_bytes: CHUNK_BYTES };
-    let p = op.probs(&q.detach().reshape((b * h, nq, d))?, &k.detach().reshape((b * h, nk, d))?)?;
+    let p = op.probs(&q.detach().reshape((b * h, nq, d))?, &k.detach().reshape((b * h, nk, d))?, mask)?;
     Ok(p.reshape((b, h, nq, nk))?)
 }
 
@@ -51,39 +68,157 @@ fn as_tensor(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
     }
 }
 
+/// A run of consecutive query rows that share one mask row, and the keys that row sees.
+#[derive(Debug)]
+struct Run {
+    start: usize,
+    len: usize,
+    keys: Keys,
+}
+
+#[derive(Debug)]
+enum Keys {
+    /// Every key, with nothing added to the scores.
+    All,
+    /// Only these keys (u32 indices), with nothing added; every other key is skipped.
+    Some(Tensor),
+    /// Every key, with the mask's rows added (values other than 0 and skipped, or a row
+    /// that sees nothing, which the softmax makes uniform).
+    Masked,
+}
+
+/// The runs of the last few masks seen (a training step builds one mask and every block's
+/// forward and backward reads it).
+type Runs = Arc<Vec<Run>>;
+static RUNS: LazyLock<Mutex<Vec<(TensorId, Runs)>>> = LazyLock::new(|| Mutex::new(Vec::new()));
+const CACHED_MASKS: usize = 4;
+
+/// The runs of an additive `[nq, nk]` mask; one masked run where runs would be too short.
+fn runs_of(mask: &[f32], nq: usize, nk: usize, device: &Device) -> candle_core::Result<Vec<Run>> {
+    let dense = || vec![Run { start: 0, len: nq, keys: Keys::Masked }];
+    if nk == 0 || mask.len() != nq * nk {
+        return Ok(dense());
+    }
+    let row = |i: usize| &mask[i * nk..(i + 1) * nk];
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+    let mut bounds = Vec::new();
+    let mut start = 0;
+    while start < nq {
+        let mut end = start + 1;
+        while end < nq && same(row(end), row(start)) {
+            end += 1;
+        }
+        bounds.push((start, end - start));
+        start = end;
+    }
+    if bounds.len() * MIN_RUN > nq {
+        return Ok(dense());
+    }
+    bounds
+        .into_iter()
+        .map(|(start, len)| {
+            let r = row(start);
+            let mut visible = Vec::new();
+            let mut other = false;
+            for (j, &v) in r.iter().enumerate() {
+                if v == 0.0 {
+                    visible.push(j as u32);
+                } else if v > SKIPPED || v.is_nan() {
+                    other = true;
+                }
+            }
+            let keys = if other || visible.is_empty() {
+                Keys::Masked
+            } else if visible.len() == nk {
+                Keys::All
+            } else {
+                let n = visible.len();
+                Keys::Some(Tensor::from_vec(visible, n, device)?)
+            };
+            Ok(Run { start, len, keys })
+        })
+        .collect()
+}
+
 impl Attention {
     /// Rows of `[B*heads]` per chunk so a chunk's `[c, N, N]` stays under `chunk_bytes`.
     fn chunk(&self, bh: usize, n: usize) -> usize {
         (self.chunk_bytes / (n * n * 4).max(1)).clamp(1, bh.max(1))
     }
 
+    /// The runs of query rows to compute (`nq` queries over `nk` keys): from the mask on
+    /// the CPU in f32, else (and without a mask) one run of every row.
+    fn runs(&self, q: &Tensor, nq: usize, nk: usize) -> candle_core::Result<Runs> {
+        let whole = |keys| Ok(Arc::new(vec![Run { start: 0, len: nq, keys }]));
+        let Some(mask) = &self.mask else { return whole(Keys::All) };
+        if !crate::nn::composed::fused(q) || mask.dtype() != DType::F32 || mask.dims() != [nq, nk] {
+            return whole(Keys::Masked);
+        }
+        let mut cache = RUNS.lock().map_err(|_| candle_core::Error::Msg("attention: runs cache poisoned".into()))?;
+        if let Some((_, runs)) = cache.iter().find(|(id, _)| *id == mask.id()) {
+            return Ok(runs.clone());
+        }
+        let m = mask.contiguous()?;
+        let runs = Arc::new(runs_of(crate::nn::cpu::F32s::of("attention", &m)?.slice()?, nq, nk, q.device())?);
+        if cache.len() >= CACHED_MASKS {
+            cache.remove(0);
+        }
+        cache.push((mask.id(), runs.clone()));
+        Ok(runs)
+    }
+
+    /// A run's keys and values out of a chunk's `[c, Nk, d]`, and the mask rows it adds.
+    fn run_inputs(&self, run: &Run, k: &Tensor, v: &Tensor) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
+        Ok(match &run.keys {
+            Keys::All => (k.clone(), v.clone(), None),
+            Keys::Some(idx) => (k.index_select(idx, 1)?, v.index_select(idx, 1)?, None),
+            Keys::Masked => {
+                let rows = |m: &Tensor| match run.start == 0 && m.dim(0).ok() == Some(run.len) {
+                    true => Ok(m.clone()),
+                    false => m.narrow(0, run.start, run.len),
+                };
+                (k.clone(), v.clone(), self.mask.as_ref().map(rows).transpose()?)
+            }
+        })
+    }
+
     /// softmax(q k^T * scale + mask) v of q `[B, heads, Nq, d]`, k and v `[B, heads, Nk, d]`,
-    /// chunk by chunk over `B * heads`; contiguous `[B, heads, Nq, d]`.
+    /// chunk by chunk over `B * heads` and run by run over the queries; contiguous
+    /// `[B, heads, Nq, d]`.
     fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
         let shape = q.shape().clone();
         let (q, k, v) = (flat3(q)?, flat3(k)?, flat3(v)?);
-        let (bh, n, _) = q.dims3()?;
-        let c = self.chunk(bh, n.max(k.dim(1)?));
+        let (bh, nq, _) = q.dims3()?;
+        let nk = k.dim(1)?;
+        let runs = self.runs(&q, nq, nk)?;
+        let c = self.chunk(bh, nq.max(nk));
         let mut outs = Vec::with_capacity(bh.div_ceil(c));
         for start in (0..bh).step_by(c) {
             let len = c.min(bh - start);
             let (qc, kc, vc) = (q.narrow(0, start, len)?, k.narrow(0, start, len)?, v.narrow(0, start, len)?);
-            outs.push(self.probs(&qc, &kc)?.matmul(&vc)?);
+            let mut parts = Vec::with_capacity(runs.len());
+            for run in runs.iter() {
+                let qr = qc.narrow(1, run.start, run.len)?.contiguous()?;
+                let (kr, vr, mr) = self.run_inputs(run, &kc, &vc)?;
+                parts.push(self.probs(&qr, &kr, mr.as_ref())?.matmul(&vr)?);
+            }
+            outs.push(if parts.len() == 1 { parts.remove(0) } else { Tensor::cat(&parts, 1)? });
         }
         Tensor::cat(&outs, 0)?.reshape(shape)
     }
 
-    /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]`.
-    /// On the CPU in f32, scale, mask and softmax are one pass (`nn::softmax`).
-    fn probs(&self, q: &Tensor, k: &Tensor) -> candle_core::Result<Tensor> {
+    /// Probabilities `[c, Nq, Nk]` of a chunk of q `[c, Nq, d]`, k `[c, Nk, d]` under the
+    /// additive `mask` `[Nq, Nk]`. On the CPU in f32, scale, mask and softmax are one pass
+    /// (`nn::softmax`).
+    fn probs(&self, q: &Tensor, k: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
         if crate::nn::composed::fused(q) {
             let s = q.matmul(&k.t()?)?;
-            let mask = self.mask.as_ref().map(|m| m.to_dtype(candle_core::DType::F32)).transpose()?;
+            let mask = mask.map(|m| m.to_dtype(candle_core::DType::F32)).transpose()?;
             crate::nn::softmax::masked_softmax_in_place(&s, mask.as_ref(), self.scale as f32)?;
             return Ok(s);
         }
         let s = (q * self.scale)?.matmul(&k.t()?)?;
-        let s = match &self.mask {
+        let s = match mask {
             Some(m) => s.broadcast_add(&m.to_dtype(s.dtype())?)?,
             None => s,
         };
@@ -156,27 +291,56 @@ impl CustomOp3 for Attention {
         let (q_shape, k_shape) = (q.dims().to_vec(), k.dims().to_vec());
         let (q, k, v) = (flat3(&q.detach())?, flat3(&k.detach())?, flat3(&v.detach())?);
         let (o, go) = (flat3(&out.detach())?, flat3(&grad_out.detach().contiguous()?)?);
-        let (bh, n, _) = q.dims3()?;
-        let c = self.chunk(bh, n.max(k.dim(1)?));
+        let (bh, nq, _) = q.dims3()?;
+        let nk = k.dim(1)?;
+        let runs = self.runs(&q, nq, nk)?;
+        let c = self.chunk(bh, nq.max(nk));
         let (mut dq, mut dk, mut dv) = (Vec::new(), Vec::new(), Vec::new());
         for start in (0..bh).step_by(c) {
             let len = c.min(bh - start);
             let sl = |t: &Tensor| t.narrow(0, start, len);
             let (qc, kc, vc, oc, gc) = (sl(&q)?, sl(&k)?, sl(&v)?, sl(&o)?, sl(&go)?);
-            let p = self.probs(&qc, &kc)?;
-            dv.push(p.t()?.matmul(&gc)?);
-            let dp = gc.matmul(&vc.t()?)?;
             let delta = (&gc * &oc)?.sum_keepdim(D::Minus1)?;
-            let ds = if crate::nn::composed::fused(&dp) {
-                // One pass over the [c, Nq, Nk] block, in dP's buffer, where the tensor
-                // expression makes three and allocates three blocks of that size.
-                dp.inplace_op3(&p, &delta, &SoftmaxBackward { scale: self.scale as f32 })?;
-                dp
-            } else {
-                ((p * dp.broadcast_sub(&delta)?)? * self.scale)?
-            };
-            dq.push(ds.matmul(&kc)?);
-            dk.push(ds.t()?.matmul(&qc)?);
+            let (mut dq_parts, mut dkc, mut dvc): (Vec<Tensor>, Option<Tensor>, Option<Tensor>) =
+                (Vec::with_capacity(runs.len()), None, None);
+            for run in runs.iter() {
+                let rows = |t: &Tensor| t.narrow(1, run.start, run.len)?.contiguous();
+                let (qr, gr, dr) = (rows(&qc)?, rows(&gc)?, rows(&delta)?);
+                let (kr, vr, mr) = self.run_inputs(run, &kc, &vc)?;
+                let p = self.probs(&qr, &kr, mr.as_ref())?;
+                let dvr = p.t()?.matmul(&gr)?;
+                let dp = gr.matmul(&vr.t()?)?;
+                let ds = if crate::nn::composed::fused(&dp) {
+                    // One pass over the [c, Nq, Nk] block, in dP's buffer, where the tensor
+                    // expression makes three and allocates three blocks of that size.
+                    dp.inplace_op3(&p, &dr, &SoftmaxBackward { scale: self.scale as f32 })?;
+                    dp
+                } else {
+                    ((p * dp.broadcast_sub(&dr)?)? * self.scale)?
+                };
+                dq_parts.push(ds.matmul(&kr)?);
+                let dkr = ds.t()?.matmul(&qr)?;
+                // The keys' gradients gather every run's share (a run saw all keys, or some).
+                let add = |acc: Option<Tensor>, part: Tensor| -> candle_core::Result<Option<Tensor>> {
+                    Ok(Some(match (&run.keys, acc) {
+                        (Keys::Some(idx), acc) => {
+                            let base = match acc {
+                                Some(a) => a,
+                                None => Tensor::zeros(kc.shape(), kc.dtype(), kc.device())?,
+                            };
+                            base.index_add(idx, &part, 1)?
+                        }
+                        (_, Some(a)) => (a + part)?,
+                        (_, None) => part,
+                    }))
+                };
+                dkc = add(dkc, dkr)?;
+                dvc = add(dvc, dvr)?;
+            }
+            dq.push(if dq_parts.len() == 1 { dq_parts.remove(0) } else { Tensor::cat(&dq_parts, 1)? });
+            let none = || candle_core::Error::Msg("attention: no query rows".into());
+            dk.push(dkc.ok_or_else(none)?);
+            dv.push(dvc.ok_or_else(none)?);
         }
         // dq has q's shape; dk and dv have the keys' (more keys than queries under a prefix).
         let join = |parts: Vec<Tensor>, shape: &[usize]| Tensor::cat(&parts, 0)?.reshape(shape);
@@ -346,6 +510,76 @@ mod tests {
         let bad = Tensor::zeros((c, nq + 1, 1), candle_core::DType::F32, &dev).unwrap();
         let err = dp.copy().unwrap().inplace_op3(&p, &bad, &SoftmaxBackward { scale: 0.125 }).unwrap_err();
         assert!(err.to_string().contains("modar-softmax-backward"), "{err}");
+    }
+
+    /// A segment-structured mask over `n` = 160 rows: runs of 64 and 32 rows that see some
+    /// keys, a run that sees all, one that sees none (uniform, as dense), and one with a
+    /// soft (not skipped) bias.
+    fn segment_mask(n: usize) -> Tensor {
+        let segment = |i: usize| [0, 64, 96, 120, 136, n].iter().rposition(|&b| b <= i).unwrap_or(0);
+        let m: Vec<f32> = (0..n * n)
+            .map(|i| {
+                let (r, c) = (segment(i / n), segment(i % n));
+                match r {
+                    2 => 0.0,
+                    3 => -1e9,
+                    4 if c == 0 => -2.5,
+                    4 => 0.0,
+                    _ if c <= r => 0.0,
+                    _ => -1e9,
+                }
+            })
+            .collect();
+        Tensor::from_vec(m, (n, n), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn runs_of_a_segment_mask_skip_exactly_the_masked_keys() {
+        let n = 160;
+        let m = segment_mask(n).flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let runs = runs_of(&m, n, n, &Device::Cpu).unwrap();
+        let summary: Vec<(usize, usize, String)> = runs
+            .iter()
+            .map(|r| {
+                let keys = match &r.keys {
+                    Keys::All => "all".to_string(),
+                    Keys::Masked => "masked".to_string(),
+                    Keys::Some(idx) => format!("{}", idx.dim(0).unwrap()),
+                };
+                (r.start, r.len, keys)
+            })
+            .collect();
+        let expected = [(0, 64, "64"), (64, 32, "96"), (96, 24, "all"), (120, 16, "masked"), (136, 24, "masked")];
+        assert_eq!(summary, expected.map(|(a, b, c)| (a, b, c.to_string())).to_vec());
+        // A causal mask has one row per run: too short, so one dense masked run.
+        let causal: Vec<f32> = (0..n * n).map(|i| if i % n > i / n { -1e9 } else { 0.0 }).collect();
+        let runs = runs_of(&causal, n, n, &Device::Cpu).unwrap();
+        assert!(runs.len() == 1 && matches!(runs[0].keys, Keys::Masked) && runs[0].len == n);
+    }
+
+    #[test]
+    fn skipping_masked_keys_matches_the_dense_reference_forward_and_backward() {
+        let (b, h, n, d) = (2, 3, 160, 8);
+        let dev = Device::Cpu;
+        let mask = segment_mask(n);
+        let m = mask.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(runs_of(&m, n, n, &dev).unwrap().len(), 5, "the mask must take the skipping path");
+        let mk = || Var::from_tensor(&(Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap() * 2.0).unwrap()).unwrap();
+        let (q, k, v) = (mk(), mk(), mk());
+        let w = Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
+        // Whole chunks and one (sample, head) per chunk.
+        for chunk_bytes in [CHUNK_BYTES, 1] {
+            let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: Some(mask.clone()), chunk_bytes };
+            let ours = q.as_tensor().apply_op3(k.as_tensor(), v.as_tensor(), op).unwrap();
+            let theirs = reference(&q, &k, &v, Some(&mask));
+            assert!(max_diff(&ours, &theirs) < 1e-5, "forward differs by {}", max_diff(&ours, &theirs));
+            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, x) in [("q", &q), ("k", &k), ("v", &v)] {
+                let diff = max_diff(g1.get(x).unwrap(), g2.get(x).unwrap());
+                assert!(diff < 1e-4, "d{name} differs by {diff} ({chunk_bytes} bytes per chunk)");
+            }
+        }
     }
 
     /// The paper's training sequence: 3,856 tokens (observation, context and prediction
