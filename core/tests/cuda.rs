@@ -74,10 +74,10 @@ fn every_custom_op_and_its_gradients_match_on_cuda() {
     for per_token in [1usize, 13] {
         let (x, m) = (randn(&[2, 13, 96], 2.0), [2, per_token, 96]);
         compare("ln_modulate", &dev, &[x.clone(), randn(&m, 0.5), randn(&m, 0.5)], |t| {
-            adaln::ln_modulate(&t[0], &t[1], &t[2]).unwrap()
+            adaln::ln_modulate(&t[0], &t[1], &t[2], None).unwrap()
         });
         compare("gated_residual", &dev, &[x.clone(), randn(&[2, 13, 96], 1.0), randn(&m, 0.5)], |t| {
-            adaln::gated_residual(&t[0], &t[1], &t[2]).unwrap()
+            adaln::gated_residual(&t[0], &t[1], &t[2], None).unwrap()
         });
     }
     let pos: Vec<Position> = (0..29).map(|i| [(i % 7) as f32, (i % 3) as f32, (i / 3) as f32]).collect();

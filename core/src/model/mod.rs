@@ -381,7 +381,7 @@ impl Wam {
     pub fn run_expert(&self, stream: Stream, h: &Tensor, silu_c: &Tensor) -> Result<Tensor> {
         let e = self.experts.get(&stream).ok_or_else(|| self.no_stream(stream))?;
         let rope = self.rope_stream(stream)?;
-        let cond = SegmentCond { silu_c: silu_c.clone(), token_segment: None };
+        let cond = SegmentCond { silu_c: silu_c.clone(), segments: None };
         let mut x = match &e.in_proj {
             Some(p) => p.forward(h)?,
             None => h.clone(),

@@ -8,6 +8,7 @@ use candle_core::{DType, Tensor};
 use crate::error::Result;
 use crate::formulation::{Formulation, Role, token_mask};
 use crate::model::Wam;
+use crate::nn::adaln::TokenSegments;
 use crate::nn::layers::SegmentCond;
 use crate::nn::rope::RopeTables;
 use crate::stream::Modality;
@@ -54,10 +55,9 @@ impl Sequence {
         let x = Tensor::cat(&toks, 1)?;
         let taus: Vec<Tensor> = segments.iter().map(|s| s.tau.unsqueeze(1)).collect::<candle_core::Result<_>>()?;
         let silu_c = model.condition(base, &Tensor::cat(&taus, 1)?)?;
-        let token_segment = if segments.len() > 1 {
+        let token_segments = if segments.len() > 1 {
             let idx: Vec<u32> = lens.iter().enumerate().flat_map(|(i, &l)| std::iter::repeat_n(i as u32, l)).collect();
-            let n = idx.len();
-            Some(Tensor::from_vec(idx, n, device)?)
+            Some(TokenSegments::new(idx, device)?)
         } else {
             None
         };
@@ -72,7 +72,7 @@ impl Sequence {
             spans.push((role, start, len));
             start += len;
         }
-        Ok(Self { x, cond: SegmentCond { silu_c, token_segment }, rope, mask, spans })
+        Ok(Self { x, cond: SegmentCond { silu_c, segments: token_segments }, rope, mask, spans })
     }
 
     /// Index of the segment with `role`.

@@ -83,12 +83,12 @@ mod tests {
         assert_eq!(b.dtype(), DType::F64);
         assert!(max_abs(&a, &b) < 1e-4, "gelu {}", max_abs(&a, &b));
 
-        let a = crate::nn::adaln::ln_modulate(&x, &s, &c).unwrap();
-        let b = crate::nn::adaln::ln_modulate(&f64s(&x), &f64s(&s), &f64s(&c)).unwrap();
+        let a = crate::nn::adaln::ln_modulate(&x, &s, &c, None).unwrap();
+        let b = crate::nn::adaln::ln_modulate(&f64s(&x), &f64s(&s), &f64s(&c), None).unwrap();
         assert!(max_abs(&a, &b) < 1e-4, "ln_modulate {}", max_abs(&a, &b));
 
-        let a = crate::nn::adaln::gated_residual(&x, &x, &c).unwrap();
-        let b = crate::nn::adaln::gated_residual(&f64s(&x), &f64s(&x), &f64s(&c)).unwrap();
+        let a = crate::nn::adaln::gated_residual(&x, &x, &c, None).unwrap();
+        let b = crate::nn::adaln::gated_residual(&f64s(&x), &f64s(&x), &f64s(&c), None).unwrap();
         assert!(max_abs(&a, &b) < 1e-5, "gated_residual {}", max_abs(&a, &b));
 
         let rows = x.reshape((10, 12)).unwrap();
@@ -111,9 +111,9 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (1, 3, 8), &dev).unwrap();
         let z = Tensor::zeros((1, 1, 8), DType::F32, &dev).unwrap();
-        let a = crate::nn::adaln::ln_modulate(&x, &z, &z).unwrap();
+        let a = crate::nn::adaln::ln_modulate(&x, &z, &z, None).unwrap();
         let bf = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
-        let b = crate::nn::adaln::ln_modulate(&bf(&x), &bf(&z), &bf(&z)).unwrap();
+        let b = crate::nn::adaln::ln_modulate(&bf(&x), &bf(&z), &bf(&z), None).unwrap();
         assert_eq!(b.dtype(), DType::BF16);
         // bf16 keeps 8 bits of mantissa: a normalised value is within 1/64 of f32's.
         assert!(max_abs(&a, &b) < 3e-2, "{}", max_abs(&a, &b));

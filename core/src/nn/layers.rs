@@ -9,7 +9,7 @@ use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
-use crate::nn::adaln::{gated_residual, ln_modulate};
+use crate::nn::adaln::{TokenSegments, gated_residual, ln_modulate};
 use crate::nn::bias::add_bias;
 use crate::nn::rope::RopeTables;
 
@@ -64,32 +64,26 @@ pub fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Line
     Linear::with_init(in_dim, out_dim, Init::Const(0.0), vb)
 }
 
-/// Per-segment conditioning broadcast to tokens.
+/// Per-segment conditioning.
 ///
 /// adaLN is evaluated once per (sample, segment) — every token of a segment shares its
-/// stream's flow time, proprio and task — and then expanded to the segment's tokens.
+/// stream's flow time, proprio and task — and the fused adaLN ops read each token's
+/// segment row in place (`nn::adaln::TokenSegments`), so the modulation is never expanded
+/// to the tokens.
 #[derive(Debug, Clone)]
 pub struct SegmentCond {
     /// SiLU(c): `[B, S, cond_dim]`.
     pub silu_c: Tensor,
-    /// Segment index of each token, `[N]` (u32), or `None` when S = 1.
-    pub token_segment: Option<Tensor>,
+    /// The segment of each token, or `None` when S = 1.
+    pub segments: Option<TokenSegments>,
 }
 
 impl SegmentCond {
-    /// Applies a modulation layer per segment, splits it into `parts` and expands each to
-    /// `[B, N or 1, out / parts]`. Split before expanding: the backward pass of a split
-    /// then runs over segments, not over every token (a narrow's gradient is a full-size
-    /// concatenation with zeros).
-    fn per_token(&self, ada: &Linear, parts: usize) -> Result<Vec<Tensor>> {
+    /// Applies a modulation layer per segment and splits it into `parts`, each `[B, S,
+    /// out / parts]` (contiguous, so the split's backward runs over segments, not tokens).
+    fn per_segment(&self, ada: &Linear, parts: usize) -> Result<Vec<Tensor>> {
         let m = ada.forward(&self.silu_c)?;
-        m.chunk(parts, D::Minus1)?
-            .into_iter()
-            .map(|c| match &self.token_segment {
-                Some(idx) => Ok(c.contiguous()?.index_select(idx, 1)?),
-                None => Ok(c.contiguous()?),
-            })
-            .collect()
+        Ok(m.chunk(parts, D::Minus1)?.into_iter().map(|c| c.contiguous()).collect::<candle_core::Result<_>>()?)
     }
 }
 
@@ -135,14 +129,15 @@ impl Block {
         prefix: Option<(&Tensor, &Tensor)>,
         weights: Option<&mut Vec<Tensor>>,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let m = cond.per_token(&self.ada, 6)?;
+        let m = cond.per_segment(&self.ada, 6)?;
         let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
-        let y = ln_modulate(x, shift1, scale1)?;
+        let segs = cond.segments.as_ref();
+        let y = ln_modulate(x, shift1, scale1, segs)?;
         let (a, k, v) = self.attention(&y, rope, mask, prefix, weights)?;
-        let x = gated_residual(x, &self.proj.forward(&a)?, gate1)?;
-        let y = ln_modulate(&x, shift2, scale2)?;
+        let x = gated_residual(x, &self.proj.forward(&a)?, gate1, segs)?;
+        let y = ln_modulate(&x, shift2, scale2, segs)?;
         let mlp = self.fc2.forward(&crate::nn::gelu::gelu(&self.fc1.forward(&y)?)?)?;
-        Ok((gated_residual(&x, &mlp, gate2)?, k, v))
+        Ok((gated_residual(&x, &mlp, gate2, segs)?, k, v))
     }
 
     fn attention(
@@ -188,8 +183,8 @@ impl FinalLayer {
     }
 
     pub fn forward(&self, x: &Tensor, cond: &SegmentCond) -> Result<Tensor> {
-        let m = cond.per_token(&self.ada, 2)?;
-        self.out.forward(&ln_modulate(x, &m[0], &m[1])?)
+        let m = cond.per_segment(&self.ada, 2)?;
+        self.out.forward(&ln_modulate(x, &m[0], &m[1], cond.segments.as_ref())?)
     }
 }
 
