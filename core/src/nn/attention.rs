@@ -20,6 +20,7 @@ use candle_core::{CpuStorage, CustomOp3, D, DType, Device, InplaceOp3, Layout, S
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::rope::RopeTables;
 
 /// Upper bound on the bytes of one chunk's `[chunk, N, N]` probability tensor.
 const CHUNK_BYTES: usize = 64 << 20;
@@ -288,6 +289,22 @@ impl CustomOp3 for Attention {
         out: &Tensor,
         grad_out: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dq, dk, dv) = self.backward(q, k, v, out, grad_out)?;
+        Ok((Some(dq), Some(dk), Some(dv)))
+    }
+}
+
+impl Attention {
+    /// The gradients of q, k and v `[B, heads, N, d]` from the output `out` and its
+    /// gradient `grad_out`: chunk by chunk and run by run, recomputing the probabilities.
+    fn backward(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        out: &Tensor,
+        grad_out: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let (q_shape, k_shape) = (q.dims().to_vec(), k.dims().to_vec());
         let (q, k, v) = (flat3(&q.detach())?, flat3(&k.detach())?, flat3(&v.detach())?);
         let (o, go) = (flat3(&out.detach())?, flat3(&grad_out.detach().contiguous()?)?);
@@ -344,7 +361,73 @@ impl CustomOp3 for Attention {
         }
         // dq has q's shape; dk and dv have the keys' (more keys than queries under a prefix).
         let join = |parts: Vec<Tensor>, shape: &[usize]| Tensor::cat(&parts, 0)?.reshape(shape);
-        Ok((Some(join(dq, &q_shape)?), Some(join(dk, &k_shape)?), Some(join(dv, &k_shape)?)))
+        Ok((join(dq, &q_shape)?, join(dk, &k_shape)?, join(dv, &k_shape)?))
+    }
+}
+
+/// Attention straight from a packed projection `qkv` `[B, N, 3 * width]` (q, k, v each
+/// `heads x head_dim`, RoPE on q and k) to `[B, N, width]`, differentiable in `qkv`, on the
+/// CPU in f32. In training this replaces a dozen graph nodes per block (the split into
+/// heads, three copies, two rotations, the transpose back), each of which candle's
+/// backward pass kept alive and answered with a full-size zero-filled gradient; this op
+/// keeps only `qkv` and its output, and its backward recomputes the rotated heads.
+pub fn qkv_attention(qkv: &Tensor, heads: usize, rope: &RopeTables, mask: Option<&Tensor>) -> Result<Tensor> {
+    let (_, _, w3) = qkv.dims3()?;
+    if w3 % (3 * heads.max(1)) != 0 {
+        return Err(crate::error::ModarError::Shape {
+            name: "packed qkv".into(),
+            got: qkv.dims().to_vec(),
+            expected: format!("[B, N, 3 x {heads} heads x head_dim]"),
+        });
+    }
+    let d = w3 / 3 / heads;
+    let attn = Attention { scale: 1.0 / (d as f64).sqrt(), mask: mask.cloned(), chunk_bytes: CHUNK_BYTES };
+    Ok(qkv.contiguous()?.apply_op1(QkvAttention { heads, rope: rope.clone(), attn })?)
+}
+
+struct QkvAttention {
+    heads: usize,
+    rope: RopeTables,
+    attn: Attention,
+}
+
+impl QkvAttention {
+    /// Rotated q, k and v `[B, heads, N, head_dim]` of an untracked `qkv`.
+    fn heads_of(&self, qkv: &Tensor) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+        let (b, n, w3) = qkv.dims3()?;
+        let t = qkv.reshape((b, n, 3, self.heads, w3 / 3 / self.heads))?.permute((2, 0, 3, 1, 4))?;
+        let q = crate::nn::rope::rotate_untracked(&t.get(0)?, &self.rope, false)?;
+        let k = crate::nn::rope::rotate_untracked(&t.get(1)?, &self.rope, false)?;
+        Ok((q, k, t.get(2)?.contiguous()?))
+    }
+}
+
+impl candle_core::CustomOp1 for QkvAttention {
+    fn name(&self) -> &'static str {
+        "modar-qkv-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let qkv = as_tensor(s, l)?;
+        let (b, n, w3) = qkv.dims3()?;
+        let (q, k, v) = self.heads_of(&qkv)?;
+        let out = self.attn.forward(&q, &k, &v)?.transpose(1, 2)?.reshape((b, n, w3 / 3))?;
+        let shape = out.shape().clone();
+        Ok((CpuStorage::F32(out.flatten_all()?.to_vec1::<f32>()?), shape))
+    }
+
+    fn bwd(&self, qkv: &Tensor, out: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let qkv = qkv.detach();
+        let (b, n, w3) = qkv.dims3()?;
+        let (h, w) = (self.heads, w3 / 3);
+        let (q, k, v) = self.heads_of(&qkv)?;
+        let to_heads = |t: &Tensor| t.detach().reshape((b, n, h, w / h))?.transpose(1, 2)?.contiguous();
+        let (dq, dk, dv) = self.attn.backward(&q, &k, &v, &to_heads(out)?, &to_heads(grad)?)?;
+        // A rotation's transpose is the rotation by the opposite angle.
+        let dq = crate::nn::rope::rotate_untracked(&dq, &self.rope, true)?;
+        let dk = crate::nn::rope::rotate_untracked(&dk, &self.rope, true)?;
+        let d = Tensor::stack(&[dq, dk, dv], 0)?.permute((1, 3, 0, 2, 4))?.contiguous()?;
+        Ok(Some(d.reshape((b, n, w3))?))
     }
 }
 
@@ -580,6 +663,34 @@ mod tests {
                 assert!(diff < 1e-4, "d{name} differs by {diff} ({chunk_bytes} bytes per chunk)");
             }
         }
+    }
+
+    #[test]
+    fn packed_qkv_attention_matches_the_split_rotated_version_and_its_gradient() {
+        let dev = Device::Cpu;
+        // Odd sizes (2 samples, 3 heads of 4), and a segment mask that takes the skipping path.
+        let (b, n, h, hd) = (2, 160, 3, 4);
+        let pos: Vec<crate::nn::rope::Position> =
+            (0..n).map(|i| [(i % 11) as f32, (i % 3) as f32, (i / 3 % 5) as f32]).collect();
+        let rope = RopeTables::new(&pos, [2, 0, 2], 1e4, &dev).unwrap();
+        let mask = segment_mask(n);
+        let qkv = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, n, 3 * h * hd), &dev).unwrap()).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (b, n, h * hd), &dev).unwrap();
+        for m in [None, Some(&mask)] {
+            let ours = qkv_attention(&qkv, h, &rope, m).unwrap();
+            let t = qkv.reshape((b, n, 3, h, hd)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
+            let q = crate::nn::composed::rotate_pairs(&t.get(0).unwrap(), &rope.cos, &rope.sin).unwrap();
+            let k = crate::nn::composed::rotate_pairs(&t.get(1).unwrap(), &rope.cos, &rope.sin).unwrap();
+            let v = t.get(2).unwrap();
+            let theirs = reference(&q, &k, &v, m).transpose(1, 2).unwrap().reshape((b, n, h * hd)).unwrap();
+            assert!(max_diff(&ours, &theirs) < 1e-5, "forward differs by {}", max_diff(&ours, &theirs));
+            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let diff = max_diff(g1.get(&qkv).unwrap(), g2.get(&qkv).unwrap());
+            assert!(diff < 1e-4, "dqkv differs by {diff} (mask {})", m.is_some());
+        }
+        let odd = Tensor::zeros((1, n, 10), candle_core::DType::F32, &dev).unwrap();
+        assert!(qkv_attention(&odd, 3, &rope, None).is_err(), "10 channels are not 3 x 3 heads");
     }
 
     /// The paper's training sequence: 3,856 tokens (observation, context and prediction

@@ -5,8 +5,12 @@
 //! linear layer of every training step pays it (with the gradient accumulation's zeros and
 //! copies). Here the input's gradient is the upstream gradient itself and the bias's is a
 //! column sum in one cache-friendly pass.
+//!
+//! [`linear`] goes one step further in training: the whole `x W^T + b` as one op whose
+//! GEMM writes onto the bias rows, so the graph holds no separate product tensor (one
+//! output-sized tensor per linear layer that the backward pass kept alive for nothing).
 
-use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
@@ -66,27 +70,190 @@ impl CustomOp2 for AddBias {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let out_dim = bias.dim(0)?;
         let grad = grad.contiguous()?;
-        let g = F32s::of(self.name(), &grad)?;
-        let partial: Vec<Vec<f64>> = g
-            .slice()?
-            .par_chunks(out_dim * ROWS_PER_TASK)
-            .map(|rows| {
-                let mut acc = vec![0f64; out_dim];
-                for row in rows.chunks_exact(out_dim) {
-                    for (a, v) in acc.iter_mut().zip(row) {
-                        *a += *v as f64;
-                    }
+        let sum = column_sum(self.name(), &grad, bias.dim(0)?)?;
+        Ok((Some(grad), Some(sum)))
+    }
+}
+
+/// The column sums `[out]` of a contiguous `[rows, out]` gradient, accumulated in f64.
+fn column_sum(op: &str, grad: &Tensor, out_dim: usize) -> candle_core::Result<Tensor> {
+    let g = F32s::of(op, grad)?;
+    let partial: Vec<Vec<f64>> = g
+        .slice()?
+        .par_chunks(out_dim * ROWS_PER_TASK)
+        .map(|rows| {
+            let mut acc = vec![0f64; out_dim];
+            for row in rows.chunks_exact(out_dim) {
+                for (a, v) in acc.iter_mut().zip(row) {
+                    *a += *v as f64;
                 }
-                acc
-            })
-            .collect();
-        let mut sum = vec![0f32; out_dim];
-        for (i, s) in sum.iter_mut().enumerate() {
-            *s = partial.iter().map(|p| p[i]).sum::<f64>() as f32;
+            }
+            acc
+        })
+        .collect();
+    let mut sum = vec![0f32; out_dim];
+    for (i, s) in sum.iter_mut().enumerate() {
+        *s = partial.iter().map(|p| p[i]).sum::<f64>() as f32;
+    }
+    Tensor::from_vec(sum, out_dim, grad.device())
+}
+
+/// `x W^T + b`: x `[rows, in]`, W `[out, in]`, b `[out]`, differentiable in all three, on
+/// the CPU in f32 (`add_bias` over candle's matmul elsewhere).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(x) || !crate::nn::composed::fused(weight) {
+        return add_bias(&x.matmul(&weight.t()?)?, bias);
+    }
+    Ok(x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Affine)?)
+}
+
+/// `x W^T + b` of row-major slices: x `[rows, k]` (`xs`), W `[out, k]`, b `[out]`.
+fn affine(
+    op: &str,
+    x: &[f32],
+    xs: &Shape,
+    w: &[f32],
+    ws: &Shape,
+    b: &[f32],
+    bs: &Shape,
+) -> candle_core::Result<(Vec<f32>, Shape)> {
+    let (Ok((rows, k)), Ok((out, wk))) = (xs.dims2(), ws.dims2()) else {
+        candle_core::bail!("{op}: x {:?} and weight {:?} must be matrices", xs, ws)
+    };
+    if wk != k || b.len() != out || bs.rank() != 1 {
+        candle_core::bail!("{op}: x {:?}, weight {:?}, bias {:?} do not fit", xs, ws, bs);
+    }
+    // The bias in every row, then the product accumulated onto it.
+    let mut dst = vec![0f32; rows * out];
+    dst.par_chunks_mut(out * ROWS_PER_TASK).for_each(|rs| rs.chunks_exact_mut(out).for_each(|r| r.copy_from_slice(b)));
+    if rows > 0 && out > 0 && k > 0 {
+        let threads = candle_core::utils::get_num_threads();
+        let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+        #[allow(unsafe_code)]
+        // SAFETY: dst is rows x out (row stride out), x is rows x k (row stride k) and
+        // w is out x k, read as its transpose k x out (column stride k, row stride 1):
+        // every index the GEMM touches lies inside the slices, checked above, and dst
+        // is a fresh buffer nothing else aliases.
+        unsafe {
+            gemm::gemm(
+                rows,
+                out,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                out as isize,
+                true,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                k as isize,
+                1,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            );
         }
-        Ok((Some(grad.clone()), Some(Tensor::from_vec(sum, out_dim, bias.device())?)))
+    }
+    Ok((dst, Shape::from((rows, out))))
+}
+
+struct Affine;
+
+impl CustomOp3 for Affine {
+    fn name(&self) -> &'static str {
+        "modar-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (x, w, b) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
+        let (dst, shape) = affine(op, x, l1.shape(), w, l2.shape(), b, l3.shape())?;
+        Ok((CpuStorage::F32(dst), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = grad.matmul(weight)?;
+        let dw = grad.t()?.matmul(x)?;
+        let db = column_sum(self.name(), &grad, bias.dim(0)?)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `gelu(z) W^T + b`: z `[rows, in]` (the previous layer's pre-activation), W `[out, in]`,
+/// b `[out]`; differentiable in all three. The activation `gelu(z)` is a temporary of the
+/// forward pass and recomputed (one elementwise pass) in the backward, so training keeps
+/// only `z` where a separate GELU node kept `z` and `gelu(z)` alive (the MLP's widest
+/// tensors). Fused on the CPU in f32; elsewhere GELU then [`linear`].
+pub fn gelu_linear(z: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !crate::nn::composed::fused(z) || !crate::nn::composed::fused(weight) {
+        return linear(&crate::nn::gelu::gelu(z)?, weight, bias);
+    }
+    Ok(z.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, GeluAffine)?)
+}
+
+struct GeluAffine;
+
+impl CustomOp3 for GeluAffine {
+    fn name(&self) -> &'static str {
+        "modar-gelu-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (z, w, b) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
+        let h = crate::nn::gelu::gelu_values(z);
+        let (dst, shape) = affine(op, &h, l1.shape(), w, l2.shape(), b, l3.shape())?;
+        Ok((CpuStorage::F32(dst), shape))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let op = self.name();
+        let grad = grad.contiguous()?;
+        let zv = F32s::of(op, z)?;
+        let h = Tensor::from_vec(crate::nn::gelu::gelu_values(zv.slice()?), z.shape(), z.device())?;
+        let dw = grad.t()?.matmul(&h)?;
+        drop(h);
+        let dh = grad.matmul(weight)?;
+        let dz = crate::nn::gelu::gelu_grad_values(zv.slice()?, F32s::of(op, &dh)?.slice()?);
+        let dz = Tensor::from_vec(dz, z.shape(), z.device())?;
+        let db = column_sum(op, &grad, bias.dim(0)?)?;
+        Ok((Some(dz), Some(dw), Some(db)))
     }
 }
 
@@ -113,6 +280,64 @@ mod tests {
             let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
             for v in [&x, &b] {
                 assert!(diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4, "({rows}, {out})");
+            }
+        }
+    }
+
+    #[test]
+    fn the_fused_linear_matches_matmul_plus_bias_and_its_gradients() {
+        let dev = Device::Cpu;
+        let v = |shape: (usize, usize)| Var::from_tensor(&Tensor::randn(0f32, 1.0, shape, &dev).unwrap()).unwrap();
+        // Odd shapes, one row, and the paper's fc1 (384 -> 1536) over many rows.
+        for (rows, k, out) in [(7, 5, 13), (1, 9, 3), (600, 384, 1536)] {
+            let (x, w) = (v((rows, k)), v((out, k)));
+            let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, out, &dev).unwrap()).unwrap();
+            let up = Tensor::randn(0f32, 1.0, (rows, out), &dev).unwrap();
+            let ours = linear(&x, &w, &b).unwrap();
+            let theirs = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+            let rel = |a: &Tensor, r: &Tensor| {
+                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
+            };
+            assert!(rel(&ours, &theirs) < 1e-5, "forward ({rows}, {k}, {out}): {}", rel(&ours, &theirs));
+            let g1 = (ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, p) in [("x", x.as_tensor()), ("weight", w.as_tensor()), ("bias", b.as_tensor())] {
+                let (a, r) = (g1.get(p).unwrap(), g2.get(p).unwrap());
+                assert_eq!(a.dims(), r.dims(), "{name}");
+                assert!(rel(a, r) < 1e-4, "d{name} ({rows}, {k}, {out}): {}", rel(a, r));
+            }
+        }
+        let x = Tensor::zeros((2, 4), candle_core::DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((3, 5), candle_core::DType::F32, &dev).unwrap();
+        let b = Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap();
+        assert!(linear(&x, &w, &b).unwrap_err().to_string().contains("do not fit"));
+    }
+
+    #[test]
+    fn gelu_then_linear_matches_the_separate_ops_and_their_gradients() {
+        let dev = Device::Cpu;
+        let v = |shape: (usize, usize), s: f64| {
+            Var::from_tensor(&(Tensor::randn(0f32, 1.0, shape, &dev).unwrap() * s).unwrap()).unwrap()
+        };
+        for (rows, k, out) in [(7, 5, 13), (300, 1536, 384)] {
+            let (z, w, b) = (v((rows, k), 2.0), v((out, k), 0.1), v((1, out), 1.0));
+            let b = Var::from_tensor(&b.as_tensor().flatten_all().unwrap()).unwrap();
+            let up = Tensor::randn(0f32, 1.0, (rows, out), &dev).unwrap();
+            let ours = gelu_linear(&z, &w, &b).unwrap();
+            let h = crate::nn::composed::gelu(&z).unwrap();
+            let theirs = h.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+            let rel = |a: &Tensor, r: &Tensor| {
+                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
+            };
+            assert!(rel(&ours, &theirs) < 1e-5, "forward ({rows}, {k}, {out}): {}", rel(&ours, &theirs));
+            let g1 = (ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (theirs * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, p) in [("z", z.as_tensor()), ("weight", w.as_tensor()), ("bias", b.as_tensor())] {
+                let (a, r) = (g1.get(p).unwrap(), g2.get(p).unwrap());
+                assert_eq!(a.dims(), r.dims(), "{name}");
+                assert!(rel(a, r) < 1e-4, "d{name} ({rows}, {k}, {out}): {}", rel(a, r));
             }
         }
     }

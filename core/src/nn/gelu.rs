@@ -59,6 +59,26 @@ fn par_map(x: &[f32], y: Option<&[f32]>, f: impl Fn(f32, f32) -> f32 + Sync) -> 
     out
 }
 
+/// gelu of every value (the fused kernel, for ops that apply it inside, `bias::gelu_linear`).
+pub(crate) fn gelu_values(x: &[f32]) -> Vec<f32> {
+    par_map(
+        x,
+        None,
+        #[inline(always)]
+        |v, _| gelu_scalar(v),
+    )
+}
+
+/// `g * gelu'(x)` elementwise.
+pub(crate) fn gelu_grad_values(x: &[f32], g: &[f32]) -> Vec<f32> {
+    par_map(
+        x,
+        Some(g),
+        #[inline(always)]
+        |x, g| g * gelu_derivative(x),
+    )
+}
+
 struct Gelu;
 
 impl CustomOp1 for Gelu {

@@ -10,7 +10,6 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
 use crate::nn::adaln::{TokenSegments, gated_residual, ln_modulate};
-use crate::nn::bias::add_bias;
 use crate::nn::rope::RopeTables;
 
 /// y = x W^T + b over the last dim of any-rank x.
@@ -45,7 +44,22 @@ impl Linear {
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let (weight, bias) = (self.weight.to_dtype(x.dtype())?, self.bias.to_dtype(x.dtype())?);
-        let y = add_bias(&x.reshape((rows, in_dim))?.matmul(&weight.t()?)?, &bias)?;
+        let y = crate::nn::bias::linear(&x.reshape((rows, in_dim))?, &weight, &bias)?;
+        self.unfold(y, dims)
+    }
+
+    /// `gelu(x) W^T + b`, the activation inside the op (`nn::bias::gelu_linear`).
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim.max(1);
+        let (weight, bias) = (self.weight.to_dtype(x.dtype())?, self.bias.to_dtype(x.dtype())?);
+        let y = crate::nn::bias::gelu_linear(&x.reshape((rows, in_dim))?, &weight, &bias)?;
+        self.unfold(y, dims)
+    }
+
+    /// `[rows, out]` back to the input's leading dims.
+    fn unfold(&self, y: Tensor, dims: &[usize]) -> Result<Tensor> {
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.weight.dim(0)?;
@@ -112,7 +126,33 @@ impl Block {
 
     /// x `[B, N, width]`; `mask` additive `[N, N]` (0 or -inf-like) or None for full attention.
     pub fn forward(&self, x: &Tensor, cond: &SegmentCond, rope: &RopeTables, mask: Option<&Tensor>) -> Result<Tensor> {
+        let tracked = x.track_op() || self.qkv.weight.track_op();
+        if tracked && crate::nn::composed::fused(x) {
+            // Training on the CPU: attention straight from the packed projection (one
+            // graph node where the split into heads made a dozen, see `qkv_attention`).
+            let attend =
+                |y: &Tensor| crate::nn::attention::qkv_attention(&self.qkv.forward(y)?, self.heads, rope, mask);
+            return self.residual_stream(x, cond, attend);
+        }
         Ok(self.forward_with_prefix(x, cond, rope, mask, None, None)?.0)
+    }
+
+    /// The block around its attention: `attend` maps the modulated input `[B, N, width]`
+    /// to the attention output (before the projection) of the same shape.
+    fn residual_stream(
+        &self,
+        x: &Tensor,
+        cond: &SegmentCond,
+        attend: impl FnOnce(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        let m = cond.per_segment(&self.ada, 6)?;
+        let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
+        let segs = cond.segments.as_ref();
+        let y = ln_modulate(x, shift1, scale1, segs)?;
+        let x = gated_residual(x, &self.proj.forward(&attend(&y)?)?, gate1, segs)?;
+        let y = ln_modulate(&x, shift2, scale2, segs)?;
+        let mlp = self.fc2.forward_gelu(&self.fc1.forward(&y)?)?;
+        gated_residual(&x, &mlp, gate2, segs)
     }
 
     /// As [`Block::forward`], with the keys and values of earlier tokens prepended
@@ -129,15 +169,14 @@ impl Block {
         prefix: Option<(&Tensor, &Tensor)>,
         weights: Option<&mut Vec<Tensor>>,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let m = cond.per_segment(&self.ada, 6)?;
-        let (shift1, scale1, gate1, shift2, scale2, gate2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
-        let segs = cond.segments.as_ref();
-        let y = ln_modulate(x, shift1, scale1, segs)?;
-        let (a, k, v) = self.attention(&y, rope, mask, prefix, weights)?;
-        let x = gated_residual(x, &self.proj.forward(&a)?, gate1, segs)?;
-        let y = ln_modulate(&x, shift2, scale2, segs)?;
-        let mlp = self.fc2.forward(&crate::nn::gelu::gelu(&self.fc1.forward(&y)?)?)?;
-        Ok((gated_residual(&x, &mlp, gate2, segs)?, k, v))
+        let mut kv = None;
+        let out = self.residual_stream(x, cond, |y| {
+            let (a, k, v) = self.attention(y, rope, mask, prefix, weights)?;
+            kv = Some((k, v));
+            Ok(a)
+        })?;
+        let (k, v) = kv.ok_or_else(|| crate::error::ModarError::Batch("block: attention did not run".into()))?;
+        Ok((out, k, v))
     }
 
     fn attention(

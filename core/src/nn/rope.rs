@@ -69,6 +69,19 @@ impl RopeTables {
     }
 }
 
+/// Rotates a contiguous f32 CPU `x` `[B, heads, N, head_dim]` by `tables` (or by the
+/// opposite angles with `inverse`), recording nothing for autograd: for ops that carry
+/// their own backward (`nn::attention::qkv_attention`).
+pub(crate) fn rotate_untracked(x: &Tensor, tables: &RopeTables, inverse: bool) -> candle_core::Result<Tensor> {
+    let (_, _, n, d) = x.dims4()?;
+    let (tn, half) = tables.cos.dims2()?;
+    if tn != n || 2 * half != d {
+        candle_core::bail!("rope: input {:?} against tables of {tn} tokens x {half} pairs", x.dims());
+    }
+    let op = Rotate { cos: tables.cos.contiguous()?, sin: tables.sin.contiguous()?, n, half, inverse };
+    x.contiguous()?.apply_op1_no_bwd(&op)
+}
+
 /// Rotation of interleaved pairs by the tables' angles (or by their negatives).
 struct Rotate {
     /// `[N, half]`, contiguous (read in place)
