@@ -495,6 +495,18 @@ mod tests {
         (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
     }
 
+    /// `ours` against `theirs`: values within 1e-5, and the gradients of q, k and v under
+    /// the upstream gradient `w` within 1e-4.
+    fn check_qkv(ours: Tensor, theirs: Tensor, w: &Tensor, (q, k, v): (&Var, &Var, &Var), label: &str) {
+        assert!(max_diff(&ours, &theirs) < 1e-5, "forward differs by {} ({label})", max_diff(&ours, &theirs));
+        let g1 = (ours * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, x) in [("q", q), ("k", k), ("v", v)] {
+            let d = max_diff(g1.get(x).unwrap(), g2.get(x).unwrap());
+            assert!(d < 1e-4, "d{name} differs by {d} ({label})");
+        }
+    }
+
     #[test]
     fn forward_and_gradients_match_the_op_by_op_reference() {
         let dev = Device::Cpu;
@@ -565,13 +577,7 @@ mod tests {
             );
             let ours = q.as_tensor().apply_op3(k.as_tensor(), v.as_tensor(), op).unwrap();
             let theirs = reference(&q, &k, &v, Some(&mask));
-            assert!(max_diff(&ours, &theirs) < 1e-5, "{rows} rows per chunk");
-            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, x) in [("q", &q), ("k", &k), ("v", &v)] {
-                let d = max_diff(g1.get(x).unwrap(), g2.get(x).unwrap());
-                assert!(d < 1e-4, "d{name} differs by {d} with {rows} rows per chunk");
-            }
+            check_qkv(ours, theirs, &w, (&q, &k, &v), &format!("{rows} rows per chunk"));
         }
     }
 
@@ -655,13 +661,7 @@ mod tests {
             let op = Attention { scale: 1.0 / (d as f64).sqrt(), mask: Some(mask.clone()), chunk_bytes };
             let ours = q.as_tensor().apply_op3(k.as_tensor(), v.as_tensor(), op).unwrap();
             let theirs = reference(&q, &k, &v, Some(&mask));
-            assert!(max_diff(&ours, &theirs) < 1e-5, "forward differs by {}", max_diff(&ours, &theirs));
-            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, x) in [("q", &q), ("k", &k), ("v", &v)] {
-                let diff = max_diff(g1.get(x).unwrap(), g2.get(x).unwrap());
-                assert!(diff < 1e-4, "d{name} differs by {diff} ({chunk_bytes} bytes per chunk)");
-            }
+            check_qkv(ours, theirs, &w, (&q, &k, &v), &format!("{chunk_bytes} bytes per chunk"));
         }
     }
 

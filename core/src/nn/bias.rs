@@ -263,6 +263,25 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// Largest difference relative to the reference's largest magnitude.
+    fn rel(a: &Tensor, r: &Tensor) -> f32 {
+        let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
+    }
+
+    /// `ours` against `theirs`: values within `tol`, and the gradient of every named
+    /// variable under the upstream gradient `up` within 1e-4 relative.
+    fn check(ours: Tensor, theirs: Tensor, up: &Tensor, vars: &[(&str, &Var)], tol: f32, label: &str) {
+        assert!(rel(&ours, &theirs) < tol, "forward {label}: {}", rel(&ours, &theirs));
+        let g1 = (ours * up).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * up).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in vars {
+            let (a, r) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert_eq!(a.dims(), r.dims(), "{name}");
+            assert!(rel(a, r) < 1e-4, "d{name} {label}: {}", rel(a, r));
+        }
+    }
+
     #[test]
     fn matches_broadcast_add_and_its_gradients() {
         for (rows, out) in [(7, 13), (1, 5), (1000, 384), (3, 1536)] {
@@ -271,16 +290,7 @@ mod tests {
             let w = Tensor::randn(0f32, 1.0, (rows, out), &Device::Cpu).unwrap();
             let ours = add_bias(&x, &b).unwrap();
             let theirs = crate::nn::composed::add_bias(&x, &b).unwrap();
-            let diff = |a: &Tensor, r: &Tensor| {
-                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
-            };
-            assert!(diff(&ours, &theirs) < 1e-6);
-            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &b] {
-                assert!(diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4, "({rows}, {out})");
-            }
+            check(ours, theirs, &w, &[("x", &x), ("bias", &b)], 1e-6, &format!("({rows}, {out})"));
         }
     }
 
@@ -295,18 +305,8 @@ mod tests {
             let up = Tensor::randn(0f32, 1.0, (rows, out), &dev).unwrap();
             let ours = linear(&x, &w, &b).unwrap();
             let theirs = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
-            let rel = |a: &Tensor, r: &Tensor| {
-                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
-            };
-            assert!(rel(&ours, &theirs) < 1e-5, "forward ({rows}, {k}, {out}): {}", rel(&ours, &theirs));
-            let g1 = (ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &up).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, p) in [("x", x.as_tensor()), ("weight", w.as_tensor()), ("bias", b.as_tensor())] {
-                let (a, r) = (g1.get(p).unwrap(), g2.get(p).unwrap());
-                assert_eq!(a.dims(), r.dims(), "{name}");
-                assert!(rel(a, r) < 1e-4, "d{name} ({rows}, {k}, {out}): {}", rel(a, r));
-            }
+            let vars = [("x", &x), ("weight", &w), ("bias", &b)];
+            check(ours, theirs, &up, &vars, 1e-5, &format!("({rows}, {k}, {out})"));
         }
         let x = Tensor::zeros((2, 4), candle_core::DType::F32, &dev).unwrap();
         let w = Tensor::zeros((3, 5), candle_core::DType::F32, &dev).unwrap();
@@ -327,18 +327,8 @@ mod tests {
             let ours = gelu_linear(&z, &w, &b).unwrap();
             let h = crate::nn::composed::gelu(&z).unwrap();
             let theirs = h.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
-            let rel = |a: &Tensor, r: &Tensor| {
-                let d = (a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-                d / r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6)
-            };
-            assert!(rel(&ours, &theirs) < 1e-5, "forward ({rows}, {k}, {out}): {}", rel(&ours, &theirs));
-            let g1 = (ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &up).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, p) in [("z", z.as_tensor()), ("weight", w.as_tensor()), ("bias", b.as_tensor())] {
-                let (a, r) = (g1.get(p).unwrap(), g2.get(p).unwrap());
-                assert_eq!(a.dims(), r.dims(), "{name}");
-                assert!(rel(a, r) < 1e-4, "d{name} ({rows}, {k}, {out}): {}", rel(a, r));
-            }
+            let vars = [("z", &z), ("weight", &w), ("bias", &b)];
+            check(ours, theirs, &up, &vars, 1e-5, &format!("({rows}, {k}, {out})"));
         }
     }
 

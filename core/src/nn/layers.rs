@@ -40,26 +40,21 @@ impl Linear {
     /// Computes in x's dtype: f32 weights meet bf16 activations as a bf16 copy (mixed
     /// precision; the gradient flows back to the f32 weights through the cast).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims();
-        let in_dim = dims[dims.len() - 1];
-        let rows = x.elem_count() / in_dim.max(1);
-        let (weight, bias) = (self.weight.to_dtype(x.dtype())?, self.bias.to_dtype(x.dtype())?);
-        let y = crate::nn::bias::linear(&x.reshape((rows, in_dim))?, &weight, &bias)?;
-        self.unfold(y, dims)
+        self.apply(x, crate::nn::bias::linear)
     }
 
     /// `gelu(x) W^T + b`, the activation inside the op (`nn::bias::gelu_linear`).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, crate::nn::bias::gelu_linear)
+    }
+
+    /// `op(x as [rows, in], W, b)` with x's leading dims folded into rows and unfolded after.
+    fn apply(&self, x: &Tensor, op: impl Fn(&Tensor, &Tensor, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let (weight, bias) = (self.weight.to_dtype(x.dtype())?, self.bias.to_dtype(x.dtype())?);
-        let y = crate::nn::bias::gelu_linear(&x.reshape((rows, in_dim))?, &weight, &bias)?;
-        self.unfold(y, dims)
-    }
-
-    /// `[rows, out]` back to the input's leading dims.
-    fn unfold(&self, y: Tensor, dims: &[usize]) -> Result<Tensor> {
+        let y = op(&x.reshape((rows, in_dim))?, &weight, &bias)?;
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.weight.dim(0)?;
