@@ -105,7 +105,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     if !crate::nn::composed::fused(x) || !crate::nn::composed::fused(weight) {
         return add_bias(&x.matmul(&weight.t()?)?, bias);
     }
-    Ok(x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Affine)?)
+    Ok(x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Affine { gelu: false })?)
 }
 
 /// `x W^T + b` of row-major slices: x `[rows, k]` (`xs`), W `[out, k]`, b `[out]`.
@@ -162,11 +162,15 @@ fn affine(
     Ok((dst, Shape::from((rows, out))))
 }
 
-struct Affine;
+/// `x W^T + b` as one op, or `gelu(x) W^T + b` with `gelu` (fc2 reading fc1's
+/// pre-activation; the activation is recomputed in the backward rather than kept).
+struct Affine {
+    gelu: bool,
+}
 
 impl CustomOp3 for Affine {
     fn name(&self) -> &'static str {
-        "modar-linear"
+        if self.gelu { "modar-gelu-linear" } else { "modar-linear" }
     }
 
     fn cpu_fwd(
@@ -180,6 +184,13 @@ impl CustomOp3 for Affine {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (x, w, b) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
+        let h;
+        let x = if self.gelu {
+            h = crate::nn::gelu::gelu_values(x);
+            &h[..]
+        } else {
+            x
+        };
         let (dst, shape) = affine(op, x, l1.shape(), w, l2.shape(), b, l3.shape())?;
         Ok((CpuStorage::F32(dst), shape))
     }
@@ -192,11 +203,22 @@ impl CustomOp3 for Affine {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let op = self.name();
         let grad = grad.contiguous()?;
-        let dx = grad.matmul(weight)?;
-        let dw = grad.t()?.matmul(x)?;
-        let db = column_sum(self.name(), &grad, bias.dim(0)?)?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        let db = column_sum(op, &grad, bias.dim(0)?)?;
+        if !self.gelu {
+            let dx = grad.matmul(weight)?;
+            let dw = grad.t()?.matmul(x)?;
+            return Ok((Some(dx), Some(dw), Some(db)));
+        }
+        let zv = F32s::of(op, x)?;
+        let h = Tensor::from_vec(crate::nn::gelu::gelu_values(zv.slice()?), x.shape(), x.device())?;
+        let dw = grad.t()?.matmul(&h)?;
+        drop(h);
+        let dh = grad.matmul(weight)?;
+        let dz = crate::nn::gelu::gelu_grad_values(zv.slice()?, F32s::of(op, &dh)?.slice()?);
+        let dz = Tensor::from_vec(dz, x.shape(), x.device())?;
+        Ok((Some(dz), Some(dw), Some(db)))
     }
 }
 
@@ -209,52 +231,7 @@ pub fn gelu_linear(z: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor>
     if !crate::nn::composed::fused(z) || !crate::nn::composed::fused(weight) {
         return linear(&crate::nn::gelu::gelu(z)?, weight, bias);
     }
-    Ok(z.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, GeluAffine)?)
-}
-
-struct GeluAffine;
-
-impl CustomOp3 for GeluAffine {
-    fn name(&self) -> &'static str {
-        "modar-gelu-linear"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let (z, w, b) = (f32_slice(op, s1, l1)?, f32_slice(op, s2, l2)?, f32_slice(op, s3, l3)?);
-        let h = crate::nn::gelu::gelu_values(z);
-        let (dst, shape) = affine(op, &h, l1.shape(), w, l2.shape(), b, l3.shape())?;
-        Ok((CpuStorage::F32(dst), shape))
-    }
-
-    fn bwd(
-        &self,
-        z: &Tensor,
-        weight: &Tensor,
-        bias: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let op = self.name();
-        let grad = grad.contiguous()?;
-        let zv = F32s::of(op, z)?;
-        let h = Tensor::from_vec(crate::nn::gelu::gelu_values(zv.slice()?), z.shape(), z.device())?;
-        let dw = grad.t()?.matmul(&h)?;
-        drop(h);
-        let dh = grad.matmul(weight)?;
-        let dz = crate::nn::gelu::gelu_grad_values(zv.slice()?, F32s::of(op, &dh)?.slice()?);
-        let dz = Tensor::from_vec(dz, z.shape(), z.device())?;
-        let db = column_sum(op, &grad, bias.dim(0)?)?;
-        Ok((Some(dz), Some(dw), Some(db)))
-    }
+    Ok(z.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Affine { gelu: true })?)
 }
 
 #[cfg(test)]
