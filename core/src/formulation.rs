@@ -43,7 +43,8 @@ pub enum TauSharing {
 pub enum Role {
     /// Current-frame observation tokens (flow time 1, never denoised).
     Observation,
-    /// A (context-noised in training, clean at inference) copy of a finished modality.
+    /// A copy of a finished modality: context-noised in training; at inference clean, or
+    /// re-noised to `sampling.context_tau` when that is below 1.
     Context(Modality),
     /// A noisy copy being denoised: a modality's prediction copy or the action chunk.
     Prediction(Stream),

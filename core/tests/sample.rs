@@ -380,3 +380,53 @@ fn given_modalities_that_do_not_fit_are_errors() {
     let e = sample_given(&m, &batch.obs, &depth, opts, &mut NoObserver).unwrap_err();
     assert!(e.to_string().contains("batch 1"), "{e}");
 }
+
+/// Context noise at inference (`context_tau` below 1): finished streams enter as context
+/// mixed with fresh noise, `tau * x + (1 - tau) * eps`. The first modality has no context
+/// and stays the same sample (the initial noise does not depend on `context_tau`); later
+/// streams change; the result is deterministic and the KV cache agrees with recomputing.
+/// At `context_tau` 0 the context is pure noise, so the actions no longer depend on which
+/// futures were given; at 1 they do.
+#[test]
+fn context_noise_at_inference_mixes_the_context_with_fresh_noise() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let m = model(Formulation::ModAr);
+    let order = m.config().modalities();
+    let batch = synthetic::batch(m.config(), 1, 2, &dev).unwrap();
+    let clean = SampleOptions::from_config(&m, 5);
+    assert_eq!(clean.context_tau, 1.0, "the tiny preset samples with clean context");
+    let noisy = SampleOptions { context_tau: 0.5, ..clean };
+    let a = sample(&m, &batch.obs, clean, &mut NoObserver).unwrap();
+    let b = sample(&m, &batch.obs, noisy, &mut NoObserver).unwrap();
+    let first = Stream::Modality(order[0]);
+    assert!(max_abs_diff(&a.streams[&first], &b.streams[&first]) < 1e-6, "the first modality has no context");
+    for s in order[1..].iter().map(|&o| Stream::Modality(o)).chain([Stream::Actions]) {
+        let d = max_abs_diff(&a.streams[&s], &b.streams[&s]);
+        assert!(d > 1e-4, "{s:?} ignores the context noise ({d})");
+    }
+    let again = sample(&m, &batch.obs, noisy, &mut NoObserver).unwrap();
+    let uncached = sample(&m, &batch.obs, SampleOptions { kv_cache: false, ..noisy }, &mut NoObserver).unwrap();
+    for s in a.streams.keys() {
+        assert_eq!(max_abs_diff(&again.streams[s], &b.streams[s]), 0.0, "{s:?} is not deterministic");
+        let d = max_abs_diff(&uncached.streams[s], &b.streams[s]);
+        assert!(d < 1e-4, "{s:?}: cached and uncached differ by {d} with context noise");
+    }
+
+    let own: BTreeMap<Modality, _> = order.iter().map(|&o| (o, a.streams[&Stream::Modality(o)].clone())).collect();
+    let truth: BTreeMap<Modality, _> = order.iter().map(|&o| (o, batch.targets[&o].clone())).collect();
+    let actions = |given: &BTreeMap<Modality, _>, tau: f64| {
+        let opts = SampleOptions { context_tau: tau, ..clean };
+        sample_given(&m, &batch.obs, given, opts, &mut NoObserver).unwrap().streams[&Stream::Actions].clone()
+    };
+    let d = max_abs_diff(&actions(&own, 0.0), &actions(&truth, 0.0));
+    assert!(d < 1e-5, "at context tau 0 the given futures still reach the actions ({d})");
+    let d = max_abs_diff(&actions(&own, 1.0), &actions(&truth, 1.0));
+    assert!(d > 1e-3, "at context tau 1 the actions ignore the given futures ({d})");
+
+    for tau in [-0.1, 1.5, f64::NAN] {
+        let opts = SampleOptions { context_tau: tau, ..clean };
+        let e = sample(&m, &batch.obs, opts, &mut NoObserver).unwrap_err();
+        assert!(e.to_string().contains("context_tau"), "{tau}: {e}");
+    }
+}

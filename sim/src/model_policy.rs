@@ -39,6 +39,8 @@ pub struct ModelPolicy {
     calls: u64,
     /// Actions executed from each chunk before the next inference.
     execute: usize,
+    /// Flow time finished streams are re-embedded at as context (default: the config's).
+    context_tau: f64,
     /// The last predicted chunk, whole.
     last: Vec<Action>,
     /// The scene camera the checkpoint's training episodes were recorded with.
@@ -72,6 +74,7 @@ impl ModelPolicy {
             })?,
         };
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
+        let context_tau = model.config().sampling.context_tau;
         Ok(Self {
             dino: None,
             model,
@@ -80,6 +83,7 @@ impl ModelPolicy {
             seed: 0,
             calls: 0,
             execute: CHUNK,
+            context_tau,
             last: Vec::new(),
             camera,
         })
@@ -110,6 +114,21 @@ impl ModelPolicy {
             self.label = format!("{}, replan every {}", self.label, self.execute);
         }
         self
+    }
+}
+
+impl ModelPolicy {
+    /// Re-embeds each finished stream as context at flow time `tau` (1 = clean), mixed
+    /// with fresh noise as the training's context copies are: context noise at inference.
+    pub fn with_context_tau(mut self, tau: f64) -> Result<Self> {
+        if !(0.0..=1.0).contains(&tau) {
+            return Err(SimError::Policy(format!("context tau {tau} is not in [0, 1]")));
+        }
+        if tau != self.model.config().sampling.context_tau {
+            self.label = format!("{}, context tau {tau}", self.label);
+        }
+        self.context_tau = tau;
+        Ok(self)
     }
 }
 
@@ -146,7 +165,10 @@ impl Policy for ModelPolicy {
             dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
         };
         let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
-        let opts = SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls));
+        let opts = SampleOptions {
+            context_tau: self.context_tau,
+            ..SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls))
+        };
         self.calls += 1;
         let out = sample(&self.model, &obs, opts, &mut NoObserver)?;
         let a = out.streams.get(&Stream::Actions).ok_or_else(|| SimError::Policy("no action chunk sampled".into()))?;

@@ -42,6 +42,11 @@ pub struct HeldoutArgs {
     /// Euler steps per stream (default: each checkpoint's config).
     #[arg(long)]
     steps: Option<usize>,
+    /// Context noise at inference: re-embed each finished stream (and given future) at
+    /// this flow time, mixed with fresh noise as in training (1 = clean; default: each
+    /// checkpoint's sampling.context_tau).
+    #[arg(long)]
+    context_tau: Option<f64>,
     /// Noise seed of the first frame (the k-th frame uses seed + k).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -82,13 +87,18 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
         if let Some(s) = args.steps {
             opts.steps_per_stream = s;
         }
+        if let Some(tau) = args.context_tau {
+            anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
+            opts.context_tau = tau;
+        }
         println!(
-            "{} (step {step}, {} formulation): {} {}episodes x {frames_text}, {} steps per stream",
+            "{} (step {step}, {} formulation): {} {}episodes x {frames_text}, {} steps per stream, context tau {}",
             path.display(),
             cfg.objective.formulation.name(),
             episodes.len(),
             if args.all_episodes { "" } else { "held-out " },
-            opts.steps_per_stream
+            opts.steps_per_stream,
+            opts.context_tau
         );
         let pb = bar(0);
         let report = heldout(&model, &tasks, &episodes, &frames, opts, args.given_futures, &mut |done, total| {
@@ -107,6 +117,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
             "episodes": episodes.len(),
             "frames": match &frames { Frames::Spread(k) => serde_json::json!({ "spread": k }), Frames::At(l) => serde_json::json!({ "at": l }) },
             "steps_per_stream": opts.steps_per_stream,
+            "context_tau": opts.context_tau,
             "seed": args.seed,
             "overall": table_json(&report.overall),
             "by_task": report.by_task.iter().map(|(t, e)| (t.clone(), table_json(e))).collect::<BTreeMap<_, _>>(),

@@ -91,6 +91,11 @@ pub enum SimCommand {
         /// (1 to 16; checkpoints only).
         #[arg(long, default_value_t = modar_sim::rollout::CHUNK)]
         replan_every: usize,
+        /// Context noise at inference: re-embed each finished stream at this flow time,
+        /// mixed with fresh noise as in training (1 = clean; default: the checkpoint's
+        /// sampling.context_tau).
+        #[arg(long)]
+        context_tau: Option<f64>,
         /// Also write the results as JSON lines (one per checkpoint and task) to this file.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -232,6 +237,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Eval {
             checkpoint,
             replan_every,
+            context_tau,
             json,
             task,
             episodes,
@@ -316,6 +322,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                                 })?;
                                 p = p.with_dino(d);
                             }
+                            if let Some(tau) = context_tau {
+                                p = p.with_context_tau(tau)?;
+                            }
                             Box::new(p.replanning_every(replan_every))
                         }
                     };
@@ -387,6 +396,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         "episodes": episodes,
                         "first_seed": seed,
                         "replan_every": replan_every,
+                        "context_tau": context_tau,
                         "successes": r.ok,
                         "rate": r.ok as f64 / episodes as f64,
                         "wilson95": [lo, hi],

@@ -1,7 +1,8 @@
 //! Step-by-step sampling, the paper's §3.2 "Inference": each formulation's plan of phases
 //! (ModAR: one modality at a time in the generation order, then actions), Euler
 //! integration of the flow from tau = 0 to 1 with v = (x_hat - x_tau) / (1 - tau), each
-//! finished stream re-embedded as clean context, and the observer seam.
+//! finished stream re-embedded as context (clean, or re-noised to `context_tau` as the
+//! training's context copies are), and the observer seam.
 //!
 //! With the KV cache (the default) the observation and every finished stream run through
 //! the trunk once and each step computes only the phase's own tokens; without it the
@@ -33,7 +34,11 @@ pub struct SampleOptions {
     pub steps_per_stream: usize,
     /// Seed of the initial noise.
     pub seed: u64,
-    /// Flow time a finished stream is re-embedded at as context (1 = clean).
+    /// Flow time a finished stream is re-embedded at as context: 1 = clean; below 1 its
+    /// tokens are mixed with fresh Gaussian noise, `tau * x + (1 - tau) * eps`, the
+    /// interpolation the training's context copies use (context noise at inference). The
+    /// noise comes from its own generator (seeded from `seed`), so the initial noise of
+    /// every stream is the same whatever `context_tau` is.
     pub context_tau: f64,
     /// Cache the trunk's keys and values of the observation and finished streams
     /// (false recomputes the whole prefix at every step; same result, slower).
@@ -57,8 +62,22 @@ pub struct Sample {
     pub evaluations: usize,
 }
 
+/// Mixed into the seed of the context-noise generator, so it is not the initial noise's.
+const CONTEXT_NOISE_STREAM: u64 = 0x6374_785f_6e6f_6973;
+
 fn names(modalities: &[Modality]) -> String {
     modalities.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(", ")
+}
+
+/// A finished stream's tokens as context at flow time `tau`: unchanged at 1, else
+/// interpolated towards fresh noise from `rng` (the training's context copies).
+fn context_tokens(x: &Tensor, tau: f64, rng: &mut ChaCha8Rng) -> Result<Tensor> {
+    if tau >= 1.0 {
+        return Ok(x.clone());
+    }
+    let eps: Vec<f32> = (0..x.elem_count()).map(|_| StandardNormal.sample(rng)).collect();
+    let eps = Tensor::from_vec(eps, x.shape(), x.device())?;
+    Ok(((x * tau)? + (eps * (1.0 - tau))?)?)
 }
 
 /// Converts a stream's network-space tokens to modality space (physical units).
@@ -158,7 +177,11 @@ pub fn sample_given(
     let base = model.base_condition(obs)?;
     let n = opts.steps_per_stream;
     let events = observer.enabled();
+    if !(0.0..=1.0).contains(&opts.context_tau) {
+        return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut context_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ CONTEXT_NOISE_STREAM);
     let full = |v: f64| Tensor::full(v as f32, b, device);
     let mut prefix = Prefix::new(opts.kv_cache);
     let obs_tokens = model.embed_observation(obs)?.detach();
@@ -210,9 +233,10 @@ pub fn sample_given(
                     return Err(ModarError::Given(format!("{modality} has batch {frames}, the observation {b}")));
                 }
                 let clean = model.normalizer().normalize(s, &tokens::to_tokens(m, modality, &given[&modality])?)?;
+                let ctx = context_tokens(&clean, opts.context_tau, &mut context_rng)?;
                 let seg = PrefixSegment {
                     role: Role::Context(modality),
-                    tokens: model.embed(s, &clean)?.detach(),
+                    tokens: model.embed(s, &ctx)?.detach(),
                     tau: full(opts.context_tau)?,
                     stream: Some(s),
                 };
@@ -310,9 +334,10 @@ pub fn sample_given(
             }
             streams.insert(s, clean);
             if let Stream::Modality(modality) = s {
+                let ctx = context_tokens(&x[&s], opts.context_tau, &mut context_rng)?;
                 let seg = PrefixSegment {
                     role: Role::Context(modality),
-                    tokens: model.embed(s, &x[&s])?.detach(),
+                    tokens: model.embed(s, &ctx)?.detach(),
                     tau: full(opts.context_tau)?,
                     stream: Some(s),
                 };
