@@ -214,6 +214,42 @@ fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `modar compare --context-taus 1,0.5`: the default checkpoint twice on the same frame
+/// and seed, the second with context noise at inference. Tracks come first and see no
+/// context, so their sample (and error) is the same; depth, rgb and the actions condition
+/// on re-noised context and change. A level outside [0, 1] is refused.
+#[test]
+fn compare_puts_context_noise_levels_at_inference_side_by_side() {
+    let dir = std::env::temp_dir().join(format!("modar-ctx-{}", std::process::id()));
+    let rrd = dir.join("ctx.rrd");
+    let (ckpt, ep) = (asset("tiny-sim.safetensors"), asset("lift_00099.mcap"));
+    let args = |taus: &'static str| {
+        let mut a = vec!["compare", "--checkpoint", &ckpt, "--context-taus", taus, "--episode", &ep];
+        a.extend(["--frame", "10", "--no-x-tau", "--save", rrd.to_str().unwrap()]);
+        a.into_iter().map(str::to_string).collect::<Vec<_>>()
+    };
+    let a: Vec<String> = args("1,0.5");
+    let (ok, out, err) = run_modar(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{err}");
+    let row = |root: &str| -> Vec<String> {
+        let line = out.lines().find(|l| l.starts_with(root)).unwrap_or_else(|| panic!("no {root} row:\n{out}"));
+        line.split_whitespace().map(str::to_string).collect()
+    };
+    let (clean, noisy) = (row("run_0"), row("run_1"));
+    assert!(clean.contains(&"ctx=1".to_string()) && noisy.contains(&"ctx=0.5".to_string()), "{out}");
+    // columns: ... tracks depth rgb actions secs
+    let num = |r: &[String], k: usize| -> f64 { r[r.len() - k].parse().unwrap() };
+    assert_eq!(num(&clean, 5), num(&noisy, 5), "tracks have no context and must not change:\n{out}");
+    for (k, stream) in [(4, "depth"), (3, "rgb"), (2, "actions")] {
+        let (c, z) = (num(&clean, k), num(&noisy, k));
+        assert!(c.is_finite() && z.is_finite() && c != z, "{stream} ignored the context noise:\n{out}");
+    }
+    let a: Vec<String> = args("1,1.5");
+    let (ok, _, err) = run_modar(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!ok && err.contains("--context-taus") && err.contains("1.5"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_main_job_writes_a_recording_of_the_default_episode() {
     let dir = std::env::temp_dir().join(format!("modar-default-{}", std::process::id()));

@@ -8,13 +8,13 @@ use anyhow::{Context, Result};
 use clap::Args;
 use modar_core::data::episode_batch;
 use modar_core::eval::metric;
-use modar_core::sampling::{NoObserver, SampleOptions, sample};
+use modar_core::sampling::{NoObserver, sample};
 use modar_core::{Formulation, Stream};
 use modar_views::rerun_log::{AttentionSteps, compare_blueprint};
 
 use super::ModelArgs;
 use crate::session::rerun::{finish, inspection, log_inference, recording, robot};
-use crate::session::{ModelSpec, ObservationSpec, Sink, load_model};
+use crate::session::{ModelSpec, ObservationSpec, SamplingSpec, Sink, load_model};
 
 /// Where the log goes.
 #[derive(Debug, Args)]
@@ -67,6 +67,10 @@ pub struct InspectArgs {
     /// Seed of the initial noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Context noise at inference: re-embed each finished stream at this flow time, mixed
+    /// with fresh noise as in training (1 = clean; default: the config's).
+    #[arg(long)]
+    context_tau: Option<f64>,
     /// Also time plain sampling (no observer) to report the logging overhead.
     #[arg(long)]
     time_baseline: bool,
@@ -99,6 +103,10 @@ pub struct CompareArgs {
     /// Comma-separated sampling seeds, one run each.
     #[arg(long)]
     seeds: Option<String>,
+    /// Comma-separated context levels at inference, one run each (e.g. 1,0.5): finished
+    /// streams re-embedded at that flow time, mixed with fresh noise as in training.
+    #[arg(long)]
+    context_taus: Option<String>,
     /// Comma-separated formulations, one run each (weights must fit).
     #[arg(long)]
     formulations: Option<String>,
@@ -128,6 +136,12 @@ impl SinkArgs {
     /// The service layer's sink; at least one destination must be given.
     fn sink(&self) -> Result<Sink> {
         self.optional().context("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL")
+    }
+}
+
+impl InspectArgs {
+    fn sampling(&self) -> SamplingSpec {
+        SamplingSpec { steps: self.steps, seed: self.seed, context_tau: self.context_tau }
     }
 }
 
@@ -166,7 +180,7 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
         let mut v = crate::session::viser::start(args.viser_port)?;
         println!("viser: {} (pid {})", v.url(), v.pid());
         let urdf = obs.urdf.clone().unwrap_or_else(modar_sim::robot::default_urdf);
-        let n = crate::session::viser::stream_inspection(&mut v, &model, &tasks, &obs, args.steps, args.seed, &urdf)
+        let n = crate::session::viser::stream_inspection(&mut v, &model, &tasks, &obs, args.sampling(), &urdf)
             .context("streaming to viser")?;
         println!("viser: {n} scene updates acknowledged; the view is at {}", v.url());
         if args.sink.optional().is_some() {
@@ -200,10 +214,7 @@ fn inspect_rerun(
     // logged one, so both see the same warm caches.
     let baseline = if args.time_baseline {
         let batch = episode_batch(&args.obs.episode, args.obs.frame, &cfg.model, tasks, model.device())?;
-        let mut opts = SampleOptions::from_config(model, args.seed);
-        if let Some(s) = args.steps {
-            opts.steps_per_stream = s;
-        }
+        let opts = args.sampling().options(model);
         sample(model, &batch.obs, opts, &mut NoObserver)?;
         let t = Instant::now();
         sample(model, &batch.obs, opts, &mut NoObserver)?;
@@ -211,7 +222,7 @@ fn inspect_rerun(
     } else {
         None
     };
-    let logged = log_inference(&rec, "", model, tasks, obs, args.steps, args.seed, robot)?;
+    let logged = log_inference(&rec, "", model, tasks, obs, args.sampling(), robot)?;
     let (errors, secs) = (logged.errors, logged.secs);
     println!(
         "{} preset, {} formulation; {} frame {}; sampling with logging {secs:.3} s",
@@ -263,6 +274,10 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
     let robot = robot(obs.urdf.as_deref())?;
     let steps: Vec<Option<usize>> = list(&args.steps, "--steps")?;
     let seeds: Vec<Option<u64>> = list(&args.seeds, "--seeds")?;
+    let context_taus: Vec<Option<f64>> = list(&args.context_taus, "--context-taus")?;
+    for t in context_taus.iter().flatten() {
+        anyhow::ensure!((0.0..=1.0).contains(t), "--context-taus: {t} is not in [0, 1]");
+    }
     let formulations: Vec<Option<Formulation>> = match &args.formulations {
         None => vec![None],
         Some(t) => t.split(',').map(|f| Formulation::parse(f.trim()).map(Some)).collect::<modar_core::Result<_>>()?,
@@ -283,10 +298,13 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
     let mut runs = Vec::new();
     for src in &sources {
         for f in &formulations {
-            for s in &steps {
+            for &steps in &steps {
                 for seed in &seeds {
-                    for &given in &futures {
-                        runs.push((src.clone(), *f, *s, seed.unwrap_or(0), given));
+                    for &context_tau in &context_taus {
+                        for &given in &futures {
+                            let sampling = SamplingSpec { steps, seed: seed.unwrap_or(0), context_tau };
+                            runs.push((src.clone(), *f, sampling, given));
+                        }
                     }
                 }
             }
@@ -294,14 +312,14 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
     }
     anyhow::ensure!(
         runs.len() >= 2,
-        "nothing to compare: give two or more --checkpoint, or lists in --steps/--seeds/--formulations/--futures"
+        "nothing to compare: give two or more --checkpoint, or lists in --steps/--seeds/--context-taus/--formulations/--futures"
     );
     let sink = args.sink.sink()?;
     let rec = recording(&sink, "modar_compare")?;
     let mut rows = Vec::new();
     let mut roots = Vec::new();
     let mut shape = None;
-    for (i, (src, f, steps, seed, given)) in runs.iter().enumerate() {
+    for (i, (src, f, sampling, given)) in runs.iter().enumerate() {
         let (model, tasks) =
             load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f).with_device(args.device))?;
         let cfg = model.config();
@@ -310,18 +328,21 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
             Some(p) => p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
             None => cfg.preset.clone(),
         };
+        let opts = sampling.options(&model);
         label.push_str(&format!(
-            " {} beta={} steps={} seed={seed}",
+            " {} beta={} steps={} seed={} ctx={}",
             cfg.objective.formulation.name(),
             cfg.objective.context_noise_beta,
-            steps.unwrap_or(cfg.sampling.steps_per_stream)
+            opts.steps_per_stream,
+            opts.seed,
+            opts.context_tau
         ));
         if *given {
             label.push_str(" futures=ground-truth");
         }
         let root = format!("run_{i}");
         let obs = ObservationSpec { given_futures: *given, ..obs.clone() };
-        let logged = log_inference(&rec, &root, &model, &tasks, &obs, *steps, *seed, &robot)?;
+        let logged = log_inference(&rec, &root, &model, &tasks, &obs, *sampling, &robot)?;
         // The run and its errors against ground truth (the units are in the console table).
         let mut summary = format!("**{label}**\n\n");
         for (s, e) in &logged.errors {

@@ -24,7 +24,7 @@ use modar_views::train_log::{StepScalars, TrainLog, inspect_root, train_blueprin
 use serde_json::json;
 
 use super::inspect::close;
-use crate::session::rerun::{ObservationSpec, log_inference, recording, robot};
+use crate::session::rerun::{ObservationSpec, SamplingSpec, log_inference, recording, robot};
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -516,7 +516,8 @@ fn inspect_frames(log: &TrainLog, trainer: &Trainer, i: &Inspections) -> Result<
     let t0 = Instant::now();
     for (root, obs) in &i.frames {
         log.at_step(step);
-        let logged = log_inference(rec, root, trainer.ema_model(), trainer.tasks(), obs, None, 0, &i.robot)?;
+        let logged =
+            log_inference(rec, root, trainer.ema_model(), trainer.tasks(), obs, SamplingSpec::default(), &i.robot)?;
         log.inspection(step, root.trim_start_matches("inspect/"), &logged.errors)?;
     }
     Ok(log.inspect_secs(step, t0.elapsed().as_secs_f64())?)

@@ -21,7 +21,7 @@ use modar_core::checkpoint::{Checkpoint, WeightSet};
 use modar_core::device::{DeviceChoice, Precision};
 use modar_core::{Config, Formulation, Modality, Wam};
 
-pub use self::rerun::{ObservationSpec, RunSpec, Sink};
+pub use self::rerun::{ObservationSpec, RunSpec, SamplingSpec, Sink};
 
 /// Which model: a checkpoint, a preset or a TOML config, optionally with another
 /// formulation or another list of predicted modalities.

@@ -47,15 +47,38 @@ pub struct ObservationSpec {
     pub given_futures: bool,
 }
 
-/// One inference: which model, which observation, how many Euler steps, which seed.
+/// How one inference samples; what is `None` comes from the model's config.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SamplingSpec {
+    /// Euler steps per stream.
+    pub steps: Option<usize>,
+    /// Seed of the initial noise.
+    pub seed: u64,
+    /// Flow time finished streams are re-embedded at as context (1 = clean; below 1
+    /// mixed with fresh noise: context noise at inference).
+    pub context_tau: Option<f64>,
+}
+
+impl SamplingSpec {
+    /// The sampler's options for `model`: its config's, with what this spec sets.
+    pub fn options(&self, model: &Wam) -> SampleOptions {
+        let mut opts = SampleOptions::from_config(model, self.seed);
+        if let Some(s) = self.steps {
+            opts.steps_per_stream = s;
+        }
+        if let Some(t) = self.context_tau {
+            opts.context_tau = t;
+        }
+        opts
+    }
+}
+
+/// One inference: which model, which observation, how it samples.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSpec {
     pub model: ModelSpec,
     pub observation: ObservationSpec,
-    /// Euler steps per stream (`None`: the config's).
-    pub steps: Option<usize>,
-    /// Seed of the initial noise.
-    pub seed: u64,
+    pub sampling: SamplingSpec,
 }
 
 /// Messages a viewer may fall behind by before new ones are dropped.
@@ -219,16 +242,12 @@ pub fn log_inference(
     model: &Wam,
     tasks: &[String],
     obs: &ObservationSpec,
-    steps: Option<usize>,
-    seed: u64,
+    sampling: SamplingSpec,
     robot: &RobotModel,
 ) -> Result<Logged> {
     let cfg = model.config();
     let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
-    let mut opts = SampleOptions::from_config(model, seed);
-    if let Some(s) = steps {
-        opts.steps_per_stream = s;
-    }
+    let opts = sampling.options(model);
     let mut observer = RerunObserver::new(rec, root, model, &batch)?;
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
@@ -265,7 +284,7 @@ pub fn hand_over(sink: &Sink, run: &RunSpec) -> Result<BTreeMap<Stream, f64>> {
     let (model, tasks) = load_model(&run.model)?;
     let robot = robot(run.observation.urdf.as_deref())?;
     let rec = inspection(sink, &model)?;
-    let logged = log_inference(&rec, "", &model, &tasks, &run.observation, run.steps, run.seed, &robot)?;
+    let logged = log_inference(&rec, "", &model, &tasks, &run.observation, run.sampling, &robot)?;
     rec.flush_with_timeout(VIEWER_FLUSH).context("flushing the Rerun log to the viewer")?;
     Ok(logged.errors)
 }

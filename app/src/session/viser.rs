@@ -12,13 +12,13 @@ use anyhow::{Context, Result};
 use candle_core::Tensor;
 use modar_core::Wam;
 use modar_core::data::episode::{CameraInfo, read_episode};
-use modar_core::sampling::{DenoiseObserver, DenoiseStep, SampleOptions, sample};
+use modar_core::sampling::{DenoiseObserver, DenoiseStep, sample};
 use modar_core::stream::{Modality, Stream};
 use modar_views::robot::RobotModel;
 use modar_views::viser::{Viser, flat_xyz, server_script};
 use serde_json::json;
 
-use super::rerun::{ObservationSpec, RunSpec};
+use super::rerun::{ObservationSpec, RunSpec, SamplingSpec};
 
 /// The project-local venv viser runs in.
 pub fn venv() -> PathBuf {
@@ -65,7 +65,7 @@ pub fn open(run: &RunSpec, port: u16) -> Result<Viser> {
     let (model, tasks) = super::load_model(&run.model)?;
     let urdf = run.observation.urdf.clone().unwrap_or_else(modar_sim::robot::default_urdf);
     let mut v = start(port)?;
-    stream_inspection(&mut v, &model, &tasks, &run.observation, run.steps, run.seed, &urdf)?;
+    stream_inspection(&mut v, &model, &tasks, &run.observation, run.sampling, &urdf)?;
     Ok(v)
 }
 
@@ -143,8 +143,7 @@ pub fn stream_inspection(
     model: &Wam,
     tasks: &[String],
     obs: &ObservationSpec,
-    steps: Option<usize>,
-    seed: u64,
+    sampling: SamplingSpec,
     urdf: &Path,
 ) -> Result<usize> {
     let robot = RobotModel::load(urdf)?;
@@ -153,12 +152,8 @@ pub fn stream_inspection(
     let episode = read_episode(&obs.episode)?;
     let camera = episode.meta.camera.clone().with_context(|| format!("{}: no camera", obs.episode.display()))?;
     let batch = modar_core::data::episode_batch(&obs.episode, obs.frame, m, tasks, model.device())?;
-    let mut opts = SampleOptions::from_config(model, seed);
-    if let Some(s) = steps {
-        opts.steps_per_stream = s;
-    }
     let mut rec = Steps::default();
-    sample(model, &batch.obs, opts, &mut rec)?;
+    sample(model, &batch.obs, sampling.options(model), &mut rec)?;
     let lift = Lift { camera, size: (m.image_height, m.image_width) };
     let mut sent = 0;
     let mut send = |v: &mut Viser, cmd: &str, fields: serde_json::Value| -> Result<()> {

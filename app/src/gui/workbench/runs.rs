@@ -16,7 +16,7 @@ use modar_views::rerun_log::AttentionSteps;
 use super::super::task::Task;
 use super::widgets::names;
 use crate::session::rerun::hand_over;
-use crate::session::{ModelSpec, ObservationSpec, RunSpec, Sink, load_model};
+use crate::session::{ModelSpec, ObservationSpec, RunSpec, SamplingSpec, Sink, load_model};
 
 /// What a checkpoint says about itself.
 #[derive(Debug, Clone)]
@@ -103,8 +103,7 @@ impl RunSettings {
                 urdf: None,
                 given_futures: false,
             },
-            steps: Some(self.steps),
-            seed: self.seed,
+            sampling: SamplingSpec { steps: Some(self.steps), seed: self.seed, context_tau: None },
         }
     }
 
