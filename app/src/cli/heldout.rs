@@ -14,7 +14,7 @@ use modar_core::eval::{ErrorTable, Frames, HeldoutReport, heldout, metric};
 use modar_core::train::split_validation;
 
 use super::bar;
-use crate::session::{ModelSpec, model_from_checkpoint};
+use crate::session::{ModelSpec, SamplingSpec, model_from_checkpoint};
 
 #[derive(Debug, Args)]
 pub struct HeldoutArgs {
@@ -57,6 +57,9 @@ pub struct HeldoutArgs {
 
 pub fn run(args: &HeldoutArgs) -> Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    if let Some(tau) = args.context_tau {
+        anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
+    }
     let frames = if args.at.is_empty() { Frames::Spread(args.frames) } else { Frames::At(args.at.clone()) };
     let frames_text = match &frames {
         Frames::Spread(k) => format!("{k} frames"),
@@ -83,14 +86,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
             );
             val
         };
-        let mut opts = modar_core::sampling::SampleOptions::from_config(&model, args.seed);
-        if let Some(s) = args.steps {
-            opts.steps_per_stream = s;
-        }
-        if let Some(tau) = args.context_tau {
-            anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
-            opts.context_tau = tau;
-        }
+        let opts = SamplingSpec { steps: args.steps, seed: args.seed, context_tau: args.context_tau }.options(&model);
         println!(
             "{} (step {step}, {} formulation): {} {}episodes x {frames_text}, {} steps per stream, context tau {}",
             path.display(),
