@@ -172,6 +172,9 @@ pub(super) fn close(rec: rerun::RecordingStream, sink: &Sink) -> Result<()> {
 }
 
 pub fn inspect(args: &InspectArgs) -> Result<()> {
+    if let Some(tau) = args.context_tau {
+        anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
+    }
     let (model, tasks) = load_model(&args.model.spec()?)?;
     let obs = args.obs.spec();
     let robot = robot(obs.urdf.as_deref())?;
