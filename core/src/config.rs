@@ -177,9 +177,9 @@ pub struct TrainConfig {
     pub checkpoint_every_secs: f64,
     /// Periodic checkpoints kept on disk (the best one by validation loss is kept too).
     pub keep_last: usize,
-    /// Periodic checkpoints at a multiple of this many steps are never pruned (0 = none):
-    /// the checkpoints of a learning curve, which `keep_last` would otherwise delete
-    /// once enough wall-time checkpoints came after them.
+    /// A checkpoint is written at every multiple of this many steps, whatever the other
+    /// cadences, and never pruned (0 = none): the checkpoints of a learning curve, which
+    /// wall-time checkpoints would miss and `keep_last` would otherwise delete.
     pub keep_every_steps: u64,
 }
 

@@ -41,6 +41,33 @@ fn train(config: &Path, data: &Path, out: &Path, steps: u64, extra: &[&str]) -> 
     run_modar(&args)
 }
 
+/// `train.keep_every_steps`: the learning curve's checkpoints are written at their steps
+/// even when the cadence is by wall time, and survive `keep_last`'s pruning; the last
+/// step is written too.
+#[test]
+fn learning_curve_checkpoints_are_written_and_kept() {
+    let (dir, data, config) = setup("curve");
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str("keep_every_steps = 2\nkeep_last = 1\ncheckpoint_every_secs = 3600.0\n");
+    let curve = dir.join("curve.toml");
+    std::fs::write(&curve, text).unwrap();
+    let out = dir.join("run");
+    let (ok, _, err) = train(&curve, &data, &out, 5, &[]);
+    assert!(ok, "{err}");
+    let mut names: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("step-"))
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["step-00000002.safetensors", "step-00000004.safetensors", "step-00000005.safetensors"],
+        "milestones 2 and 4 and the last step"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// (step, loss) of every training line of a run's metrics.
 fn losses(out: &Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(out.join("metrics.jsonl"))

@@ -446,7 +446,9 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
             println!("step {}/{steps}: {msg}", report.step);
         }
         let step = report.step;
+        // A learning curve's milestones (keep_every_steps) are written whatever the cadence.
         let due_ckpt = (t.checkpoint_every_steps > 0 && step.is_multiple_of(t.checkpoint_every_steps))
+            || (t.keep_every_steps > 0 && step.is_multiple_of(t.keep_every_steps))
             || (t.checkpoint_every_secs > 0.0 && last_ckpt.elapsed().as_secs_f64() >= t.checkpoint_every_secs)
             || step == steps;
         let due_val =
