@@ -253,21 +253,23 @@ pub fn spread_frames(n: usize, k: usize) -> Vec<usize> {
 
 /// Samples `frames` of each episode (the k-th frame overall with noise seed
 /// `opts.seed + k`) and averages each stream's error, the
-/// data-mean predictor's beside it. With `given_futures`, each frame's actions are also
-/// sampled with the ground-truth future modalities as context (ModAR only): how much of
-/// the action error the generated futures cause. `progress(done, total)` after each frame.
+/// data-mean predictor's beside it. With `given_modalities`, each frame's actions are also
+/// sampled with those modalities' ground truth as context and the others generated after
+/// them (ModAR only): how much of the action error those generated futures cause (all of
+/// them: the world model's share; one: that modality's). `progress(done, total)` after
+/// each frame.
 pub fn heldout(
     model: &Wam,
     tasks: &[String],
     episodes: &[crate::data::EpisodeEntry],
     frames: &Frames,
     opts: crate::sampling::SampleOptions,
-    given_futures: bool,
+    given_modalities: &[Modality],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<HeldoutReport> {
     use crate::sampling::{NoObserver, sample, sample_given};
     let cfg = model.config();
-    if given_futures {
+    if !given_modalities.is_empty() {
         futures_can_be_given(model)?;
     }
     let device = model.device();
@@ -289,8 +291,9 @@ pub fn heldout(
             };
             let labeled = errs.contains_key(&Stream::Actions);
             let (mut given, mut given_joints) = (None, None);
-            if given_futures && labeled {
-                let truth = ground_truth_futures(model, &batch)?;
+            if !given_modalities.is_empty() && labeled {
+                let mut truth = ground_truth_futures(model, &batch)?;
+                truth.retain(|m, _| given_modalities.contains(m));
                 let out = sample_given(model, &batch.obs, &truth, o, &mut NoObserver)?;
                 given = stream_errors(&out.streams, &batch)?.get(&Stream::Actions).map(|e| e.value);
                 given_joints = Some(joint_squared_errors(&out.streams[&Stream::Actions], &batch)?);
@@ -377,9 +380,9 @@ mod tests {
         cfg.objective.formulation = crate::Formulation::Unified;
         let m = Wam::new(&cfg, 0, &Device::Cpu).unwrap();
         let opts = crate::sampling::SampleOptions::from_config(&m, 0);
-        let e = heldout(&m, &[], &[], &Frames::Spread(2), opts, true, &mut |_, _| {}).unwrap_err();
+        let e = heldout(&m, &[], &[], &Frames::Spread(2), opts, &[Modality::Tracks], &mut |_, _| {}).unwrap_err();
         assert!(e.to_string().contains("unified") && e.to_string().contains("ModAR"), "{e}");
-        let r = heldout(&m, &[], &[], &Frames::Spread(2), opts, false, &mut |_, _| {}).unwrap();
+        let r = heldout(&m, &[], &[], &Frames::Spread(2), opts, &[], &mut |_, _| {}).unwrap();
         assert_eq!(r, HeldoutReport::default());
     }
 

@@ -89,9 +89,36 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     let tasks: Vec<&str> = v["by_task"].as_object().unwrap().keys().map(String::as_str).collect();
     assert_eq!(tasks, ["lift", "place_in_bin", "press_buttons"]);
 
+    // --given rgb: only the rgb futures given, the tracks and depth generated before them;
+    // another measurement again, labelled as such, and recorded in the JSON line.
+    let (ok, out, err) = run_modar(&[
+        "heldout",
+        "--checkpoint",
+        &asset("tiny-sim.safetensors"),
+        "--data",
+        &asset(""),
+        "--all-episodes",
+        "--frames",
+        "3",
+        "--given",
+        "rgb",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("with the ground-truth rgb as context"), "{out}");
+    let v: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
+    assert_eq!(v["given"], serde_json::json!(["rgb"]), "{v}");
+    let rgb_only = v["overall"]["actions_given_futures"].as_f64().unwrap();
+    assert!(rgb_only.is_finite() && (rgb_only - given).abs() > 1e-6 && (rgb_only - generated).abs() > 1e-6);
+
     // Bad input names the problem.
     let (ok, _, err) = run_modar(&["heldout", "--checkpoint", &asset("tiny-sim.safetensors"), "--data", &asset("")]);
     assert!(!ok && err.contains("holds out no episode") && err.contains("--all-episodes"), "{err}");
+    let ckpt = asset("tiny-sim.safetensors");
+    let (ok, _, err) =
+        run_modar(&["heldout", "--checkpoint", &ckpt, "--data", &asset(""), "--all-episodes", "--given", "dino"]);
+    assert!(!ok && err.contains("--given dino") && err.contains("tracks, depth, rgb"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -9,9 +9,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use modar_core::Stream;
 use modar_core::eval::{ErrorTable, Frames, HeldoutReport, heldout, metric};
 use modar_core::train::split_validation;
+use modar_core::{Modality, Stream};
 
 use super::bar;
 use crate::session::{ModelSpec, SamplingSpec, model_from_checkpoint};
@@ -39,6 +39,11 @@ pub struct HeldoutArgs {
     /// checkpoints): the action error a perfect world model would leave.
     #[arg(long)]
     given_futures: bool,
+    /// Like --given-futures for only these modalities (e.g. `tracks`): the others are
+    /// generated after them as usual, so the actions' error shows what one modality's
+    /// mistakes cost.
+    #[arg(long, conflicts_with = "given_futures")]
+    given: Option<String>,
     /// Euler steps per stream (default: each checkpoint's config).
     #[arg(long)]
     steps: Option<usize>,
@@ -65,6 +70,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
         Frames::Spread(k) => format!("{k} frames"),
         Frames::At(list) => format!("frames {}", list.iter().map(|t| t.to_string()).collect::<Vec<_>>().join(",")),
     };
+    let listed = args.given.as_deref().map(Modality::parse_list).transpose().context("--given")?;
     let entries = modar_core::data::index_dir(&args.data)?;
     let mut lines = String::new();
     for path in &args.checkpoint {
@@ -97,13 +103,34 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
             opts.context_tau
         );
         let pb = bar(0);
-        let report = heldout(&model, &tasks, &episodes, &frames, opts, args.given_futures, &mut |done, total| {
+        let given: Vec<Modality> = match &listed {
+            Some(list) => {
+                let order = cfg.modalities();
+                for m in list {
+                    anyhow::ensure!(
+                        order.contains(m),
+                        "--given {m}: {} generates {}",
+                        path.display(),
+                        order.iter().map(|o| o.to_string()).collect::<Vec<_>>().join(", ")
+                    );
+                }
+                list.clone()
+            }
+            None if args.given_futures => cfg.modalities(),
+            None => Vec::new(),
+        };
+        let given_text = if given == cfg.modalities() {
+            "ground-truth futures".to_string()
+        } else {
+            format!("ground-truth {}", given.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(", "))
+        };
+        let report = heldout(&model, &tasks, &episodes, &frames, opts, &given, &mut |done, total| {
             pb.set_length(total as u64);
             pb.set_position(done as u64);
         })
         .with_context(|| format!("measuring {} on {}", path.display(), args.data.display()))?;
         pb.finish_and_clear();
-        print_report(&report);
+        print_report(&report, &given_text);
         let json = serde_json::json!({
             "checkpoint": path.display().to_string(),
             "step": step,
@@ -114,6 +141,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
             "frames": match &frames { Frames::Spread(k) => serde_json::json!({ "spread": k }), Frames::At(l) => serde_json::json!({ "at": l }) },
             "steps_per_stream": opts.steps_per_stream,
             "context_tau": opts.context_tau,
+            "given": given.iter().map(|m| m.to_string()).collect::<Vec<_>>(),
             "seed": args.seed,
             "overall": table_json(&report.overall),
             "by_task": report.by_task.iter().map(|(t, e)| (t.clone(), table_json(e))).collect::<BTreeMap<_, _>>(),
@@ -128,7 +156,7 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
     Ok(())
 }
 
-fn print_report(r: &HeldoutReport) {
+fn print_report(r: &HeldoutReport, given_text: &str) {
     let e = &r.overall;
     println!("  {:<8} {:>7} {:>10} {:>10} {:>6}  metric", "stream", "frames", "model", "data mean", "ratio");
     for (&s, &v) in &e.model {
@@ -138,13 +166,13 @@ fn print_report(r: &HeldoutReport) {
         println!("  {:<8} {:>7} {:>10.4} {:>10} {:>6}  {}", s.name(), e.frames[&s], v, mean, ratio, metric(s));
     }
     if let Some(g) = e.actions_given_futures {
-        println!("  {:<8} {:>7} {:>10.4}  actions with the ground-truth futures as context", "actions*", "", g);
+        println!("  {:<8} {:>7} {:>10.4}  actions with the {given_text} as context", "actions*", "", g);
     }
     if !e.joints.is_empty() {
         let given = e.joints.iter().any(|j| j.given_futures.is_some());
         println!(
             "  actions per joint, RMSE over valid steps: model{}, data mean",
-            if given { ", with ground-truth futures" } else { "" }
+            if given { format!(", with {given_text}") } else { String::new() }
         );
         for j in &e.joints {
             let g = j.given_futures.map(|g| format!(" {g:>8.4}")).unwrap_or_default();
@@ -156,8 +184,7 @@ fn print_report(r: &HeldoutReport) {
     if r.by_task.len() > 1 && r.by_task.values().any(|t| t.model.contains_key(&act)) {
         for (task, t) in &r.by_task {
             let Some(v) = t.model.get(&act) else { continue };
-            let given =
-                t.actions_given_futures.map(|g| format!(", {g:.4} with ground-truth futures")).unwrap_or_default();
+            let given = t.actions_given_futures.map(|g| format!(", {g:.4} with {given_text}")).unwrap_or_default();
             let mean = t.data_mean.get(&act).map(|m| format!(" (data mean {m:.4})")).unwrap_or_default();
             println!("  actions on {task}: {v:.4}{mean}{given}");
         }
