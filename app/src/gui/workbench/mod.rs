@@ -281,6 +281,7 @@ impl Workbench {
             modalities,
             steps: s.steps,
             seed: s.seed,
+            context_tau: s.context_tau,
             x_tau: s.x_tau,
             attention: s.attention,
             device: self.device,

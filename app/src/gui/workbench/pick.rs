@@ -127,6 +127,12 @@ pub(super) fn show(
         ui.add(egui::DragValue::new(&mut sampling.steps).range(1..=256)).labelled_by(ui.label("Euler steps").id);
         ui.add(egui::DragValue::new(&mut sampling.seed)).labelled_by(ui.label("Seed").id);
     });
+    ui.horizontal(|ui| {
+        let value = egui::DragValue::new(&mut sampling.context_tau).range(0.0..=1.0).speed(0.01).max_decimals(2);
+        let hint = "Flow time each finished stream is re-embedded at as context: 1 = clean, below 1 mixed with \
+                    fresh noise as the training's context copies are (context noise at inference)";
+        ui.add(value).on_hover_text(hint).labelled_by(ui.label("Context tau").on_hover_text(hint).id);
+    });
     ui.checkbox(&mut sampling.x_tau, "Keep x_tau");
     egui::ComboBox::from_label("Attention weights")
         .selected_text(format!("{:?}", sampling.attention).to_lowercase())

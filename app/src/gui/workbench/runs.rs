@@ -8,7 +8,7 @@ use std::time::Instant;
 use modar_core::checkpoint::Checkpoint;
 use modar_core::data::episode::{Episode, read_episode};
 use modar_core::data::frame_batch;
-use modar_core::sampling::{SampleOptions, sample};
+use modar_core::sampling::sample;
 use modar_core::{Formulation, Modality, ModarError};
 use modar_views::record::{RunControl, RunRecord, StepRecorder};
 use modar_views::rerun_log::AttentionSteps;
@@ -76,6 +76,7 @@ pub(super) struct RunSettings {
     pub modalities: Option<Vec<Modality>>,
     pub steps: usize,
     pub seed: u64,
+    pub context_tau: f64,
     pub x_tau: bool,
     pub attention: AttentionSteps,
     pub device: modar_core::device::DeviceChoice,
@@ -103,13 +104,13 @@ impl RunSettings {
                 urdf: None,
                 given_futures: false,
             },
-            sampling: SamplingSpec { steps: Some(self.steps), seed: self.seed, context_tau: None },
+            sampling: SamplingSpec { steps: Some(self.steps), seed: self.seed, context_tau: Some(self.context_tau) },
         }
     }
 
     pub fn label(&self) -> String {
         let name = |p: &Path| p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        format!(
+        let mut label = format!(
             "{} · {} f{} · {} · {} · {} steps · seed {}",
             self.checkpoint.as_deref().map_or("random init".to_string(), name),
             name(&self.episode.path),
@@ -118,7 +119,11 @@ impl RunSettings {
             self.modalities.as_deref().map_or("its modalities".into(), |l| names(l, ">")),
             self.steps,
             self.seed
-        )
+        );
+        if self.context_tau < 1.0 {
+            label.push_str(&format!(" · context tau {}", self.context_tau));
+        }
+        label
     }
 }
 
@@ -144,8 +149,7 @@ pub(super) fn sample_run(s: &RunSettings, control: Arc<RunControl>) -> RunOutcom
         let (model, tasks) = load_model(&s.model())?;
         let ep = &s.episode;
         let batch = frame_batch(&ep.episode, &ep.path, s.frame, &model.config().model, &tasks, model.device())?;
-        let mut opts = SampleOptions::from_config(&model, s.seed);
-        opts.steps_per_stream = s.steps;
+        let opts = s.run_spec().sampling.options(&model);
         let mut rec = StepRecorder::new(&model, &batch, s.steps, control)?;
         rec.keep_x_tau = s.x_tau;
         rec.attention = s.attention;

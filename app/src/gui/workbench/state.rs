@@ -73,6 +73,9 @@ pub(super) struct Sampling {
     pub modalities: Vec<(Modality, bool)>,
     pub steps: usize,
     pub seed: u64,
+    /// Flow time finished streams are re-embedded at as context (1 = clean; below 1
+    /// mixed with fresh noise: context noise at inference).
+    pub context_tau: f64,
     pub x_tau: bool,
     pub attention: AttentionSteps,
 }
@@ -84,6 +87,7 @@ impl Default for Sampling {
             modalities: Vec::new(),
             steps: 8,
             seed: 0,
+            context_tau: 1.0,
             x_tau: true,
             attention: AttentionSteps::Last,
         }
