@@ -56,19 +56,15 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     let dir = std::env::temp_dir().join(format!("modar-heldout-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("heldout.jsonl");
-    let (ok, out, err) = run_modar(&[
-        "heldout",
-        "--checkpoint",
-        &asset("tiny-sim.safetensors"),
-        "--data",
-        &asset(""),
-        "--all-episodes",
-        "--frames",
-        "3",
-        "--given-futures",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let (ckpt, data, json_path) = (asset("tiny-sim.safetensors"), asset(""), json.to_str().unwrap().to_string());
+    // Every default episode, 3 frames each, the JSON line written; `given` picks the futures.
+    let heldout = |given: &[&str]| {
+        let mut args = vec!["heldout", "--checkpoint", &ckpt, "--data", &data, "--all-episodes", "--frames", "3"];
+        args.extend(given);
+        args.extend(["--json", &json_path]);
+        run_modar(&args)
+    };
+    let (ok, out, err) = heldout(&["--given-futures"]);
     assert!(ok, "{err}");
     assert!(out.contains("3 episodes x 3 frames") && out.contains("with the ground-truth futures"), "{out}");
     let line = std::fs::read_to_string(&json).unwrap();
@@ -91,20 +87,7 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
 
     // --given rgb: only the rgb futures given, the tracks and depth generated before them;
     // another measurement again, labelled as such, and recorded in the JSON line.
-    let (ok, out, err) = run_modar(&[
-        "heldout",
-        "--checkpoint",
-        &asset("tiny-sim.safetensors"),
-        "--data",
-        &asset(""),
-        "--all-episodes",
-        "--frames",
-        "3",
-        "--given",
-        "rgb",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let (ok, out, err) = heldout(&["--given", "rgb"]);
     assert!(ok, "{err}");
     assert!(out.contains("with the ground-truth rgb as context"), "{out}");
     let v: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
@@ -113,11 +96,9 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     assert!(rgb_only.is_finite() && (rgb_only - given).abs() > 1e-6 && (rgb_only - generated).abs() > 1e-6);
 
     // Bad input names the problem.
-    let (ok, _, err) = run_modar(&["heldout", "--checkpoint", &asset("tiny-sim.safetensors"), "--data", &asset("")]);
+    let (ok, _, err) = run_modar(&["heldout", "--checkpoint", &ckpt, "--data", &data]);
     assert!(!ok && err.contains("holds out no episode") && err.contains("--all-episodes"), "{err}");
-    let ckpt = asset("tiny-sim.safetensors");
-    let (ok, _, err) =
-        run_modar(&["heldout", "--checkpoint", &ckpt, "--data", &asset(""), "--all-episodes", "--given", "dino"]);
+    let (ok, _, err) = heldout(&["--given", "dino"]);
     assert!(!ok && err.contains("--given dino") && err.contains("tracks, depth, rgb"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -50,7 +50,7 @@ pub struct HeldoutArgs {
     /// Context noise at inference: re-embed each finished stream (and given future) at
     /// this flow time, mixed with fresh noise as in training (1 = clean; default: each
     /// checkpoint's sampling.context_tau).
-    #[arg(long)]
+    #[arg(long, value_parser = super::context_tau)]
     context_tau: Option<f64>,
     /// Noise seed of the first frame (the k-th frame uses seed + k).
     #[arg(long, default_value_t = 0)]
@@ -62,9 +62,6 @@ pub struct HeldoutArgs {
 
 pub fn run(args: &HeldoutArgs) -> Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
-    if let Some(tau) = args.context_tau {
-        anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
-    }
     let frames = if args.at.is_empty() { Frames::Spread(args.frames) } else { Frames::At(args.at.clone()) };
     let frames_text = match &frames {
         Frames::Spread(k) => format!("{k} frames"),

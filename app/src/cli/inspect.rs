@@ -69,7 +69,7 @@ pub struct InspectArgs {
     seed: u64,
     /// Context noise at inference: re-embed each finished stream at this flow time, mixed
     /// with fresh noise as in training (1 = clean; default: the config's).
-    #[arg(long)]
+    #[arg(long, value_parser = super::context_tau)]
     context_tau: Option<f64>,
     /// Also time plain sampling (no observer) to report the logging overhead.
     #[arg(long)]
@@ -105,8 +105,8 @@ pub struct CompareArgs {
     seeds: Option<String>,
     /// Comma-separated context levels at inference, one run each (e.g. 1,0.5): finished
     /// streams re-embedded at that flow time, mixed with fresh noise as in training.
-    #[arg(long)]
-    context_taus: Option<String>,
+    #[arg(long, value_delimiter = ',', value_parser = super::context_tau)]
+    context_taus: Vec<f64>,
     /// Comma-separated formulations, one run each (weights must fit).
     #[arg(long)]
     formulations: Option<String>,
@@ -172,9 +172,6 @@ pub(super) fn close(rec: rerun::RecordingStream, sink: &Sink) -> Result<()> {
 }
 
 pub fn inspect(args: &InspectArgs) -> Result<()> {
-    if let Some(tau) = args.context_tau {
-        anyhow::ensure!((0.0..=1.0).contains(&tau), "--context-tau {tau} is not in [0, 1]");
-    }
     let (model, tasks) = load_model(&args.model.spec()?)?;
     let obs = args.obs.spec();
     let robot = robot(obs.urdf.as_deref())?;
@@ -277,10 +274,8 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
     let robot = robot(obs.urdf.as_deref())?;
     let steps: Vec<Option<usize>> = list(&args.steps, "--steps")?;
     let seeds: Vec<Option<u64>> = list(&args.seeds, "--seeds")?;
-    let context_taus: Vec<Option<f64>> = list(&args.context_taus, "--context-taus")?;
-    for t in context_taus.iter().flatten() {
-        anyhow::ensure!((0.0..=1.0).contains(t), "--context-taus: {t} is not in [0, 1]");
-    }
+    let context_taus: Vec<Option<f64>> =
+        if args.context_taus.is_empty() { vec![None] } else { args.context_taus.iter().copied().map(Some).collect() };
     let formulations: Vec<Option<Formulation>> = match &args.formulations {
         None => vec![None],
         Some(t) => t.split(',').map(|f| Formulation::parse(f.trim()).map(Some)).collect::<modar_core::Result<_>>()?,

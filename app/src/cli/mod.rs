@@ -125,6 +125,12 @@ impl ModelArgs {
     }
 }
 
+/// Parses a `--context-tau` value: a flow time in [0, 1] (clap reports the flag).
+pub(crate) fn context_tau(text: &str) -> std::result::Result<f64, String> {
+    let tau: f64 = text.trim().parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=1.0).contains(&tau) { Ok(tau) } else { Err(format!("{tau} is not in [0, 1]")) }
+}
+
 pub fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Info(args) => info::run(&args),

@@ -94,7 +94,7 @@ pub enum SimCommand {
         /// Context noise at inference: re-embed each finished stream at this flow time,
         /// mixed with fresh noise as in training (1 = clean; default: the checkpoint's
         /// sampling.context_tau).
-        #[arg(long)]
+        #[arg(long, value_parser = super::context_tau)]
         context_tau: Option<f64>,
         /// Also write the results as JSON lines (one per checkpoint and task) to this file.
         #[arg(long)]

@@ -104,8 +104,13 @@ impl RunSettings {
                 urdf: None,
                 given_futures: false,
             },
-            sampling: SamplingSpec { steps: Some(self.steps), seed: self.seed, context_tau: Some(self.context_tau) },
+            sampling: self.sampling(),
         }
+    }
+
+    /// How the run samples: every setting explicit.
+    pub fn sampling(&self) -> SamplingSpec {
+        SamplingSpec { steps: Some(self.steps), seed: self.seed, context_tau: Some(self.context_tau) }
     }
 
     pub fn label(&self) -> String {
@@ -149,7 +154,7 @@ pub(super) fn sample_run(s: &RunSettings, control: Arc<RunControl>) -> RunOutcom
         let (model, tasks) = load_model(&s.model())?;
         let ep = &s.episode;
         let batch = frame_batch(&ep.episode, &ep.path, s.frame, &model.config().model, &tasks, model.device())?;
-        let opts = s.run_spec().sampling.options(&model);
+        let opts = s.sampling().options(&model);
         let mut rec = StepRecorder::new(&model, &batch, s.steps, control)?;
         rec.keep_x_tau = s.x_tau;
         rec.attention = s.attention;
