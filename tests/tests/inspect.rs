@@ -47,6 +47,12 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     let all: BTreeSet<i64> = t.values().flatten().copied().collect();
     assert_eq!(all, (0..40).collect(), "denoise_step timeline");
     assert_eq!(t["/pred/actions/tau"].len(), 8);
+    // the action chunk as per-joint small multiples at each of the action stream's steps
+    // (the last phase), beside the demonstration's and the cells' frames and joint names
+    assert_eq!(t["/chunk/pred"].iter().copied().collect::<Vec<_>>(), (32..40).collect::<Vec<_>>(), "chunk/pred");
+    for e in ["/chunk/gt", "/chunk/frames", "/chunk/labels"] {
+        assert!(t.contains_key(e), "no {e}");
+    }
     assert_eq!(
         t["/pred/rgb/tau"].iter().copied().collect::<Vec<_>>(),
         (24..32).collect::<Vec<_>>(),
@@ -82,6 +88,7 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     assert_eq!(t["/run_0/pred/depth/t+8/x_hat"].len(), 8);
     assert_eq!(t["/run_1/pred/depth/t+8/x_hat"].len(), 8);
     assert!(!t.contains_key("/run_0/pred/depth/t+8/x_tau"), "--no-x-tau");
+    assert_eq!(t["/run_1/chunk/pred"].len(), 8);
     // each run's summary text leads its row of the side-by-side tab
     assert!(t.contains_key("/run_0/summary") && t.contains_key("/run_1/summary"), "no run summaries");
     assert!(rows[0].contains("seed=0") && rows[1].contains("seed=1") && rows[0].contains("beta="), "{out}");

@@ -1,8 +1,9 @@
 //! modar-views: turns modar-core data into pictures and Rerun logs — colormaps, DINO PCA,
-//! track overlays, attention heatmaps, the URDF robot posed by an action chunk, the
+//! track overlays, attention heatmaps, action chunks as per-joint small multiples, the URDF robot posed by an action chunk, the
 //! `DenoiseObserver` that streams every denoising step, the default blueprint,
 //! training's time series and closed-loop rollouts.
 
+pub mod chunk_plot;
 pub mod error;
 pub mod pictures;
 pub mod record;

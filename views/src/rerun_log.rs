@@ -1,13 +1,14 @@
 //! Rerun logging of one inspection: the observation, ground truth, every denoising step
 //! of every stream (x_hat and x_tau) on the `denoise_step` timeline, per-step error
-//! against ground truth, attention masks and weights, and the action chunk as joint
-//! curves and on the URDF robot on the `frame` timeline.
+//! against ground truth, attention masks and weights, the action chunk as per-joint small
+//! multiples at every denoising step of the action stream beside the demonstration's
+//! ([`crate::chunk_plot`]), and as joint curves and on the URDF robot on the `frame` timeline.
 //!
 //! Entity paths (under an optional root, e.g. `run_0/` in `modar compare`):
 //! `obs/rgb`, `obs/depth`, `obs/dino`, `gt/{stream}/t+{k}`, `pred/{stream}/t+{k}/x_hat`,
 //! `pred/{stream}/t+{k}/x_tau`, `pred/{stream}/tau`, `error/{stream}`,
-//! `attention/mask`, `attention/layer_{l}`, `actions/{pred|gt}/{joint}`,
-//! `robot/{pred|actual}/{link}`.
+//! `attention/mask`, `attention/layer_{l}`, `chunk/{frames|labels|gt|pred}`,
+//! `actions/{pred|gt}/{joint}`, `robot/{pred|actual}/{link}`.
 
 use std::collections::BTreeMap;
 
@@ -18,6 +19,7 @@ use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep};
 use modar_core::stream::{Modality, Stream};
 use rerun::RecordingStream;
 
+use crate::chunk_plot::ChunkPlot;
 use crate::error::{Result, ViewError};
 use crate::pictures::{Painter, Picture, attention_picture, mask_picture, rgb_picture, stream_error};
 use crate::robot::{Pose, RobotModel, Shape};
@@ -64,13 +66,25 @@ pub struct RerunObserver<'a> {
     /// Errors of the final sample per stream (filled by `on_stream_done`).
     pub final_errors: BTreeMap<Stream, f64>,
     obs_rgb: Option<Picture>,
+    plot: ChunkPlot,
     failures: usize,
+}
+
+/// Colour of the predicted action chunk (the robot's predicted pose is untinted).
+const PRED_RGB: [u8; 3] = [255, 150, 40];
+/// Colour of the demonstration's chunk, the tint of the demonstrated robot.
+const DEMO_RGB: [u8; 3] = [120, 200, 255];
+
+fn rgb(c: [u8; 3]) -> rerun::Color {
+    rerun::Color::from_rgb(c[0], c[1], c[2])
 }
 
 impl<'a> RerunObserver<'a> {
     /// Prepares logging for `model` on one observation whose ground truth is `batch`
-    /// (batch size 1), and logs the observation, ground truth and attention mask.
-    pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch) -> Result<Self> {
+    /// (batch size 1), and logs the observation, ground truth and attention mask;
+    /// `joints` names the action dimensions (the robot's actuated joints; missing names
+    /// read `joint N`).
+    pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch, joints: &[String]) -> Result<Self> {
         let m = &model.config().model;
         let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
         let mut obs = Self {
@@ -83,12 +97,36 @@ impl<'a> RerunObserver<'a> {
             attention: AttentionSteps::Last,
             final_errors: BTreeMap::new(),
             obs_rgb: None,
+            plot: ChunkPlot::new(m.horizon, m.action_dim, model.normalizer().stats().and_then(|s| s.actions.as_ref())),
             failures: 0,
         };
         obs.log_observation(batch)?;
         obs.log_ground_truth(batch)?;
+        obs.log_chunk_axes(batch, joints)?;
         obs.log_mask(model)?;
         Ok(obs)
+    }
+
+    /// The chunk plot's cells and joint names, and the demonstration's chunk over its
+    /// valid steps where the frame is labeled.
+    fn log_chunk_axes(&self, batch: &Batch, joints: &[String]) -> Result<()> {
+        let plot = &self.plot;
+        let frames = rerun::LineStrips2D::new(plot.frames()).with_colors([rerun::Color::from_rgb(90, 90, 90)]);
+        self.rec.log_static(self.path("chunk/frames"), &frames.with_radii([0.04f32])).map_err(rr_err)?;
+        let (at, text): (Vec<[f32; 2]>, Vec<String>) = plot.labels(joints).into_iter().unzip();
+        let labels = rerun::Points2D::new(at)
+            .with_labels(text)
+            .with_radii([0.01f32])
+            .with_colors([rerun::Color::from_rgb(200, 200, 200)])
+            .with_show_labels(true);
+        self.rec.log_static(self.path("chunk/labels"), &labels).map_err(rr_err)?;
+        if batch.labeled.to_vec1::<f32>()?.first() == Some(&1.0) {
+            let valid = batch.action_valid.get(0)?.to_vec1::<f32>()?.iter().filter(|v| **v > 0.5).count();
+            let strips = plot.strips(&batch.actions.get(0)?.to_vec2::<f32>()?, valid);
+            let gt = rerun::LineStrips2D::new(strips).with_colors([rgb(DEMO_RGB)]).with_radii([0.12f32]);
+            self.rec.log_static(self.path("chunk/gt"), &gt).map_err(rr_err)?;
+        }
+        Ok(())
     }
 
     fn path(&self, p: &str) -> String {
@@ -187,7 +225,11 @@ impl<'a> RerunObserver<'a> {
                     }
                 }
             }
-            Stream::Actions => {}
+            Stream::Actions => {
+                let strips = self.plot.strips(&s.x_hat.get(0)?.to_vec2::<f32>()?, usize::MAX);
+                let pred = rerun::LineStrips2D::new(strips).with_colors([rgb(PRED_RGB)]).with_radii([0.15f32]);
+                self.rec.log(self.path("chunk/pred"), &pred.with_draw_order(1.0)).map_err(rr_err)?;
+            }
         }
         if let Some(gt) = &self.ground_truth
             && let Some(e) = stream_error(s.stream, s.x_hat, gt)?
@@ -398,7 +440,7 @@ pub fn compare_blueprint(
 ) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::components::PanelState;
     use rerun::blueprint::{
-        BlueprintPanel, ContainerLike, Grid, SelectionPanel, Spatial2DView, Tabs, TextDocumentView, TimeSeriesView,
+        BlueprintPanel, ContainerLike, Grid, SelectionPanel, Spatial2DView, Tabs, TextDocumentView,
     };
     let mut tabs = inspection_tabs(runs, modalities, future_times);
     let prefix = |root: &str| if root.is_empty() { String::new() } else { format!("{root}/") };
@@ -420,7 +462,9 @@ pub fn compare_blueprint(
                 });
             }
         }
-        cells.push(TimeSeriesView::new(format!("actions: {label}")).with_origin(format!("{r}actions")).into());
+        // the joints' names are left to the run's own tab: at this size they would cover the curves
+        let chunk = Spatial2DView::new(format!("actions: {label}")).with_origin(format!("{r}chunk"));
+        cells.push(chunk.with_contents([format!("+ {r}chunk/**"), format!("- {r}chunk/labels")]).into());
     }
     if let Some((root, _)) = runs.first() {
         let r = prefix(root);
@@ -491,16 +535,22 @@ pub fn inspection_tabs(
             }
         }
         let robot = Spatial3DView::new("robot: predicted vs demonstrated").with_origin(format!("{r}robot"));
-        let actions = TimeSeriesView::new("actions (pred vs gt)").with_origin(format!("{r}actions"));
+        let actions = Spatial2DView::new("action chunk per joint: predicted (orange), demonstrated (blue)")
+            .with_origin(format!("{r}chunk"));
         let errors = TimeSeriesView::new("error vs ground truth per step").with_origin(format!("{r}error"));
-        let taus = TimeSeriesView::new("tau").with_origin(format!("{r}pred")).with_contents([format!("{r}pred/*/tau")]);
+        // every stream's flow time (entity filters match whole subtrees, not one level)
+        let streams = modalities.iter().map(|m| Stream::Modality(*m)).chain([Stream::Actions]).map(Stream::name);
+        let taus = TimeSeriesView::new("tau")
+            .with_origin(format!("{r}pred"))
+            .with_contents(streams.map(|n| format!("{r}pred/{n}/tau")).collect::<Vec<_>>());
         let attention = Tabs::new([
             ContainerLike::from(Spatial2DView::new("attention mask").with_origin(format!("{r}attention/mask"))),
             Spatial2DView::new("attention weights").with_origin(format!("{r}attention")).into(),
             TextDocumentView::new("segments").with_origin(format!("{r}attention/segments")).into(),
         ]);
         let left = Vertical::new([ContainerLike::from(Vertical::new(obs)), errors.into(), taus.into()]);
-        let right = Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()]);
+        let right = Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()])
+            .with_row_shares([0.8, 2.0, 0.8]);
         let body =
             Horizontal::new([ContainerLike::from(left), Grid::new(preds).with_grid_columns(6).into(), right.into()])
                 .with_column_shares([1.0, 2.5, 1.5]);

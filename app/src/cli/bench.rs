@@ -93,7 +93,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 Feed::Rerun(attention) => {
                     let sink = crate::session::Sink { save: Some(rrd.clone()), spawn: false, connect: None };
                     let rec = crate::session::rerun::recording(&sink, "modar_bench")?;
-                    let mut observer = modar_views::rerun_log::RerunObserver::new(&rec, "", &model, &batch)?;
+                    let mut observer = modar_views::rerun_log::RerunObserver::new(&rec, "", &model, &batch, &[])?;
                     observer.attention = attention;
                     let out = modar_core::sampling::sample(&model, &obs, opts, &mut observer)?;
                     anyhow::ensure!(observer.failures() == 0, "{} events could not be logged", observer.failures());

@@ -248,7 +248,7 @@ pub fn log_inference(
     let cfg = model.config();
     let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
     let opts = sampling.options(model);
-    let mut observer = RerunObserver::new(rec, root, model, &batch)?;
+    let mut observer = RerunObserver::new(rec, root, model, &batch, &robot.actuated)?;
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
     let given = if obs.given_futures { ground_truth_futures(model, &batch)? } else { BTreeMap::new() };
