@@ -12,6 +12,8 @@
 
 use modar_core::model::Moments;
 
+use crate::rerun_log::joint_name;
+
 /// Width of a cell (the horizon spans it) in plot units.
 pub const CELL_W: f32 = 30.0;
 /// Height of a cell in plot units.
@@ -104,11 +106,11 @@ impl ChunkPlot {
     }
 
     /// The labels and where they go, for joints named `names` (the `j`-th name, or
-    /// `joint j`): where the joints of a column share a prefix up to an underscore
+    /// [`joint_name`]'s fallback): where the joints of a column share a prefix up to an underscore
     /// (`left_`), that prefix heads the column and the cells are named by the rest, which
     /// keeps the labels short enough to leave the curves visible.
     pub fn labels(&self, names: &[String]) -> Vec<([f32; 2], String)> {
-        let name = |j: usize| names.get(j).cloned().unwrap_or_else(|| format!("joint {j}"));
+        let name = |j: usize| joint_name(names, j);
         let mut out = Vec::new();
         for col in 0..self.cols {
             let js: Vec<usize> = (col * self.rows..((col + 1) * self.rows).min(self.joints())).collect();
@@ -205,10 +207,10 @@ mod tests {
         // the heading sits above the column's first label, each name above its cell
         assert!(labels[0].0[1] < labels[1].0[1] && labels[0].0[0] == labels[1].0[0]);
         assert_eq!(labels[5].0, p.label_at(3));
-        // no shared prefix, or names missing: whole names, `joint j`
+        // no shared prefix, or names missing: whole names, the project's `joint_j`
         let mixed: Vec<String> = ["pan", "lift"].map(String::from).to_vec();
-        let q = ChunkPlot::new(16, 4, None);
+        let q = ChunkPlot::new(16, 3, None);
         let texts: Vec<String> = q.labels(&mixed).into_iter().map(|(_, t)| t).collect();
-        assert_eq!(texts, ["pan", "lift", "joint 2", "joint 3"]);
+        assert_eq!(texts, ["pan", "lift", "joint_2"]);
     }
 }

@@ -132,7 +132,7 @@ impl StepRecorder {
                     }
                 }
                 Stream::Actions => {
-                    if batch.labeled.to_vec1::<f32>()?.first() == Some(&1.0) {
+                    if batch.is_labeled(0)? {
                         rec.ground_truth.push(visual(&painter, s, &batch.actions.get(0)?)?);
                     }
                 }

@@ -83,7 +83,7 @@ impl<'a> RerunObserver<'a> {
     /// Prepares logging for `model` on one observation whose ground truth is `batch`
     /// (batch size 1), and logs the observation, ground truth and attention mask;
     /// `joints` names the action dimensions (the robot's actuated joints; missing names
-    /// read `joint N`).
+    /// read `joint_N`, as in [`joint_name`]).
     pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch, joints: &[String]) -> Result<Self> {
         let m = &model.config().model;
         let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
@@ -120,7 +120,7 @@ impl<'a> RerunObserver<'a> {
             .with_colors([rerun::Color::from_rgb(200, 200, 200)])
             .with_show_labels(true);
         self.rec.log_static(self.path("chunk/labels"), &labels).map_err(rr_err)?;
-        if batch.labeled.to_vec1::<f32>()?.first() == Some(&1.0) {
+        if batch.is_labeled(0)? {
             let valid = batch.action_valid.get(0)?.to_vec1::<f32>()?.iter().filter(|v| **v > 0.5).count();
             let strips = plot.strips(&batch.actions.get(0)?.to_vec2::<f32>()?, valid);
             let gt = rerun::LineStrips2D::new(strips).with_colors([rgb(DEMO_RGB)]).with_radii([0.12f32]);

@@ -259,7 +259,7 @@ pub fn log_inference(
     let pred = out.streams.get(&Stream::Actions).context("no action chunk sampled")?.get(0)?;
     log_action_chunk(rec, root, "pred", &pred, &robot.actuated, obs.frame)?;
     log_robot_chunk(rec, root, "pred", robot, &pred, obs.frame, None)?;
-    if batch.labeled.to_vec1::<f32>()?.first() == Some(&1.0) {
+    if batch.is_labeled(0)? {
         let gt = batch.actions.get(0)?;
         log_action_chunk(rec, root, "gt", &gt, &robot.actuated, obs.frame)?;
         log_robot_chunk(rec, root, "actual", robot, &gt, obs.frame, Some([120, 200, 255, 110]))?;

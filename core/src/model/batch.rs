@@ -31,6 +31,11 @@ impl Batch {
         self.obs.batch_size()
     }
 
+    /// True where sample `i` carries an action chunk (its `labeled` entry is 1).
+    pub fn is_labeled(&self, i: usize) -> Result<bool> {
+        Ok(self.labeled.get(i)?.to_scalar::<f32>()? == 1.0)
+    }
+
     /// Samples `start..start + len` (a data-parallel rank's slice).
     pub fn shard(&self, start: usize, len: usize) -> Result<Self> {
         self.map(|t| t.narrow(0, start, len))
