@@ -617,7 +617,7 @@ mod tests {
 
     #[test]
     fn shipped_configs_load_and_keep_the_tiny_token_grid() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let dir = Path::new(env!("MODAR_ROOT")).join("configs");
         let mut n = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();

@@ -130,6 +130,12 @@ impl ModelPolicy {
         self.context_tau = tau;
         Ok(self)
     }
+
+    /// The flow time finished streams are re-embedded at as context: the checkpoint's
+    /// `sampling.context_tau` unless [`Self::with_context_tau`] changed it.
+    pub fn context_tau(&self) -> f64 {
+        self.context_tau
+    }
 }
 
 impl Policy for ModelPolicy {

@@ -62,6 +62,13 @@ impl ChunkPlot {
         self.scale.len()
     }
 
+    /// The value range joint `j`'s cell spans: its mean +- [`SPAN_STD`] standard
+    /// deviations (the workbench's per-joint plots include it, so their scales agree).
+    pub fn span(&self, j: usize) -> (f32, f32) {
+        let (mean, std) = self.scale[j];
+        (mean - SPAN_STD * std, mean + SPAN_STD * std)
+    }
+
     /// Top-left corner of joint `j`'s cell.
     pub fn origin(&self, j: usize) -> [f32; 2] {
         let (col, row) = (j / self.rows, j % self.rows);
@@ -176,6 +183,12 @@ mod tests {
         assert_eq!(p.point(0, 0, f32::NAN)[1], y0 + CELL_H * 0.5);
         let q = ChunkPlot::new(16, 1, Some(&moments(vec![f64::NAN], vec![0.0])));
         assert_eq!(q.point(0, 0, 1.0)[1], q.origin(0)[1] + CELL_H * 0.5 * (1.0 - 1.0 / SPAN_STD));
+        // the span is what the cell shows: its ends map to the cell's edges
+        assert_eq!(p.span(0), (bottom, top));
+        let (lo, hi) = p.span(1);
+        assert_eq!(p.point(1, 0, hi)[1], p.origin(1)[1]);
+        assert_eq!(p.point(1, 0, lo)[1], p.origin(1)[1] + CELL_H);
+        assert_eq!(q.span(0), (-SPAN_STD, SPAN_STD));
     }
 
     #[test]

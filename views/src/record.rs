@@ -14,6 +14,7 @@ use modar_core::Wam;
 use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep};
 use modar_core::stream::{Modality, Stream};
 
+use crate::chunk_plot::ChunkPlot;
 use crate::error::Result;
 use crate::pictures::{Painter, Picture, TrackSegment, attention_picture, mask_picture, role_name, stream_error};
 use crate::rerun_log::AttentionSteps;
@@ -94,6 +95,10 @@ pub struct RunRecord {
     /// Depth colour range (m).
     pub depth_range: (f32, f32),
     pub action_names: Vec<String>,
+    /// Per joint, the value range the training data typically spans (its mean +- 2 std,
+    /// as [`crate::chunk_plot::ChunkPlot::span`]), so a plot of a joint that barely moves
+    /// does not blow its wiggles up to full height; empty without statistics.
+    pub action_spans: Vec<(f32, f32)>,
 }
 
 /// Records an inference of `model` on the one-observation `batch` into a [`RunRecord`].
@@ -153,6 +158,13 @@ impl StepRecorder {
             total_steps: phases * steps,
             depth_range: painter.depth_range,
             action_names: (0..cfg.model.action_dim).map(|j| format!("joint {j}")).collect(),
+            action_spans: match model.normalizer().stats().and_then(|s| s.actions.as_ref()) {
+                Some(m) => {
+                    let plot = ChunkPlot::new(cfg.model.horizon, cfg.model.action_dim, Some(m));
+                    (0..plot.joints()).map(|j| plot.span(j)).collect()
+                }
+                None => Vec::new(),
+            },
         };
         Ok(Self {
             painter,

@@ -94,3 +94,32 @@ fn a_set_cancel_flag_stops_the_inference_before_any_step() {
     assert!(matches!(e, ModarError::Cancelled { global_step: 0 }), "{e}");
     assert!(rec.finish().streams.values().all(|s| s.steps.is_empty()));
 }
+
+/// The action plots' per-joint ranges come from the model's action statistics (mean +- 2
+/// std, the Rerun chunk plot's span); a model without statistics has none.
+#[test]
+fn action_spans_follow_the_models_action_statistics() {
+    let (mut model, batch) = setup();
+    let control = Arc::new(RunControl::default());
+    let r = StepRecorder::new(&model, &batch, 2, control.clone()).unwrap().finish();
+    assert!(r.action_spans.is_empty(), "{:?}", r.action_spans);
+    let n = model.config().model.action_dim;
+    let mut std = vec![0.1; n];
+    std[n - 1] = 0.01; // a gripper in metres
+    let actions = modar_core::model::Moments { mean: vec![0.3; n], std, count: 10 };
+    let stats = modar_core::model::NormStats {
+        version: modar_core::model::STATS_VERSION,
+        episodes: 1,
+        frames: 10,
+        actions: Some(actions),
+        proprio: None,
+        depth: None,
+        dino: None,
+    };
+    model.set_stats(Some(&stats)).unwrap();
+    let r = StepRecorder::new(&model, &batch, 2, control).unwrap().finish();
+    assert_eq!(r.action_spans.len(), n);
+    let close = |a: (f32, f32), b: (f32, f32)| (a.0 - b.0).abs() < 1e-6 && (a.1 - b.1).abs() < 1e-6;
+    assert!(close(r.action_spans[0], (0.1, 0.5)), "{:?}", r.action_spans[0]);
+    assert!(close(r.action_spans[n - 1], (0.28, 0.32)), "{:?}", r.action_spans[n - 1]);
+}

@@ -1,21 +1,39 @@
 //! `modar export`: an inference-only copy of a training checkpoint (EMA weights, config,
-//! statistics and tasks; no optimizer state), a quarter of the size, for shipping.
+//! statistics and tasks; no optimizer state), a quarter of the size, for shipping. It can
+//! also set the sampling defaults the copy ships with (a model trained with context noise
+//! is sampled best with its finished streams re-noised, `sampling.context_tau < 1`).
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use modar_core::checkpoint::Checkpoint;
 
-pub fn run(checkpoint: &std::path::Path, out: &std::path::Path) -> Result<()> {
+/// Sampling defaults to write into the exported config; `None` keeps the checkpoint's.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Sampling {
+    pub context_tau: Option<f64>,
+    pub steps_per_stream: Option<usize>,
+}
+
+pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampling) -> Result<()> {
     let ckpt = Checkpoint::load(checkpoint)?;
-    let slim = ckpt.for_inference();
+    let mut slim = ckpt.for_inference();
+    if let Some(tau) = sampling.context_tau {
+        slim.config.sampling.context_tau = tau;
+    }
+    if let Some(steps) = sampling.steps_per_stream {
+        slim.config.sampling.steps_per_stream = steps;
+    }
+    slim.config.validate().context("the exported sampling defaults")?;
     slim.save(out)?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}",
+        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}; sampling: {} steps per stream, context tau {}",
         out.display(),
         size as f64 / 1e6,
         slim.state.step,
         if ckpt.ema.is_some() { "EMA" } else { "raw" },
-        slim.tasks.join(", ")
+        slim.tasks.join(", "),
+        slim.config.sampling.steps_per_stream,
+        slim.config.sampling.context_tau
     );
     Ok(())
 }

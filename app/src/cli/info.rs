@@ -58,6 +58,12 @@ pub fn run(args: &ModelArgs) -> Result<()> {
     };
     println!("training timesteps: logit-normal (mu, sigma): {}", taus.join(", "));
     println!(
+        "sampling defaults: {} steps per stream, context tau {}{}",
+        cfg.sampling.steps_per_stream,
+        cfg.sampling.context_tau,
+        if cfg.sampling.context_tau < 1.0 { " (finished streams re-noised as context)" } else { " (clean context)" }
+    );
+    println!(
         "observation: {}x{} px, patch {} -> {}x{} grid ({} patches); inputs: {}",
         m.image_height,
         m.image_width,

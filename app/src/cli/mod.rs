@@ -73,6 +73,13 @@ enum Command {
         /// Output file.
         #[arg(long)]
         out: PathBuf,
+        /// Sampling default to ship with it (`sampling.context_tau`: the flow time finished
+        /// streams are re-noised to as context; 1 = clean). Kept from the checkpoint if absent.
+        #[arg(long, value_parser = context_tau)]
+        context_tau: Option<f64>,
+        /// Sampling default to ship with it (`sampling.steps_per_stream`).
+        #[arg(long)]
+        steps_per_stream: Option<usize>,
     },
     /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
     #[command(subcommand)]
@@ -143,7 +150,9 @@ pub fn run() -> Result<()> {
         Command::Compare(args) => inspect::compare(&args),
         Command::Gui(args) => gui::run(&args),
         Command::Sim(cmd) => sim::run(cmd),
-        Command::Export { checkpoint, out } => export::run(&checkpoint, &out),
+        Command::Export { checkpoint, out, context_tau, steps_per_stream } => {
+            export::run(&checkpoint, &out, export::Sampling { context_tau, steps_per_stream })
+        }
         Command::Data(cmd) => data::run(cmd),
     }
 }

@@ -96,7 +96,9 @@ pub enum SimCommand {
         /// sampling.context_tau).
         #[arg(long, value_parser = super::context_tau)]
         context_tau: Option<f64>,
-        /// Also write the results as JSON lines (one per checkpoint and task) to this file.
+        /// Also write the results as JSON lines (one per checkpoint and task) to this file:
+        /// successes, Wilson interval, closest approach, the context tau sampled with and
+        /// the seeds of the failed episodes.
         #[arg(long)]
         json: Option<PathBuf>,
         /// A task name or `all`.
@@ -153,6 +155,10 @@ struct EvalRow {
     secs: f64,
     policy: String,
     checkpoint: Option<PathBuf>,
+    /// The context noise the policy sampled with (checkpoints only).
+    context_tau: Option<f64>,
+    /// Seeds of the episodes it did not solve, for `--seed S --episodes 1 --record`.
+    failed_seeds: Vec<u64>,
     /// 95 % Wilson interval of the success rate.
     interval: (f64, f64),
 }
@@ -298,6 +304,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 let prefix = prefix(k, path);
                 for &name in &tasks {
                     let mut view = asked.unwrap_or(modar_sim::scene::HEAD_CAMERA);
+                    let mut used_tau = None;
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
@@ -325,6 +332,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             if let Some(tau) = context_tau {
                                 p = p.with_context_tau(tau)?;
                             }
+                            used_tau = Some(p.context_tau());
                             Box::new(p.replanning_every(replan_every))
                         }
                     };
@@ -338,7 +346,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let pb = bar(episodes as u64);
                     pb.set_message(name);
                     let t = Instant::now();
-                    let (mut ok, mut closest) = (0, Vec::with_capacity(episodes));
+                    let (mut ok, mut closest, mut failed_seeds) = (0, Vec::with_capacity(episodes), Vec::new());
                     for i in 0..episodes as u64 {
                         let mut observers: Vec<&mut dyn RolloutObserver> = Vec::new();
                         if let Some(r) = recorder.as_mut() {
@@ -349,6 +357,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         }
                         let o = rollout_observed(&mut world, policy.as_mut(), seed + i, &mut observers)?;
                         ok += usize::from(o.success);
+                        if !o.success {
+                            failed_seeds.push(o.seed);
+                        }
                         closest.push(o.closest_m);
                         pb.inc(1);
                     }
@@ -363,6 +374,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         secs: t.elapsed().as_secs_f64(),
                         policy: policy.name(),
                         checkpoint: path.clone(),
+                        context_tau: used_tau,
+                        failed_seeds,
                         interval: modar_sim::rollout::wilson_interval(ok, episodes),
                     });
                 }
@@ -396,11 +409,12 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         "episodes": episodes,
                         "first_seed": seed,
                         "replan_every": replan_every,
-                        "context_tau": context_tau,
+                        "context_tau": r.context_tau,
                         "successes": r.ok,
                         "rate": r.ok as f64 / episodes as f64,
                         "wilson95": [lo, hi],
                         "closest_cm_median": r.median_cm,
+                        "failed_seeds": r.failed_seeds,
                         "wall_secs": r.secs,
                     });
                     text.push_str(&line.to_string());

@@ -102,5 +102,5 @@ pub(super) fn show(ui: &mut egui::Ui, tex: &mut Textures, a: &FinishedRun, b: &F
     }
     let gt = ra.streams.get(&Stream::Actions).map(|r| chunk(&r.ground_truth)).unwrap_or_default();
     ui.label(RichText::new("actions").strong());
-    action_plots(ui, "compare", &ra.action_names, &series, gt);
+    action_plots(ui, "compare", &ra.action_names, &ra.action_spans, &series, gt);
 }

@@ -325,6 +325,7 @@ impl Workbench {
                     self.remember();
                     self.sampling.formulation = info.formulation;
                     self.sampling.steps = info.steps_per_stream;
+                    self.sampling.context_tau = info.context_tau;
                     self.sampling.modalities = info.modalities.iter().map(|&m| (m, true)).collect();
                     self.model.info = Some(info);
                 }
@@ -477,6 +478,11 @@ impl Workbench {
 
     pub fn frame(&self) -> usize {
         self.episodes.frame
+    }
+
+    /// The context noise the next run samples with (the "Context tau" field).
+    pub fn context_tau(&self) -> f64 {
+        self.sampling.context_tau
     }
 
     /// Final errors of the shown run, by stream name.

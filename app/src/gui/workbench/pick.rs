@@ -28,11 +28,12 @@ pub(super) fn show(
     }
     if let Some(c) = &model.info {
         ui.small(format!(
-            "{} preset · trained {} · step {} · context-noise beta {}\nobserves {} · predicts {} · tasks {}",
+            "{} preset · trained {} · step {} · context-noise beta {} · samples with context tau {}\nobserves {} · predicts {} · tasks {}",
             c.preset,
             c.formulation.name(),
             c.step,
             c.context_noise_beta,
+            c.context_tau,
             names(&c.observation, ", "),
             names(&c.modalities, " > "),
             c.tasks.join(", ")

@@ -19,11 +19,15 @@ pub(super) fn chunk(v: &[Visual]) -> Vec<Vec<f32>> {
     }
 }
 
-/// One small plot per joint: each series against the demonstration.
+/// One small plot per joint: each series against the demonstration. Each plot's y range
+/// takes in the joint's `spans` entry (the training data's typical range) besides the
+/// lines, so a joint that barely moves draws flat, as in the Rerun chunk plot, rather than
+/// its wiggles scaled to full height.
 pub(super) fn action_plots(
     ui: &mut egui::Ui,
     id: &str,
     names: &[String],
+    spans: &[(f32, f32)],
     series: &[(&str, Color32, Vec<Vec<f32>>)],
     truth: Vec<Vec<f32>>,
 ) {
@@ -43,8 +47,11 @@ pub(super) fn action_plots(
         for (j, name) in names.iter().enumerate() {
             ui.vertical(|ui| {
                 ui.small(name);
-                Plot::new(format!("{id}_joint_{j}"))
-                    .width(150.0)
+                let mut plot = Plot::new(format!("{id}_joint_{j}"));
+                if let Some(&(lo, hi)) = spans.get(j) {
+                    plot = plot.include_y(lo as f64).include_y(hi as f64);
+                }
+                plot.width(150.0)
                     .height(90.0)
                     .show_axes([false, true])
                     .allow_zoom(false)

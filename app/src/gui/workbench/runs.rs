@@ -29,6 +29,8 @@ pub(super) struct CheckpointInfo {
     pub tasks: Vec<String>,
     pub step: u64,
     pub steps_per_stream: usize,
+    /// The checkpoint's sampling default (`sampling.context_tau`).
+    pub context_tau: f64,
     pub context_noise_beta: f64,
 }
 
@@ -43,6 +45,7 @@ pub(super) fn read_checkpoint(path: &Path) -> Result<CheckpointInfo, String> {
         tasks: c.tasks.clone(),
         step: c.state.step,
         steps_per_stream: c.config.sampling.steps_per_stream,
+        context_tau: c.config.sampling.context_tau,
         context_noise_beta: c.config.objective.context_noise_beta,
     })
 }

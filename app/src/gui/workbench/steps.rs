@@ -49,6 +49,6 @@ pub(super) fn show(ui: &mut egui::Ui, tex: &mut Textures, run: &FinishedRun, vie
     {
         stream_header(ui, Stream::Actions, st, actions.final_error);
         let series = [("predicted", PRED, chunk(&st.x_hat))];
-        action_plots(ui, "steps", &record.action_names, &series, chunk(&actions.ground_truth));
+        action_plots(ui, "steps", &record.action_names, &record.action_spans, &series, chunk(&actions.ground_truth));
     }
 }
