@@ -37,12 +37,13 @@ fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
         let e = errors(&out);
         assert_eq!(e.keys().map(String::as_str).collect::<Vec<_>>(), ["actions", "depth", "rgb", "tracks"], "{out}");
         // Every stream it predicts, tracks included, by a margin: the default measured
-        // 0.26-0.43x the data mean on tracks, 0.09-0.25x on depth, 0.25-0.34x on rgb and
-        // 0.07-0.19x on actions on these episodes (docs/results.md). A model that predicts
-        // no motion, the layout without the scene, or the mean itself fails this.
+        // 0.13-0.16x the data mean on tracks, 0.05-0.11x on depth, 0.15-0.22x on rgb and
+        // 0.04-0.08x on actions on these episodes (the 6,311-step checkpoint it replaced:
+        // 0.26-0.43, 0.09-0.25, 0.25-0.34, 0.07-0.19). A model that predicts no motion,
+        // the layout without the scene, or the mean itself fails this.
         for (stream, (model, mean)) in &e {
             assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
-            assert!(*model < 0.6 * mean, "{task} {stream}: model {model} vs data mean {mean}");
+            assert!(*model < 0.4 * mean, "{task} {stream}: model {model} vs data mean {mean}");
         }
     }
 }
@@ -69,7 +70,7 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     assert!(out.contains("3 episodes x 3 frames") && out.contains("with the ground-truth futures"), "{out}");
     let line = std::fs::read_to_string(&json).unwrap();
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
-    assert_eq!(v["step"], 6311, "{v}");
+    assert_eq!(v["step"], 20000, "{v}");
     let overall = &v["overall"];
     for stream in ["tracks", "depth", "rgb", "actions"] {
         let s = &overall["streams"][stream];
@@ -158,20 +159,25 @@ fn compare_puts_generated_and_ground_truth_futures_side_by_side() {
 
 /// The default's context-noise twin (`tiny-sim-beta0.safetensors`): the same model, data,
 /// seed and budget trained without context noise, which `modar info` tells apart by its
-/// objective; `modar compare` of the two (the demo's `out/compare.rrd`) labels each run with
-/// its beta, and the twin too beats the data-mean predictor on every stream.
+/// objective and by the sampling default each ships with (the default re-noises finished
+/// streams to tau 0.5 as context, as it was trained to read them; the twin, never trained
+/// on noisy context, reads them clean); `modar compare` of the two (the demo's
+/// `out/compare.rrd`) labels each run with both, and the twin too beats the data-mean
+/// predictor on every stream.
 #[test]
-fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
+fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     let info = |name: &str| -> String {
         let (ok, out, err) = run_modar(&["info", "--checkpoint", &asset(name)]);
         assert!(ok, "{err}");
         out
     };
     let (default, twin) = (info("tiny-sim.safetensors"), info("tiny-sim-beta0.safetensors"));
-    assert!(default.contains("context noise beta 0.5"), "{default}");
+    assert!(default.contains("context noise beta 1 (tau_ctx ~ U(0, 1))"), "{default}");
+    assert!(default.contains("sampling defaults: 8 steps per stream, context tau 0.5 "), "{default}");
     assert!(twin.contains("context noise beta 0 "), "{twin}");
+    assert!(twin.contains("sampling defaults: 8 steps per stream, context tau 1 "), "{twin}");
     for out in [&default, &twin] {
-        assert!(out.contains("step 6311,") && out.contains("formulation: modar"), "{out}");
+        assert!(out.contains("step 20000,") && out.contains("formulation: modar"), "{out}");
     }
     // Everything but the objective line and the checkpoint's own header agrees.
     let body = |out: &str| -> Vec<String> {
@@ -182,8 +188,8 @@ fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
     };
     assert_eq!(body(&default), body(&twin));
 
-    // The twin measured 0.25-0.43x the data mean on tracks, 0.09-0.21x on depth, 0.22-0.35x
-    // on rgb and 0.05-0.19x on actions on these episodes.
+    // The twin measured 0.10-0.21x the data mean on tracks, 0.07-0.10x on depth, 0.16-0.18x
+    // on rgb and 0.08-0.13x on actions on these episodes.
     for task in ["lift", "place_in_bin", "press_buttons"] {
         let ep = asset(&format!("{task}_00099.mcap"));
         let twin = asset("tiny-sim-beta0.safetensors");
@@ -193,7 +199,7 @@ fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
         assert_eq!(e.len(), 4, "{out}");
         for (stream, (model, mean)) in e {
             assert!(
-                model.is_finite() && model < 0.6 * mean,
+                model.is_finite() && model < 0.4 * mean,
                 "twin, {task} {stream}: model {model} vs data mean {mean}"
             );
         }
@@ -217,7 +223,9 @@ fn the_context_noise_twin_differs_from_the_default_only_in_beta() {
     ]);
     assert!(ok, "{err}");
     let rows: Vec<&str> = out.lines().filter(|l| l.starts_with("run_")).collect();
-    assert!(rows.len() == 2 && rows[0].contains("beta=0.5") && rows[1].contains("beta=0 "), "{out}");
+    assert!(rows.len() == 2, "{out}");
+    assert!(rows[0].contains("beta=1 ") && rows[0].contains("ctx=0.5"), "{out}");
+    assert!(rows[1].contains("beta=0 ") && rows[1].contains("ctx=1"), "{out}");
     assert!(std::fs::metadata(&rrd).unwrap().len() > 100_000);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -255,6 +263,59 @@ fn compare_puts_context_noise_levels_at_inference_side_by_side() {
     let a: Vec<String> = args("1,1.5");
     let (ok, _, err) = run_modar(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!ok && err.contains("--context-taus") && err.contains("1.5"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `modar export --context-tau T --steps-per-stream N` ships sampling defaults with the
+/// copy: `modar info` prints them, and sampling the copy with no flags is sampling the
+/// original with those flags (same errors, same seed). Bad values are refused and leave
+/// no file behind.
+#[test]
+fn an_exported_copy_samples_with_the_defaults_it_was_given() {
+    let dir = std::env::temp_dir().join(format!("modar-export-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ckpt, ep) = (asset("tiny-sim.safetensors"), asset("lift_00099.mcap"));
+    let copy = dir.join("copy.safetensors");
+    let copy = copy.to_str().unwrap();
+    let export = |extra: &[&str]| {
+        let mut a = vec!["export", "--checkpoint", &ckpt, "--out", copy];
+        a.extend(extra);
+        run_modar(&a)
+    };
+    let (ok, out, err) = export(&["--context-tau", "0.3", "--steps-per-stream", "4"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("sampling: 4 steps per stream, context tau 0.3"), "{out}");
+    let (ok, info, err) = run_modar(&["info", "--checkpoint", copy]);
+    assert!(ok, "{err}");
+    assert!(info.contains("sampling defaults: 4 steps per stream, context tau 0.3 "), "{info}");
+    assert!(info.contains("step 20000,"), "{info}");
+
+    // compare's rows: root, label words..., tracks depth rgb actions secs.
+    let rrd = dir.join("c.rrd");
+    let rrd = rrd.to_str().unwrap();
+    let rows = |args: &[&str]| -> Vec<Vec<String>> {
+        let mut a = vec!["compare", "--episode", &ep, "--frame", "10", "--no-x-tau", "--save", rrd];
+        a.extend(args);
+        let (ok, out, err) = run_modar(&a);
+        assert!(ok, "{err}");
+        out.lines()
+            .filter(|l| l.starts_with("run_"))
+            .map(|l| l.split_whitespace().map(str::to_string).collect())
+            .collect()
+    };
+    let errors = |r: &[String]| -> Vec<String> { r[r.len() - 5..r.len() - 1].to_vec() };
+    let shipped = rows(&["--checkpoint", copy, "--seeds", "0,1"]);
+    let flagged = rows(&["--checkpoint", &ckpt, "--steps", "4", "--context-taus", "0.3,1"]);
+    assert!(shipped[0].contains(&"ctx=0.3".to_string()) && shipped[0].contains(&"steps=4".to_string()), "{shipped:?}");
+    assert_eq!(errors(&shipped[0]), errors(&flagged[0]), "the copy's defaults are the flags' values");
+    assert_ne!(errors(&flagged[0]), errors(&flagged[1]), "context tau 0.3 and 1 must sample differently");
+
+    std::fs::remove_file(copy).ok();
+    let (ok, _, err) = export(&["--context-tau", "2"]);
+    assert!(!ok && err.contains("--context-tau") && err.contains("2 is not in [0, 1]"), "{err}");
+    let (ok, _, err) = export(&["--steps-per-stream", "0"]);
+    assert!(!ok && err.contains("sampling.steps_per_stream"), "{err}");
+    assert!(!std::path::Path::new(copy).exists(), "a refused export wrote {copy}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -54,6 +54,8 @@ fn record_then_inspect_then_evaluate() {
         std::fs::read_to_string(&json).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(rows.len(), 3);
     assert_eq!(rows[0]["successes"], 3);
+    assert_eq!(rows[0]["failed_seeds"], serde_json::json!([]), "{}", rows[0]);
+    assert!(rows[0]["context_tau"].is_null(), "the expert samples nothing: {}", rows[0]);
     let lo = rows[0]["wilson95"][0].as_f64().unwrap();
     assert!((lo - 0.4385).abs() < 1e-3, "{lo}");
     let (ok, _, err) = run_modar(&["sim", "eval", "--episodes", "1", "--replan-every", "17"]);
@@ -71,7 +73,7 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     let dir = std::env::temp_dir().join(format!("modar-cli-rollout-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
     let ckpt = std::path::Path::new(env!("MODAR_ROOT")).join("assets/default/tiny-sim.safetensors");
-    let (rrd_path, rec_dir) = (dir.join("eval.rrd"), dir.join("rollouts"));
+    let (rrd_path, rec_dir, json) = (dir.join("eval.rrd"), dir.join("rollouts"), dir.join("eval.jsonl"));
     let args = [
         "sim",
         "eval",
@@ -87,10 +89,18 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
         rrd_path.to_str().unwrap(),
         "--record",
         rec_dir.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
     ];
     let (ok, out, err) = run_modar(&args);
     assert!(ok, "{err}");
     assert!(out.contains("recorded 1 rollouts") && out.contains("eval.rrd"), "{out}");
+    // The JSON line names the context noise the policy sampled with (the default ships
+    // 0.5) and the seeds it failed, which agree with its count.
+    let row: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
+    assert_eq!(row["context_tau"], 0.5, "{row}");
+    let failed = if row["successes"] == 1 { serde_json::json!([]) } else { serde_json::json!([1_000_000]) };
+    assert_eq!(row["failed_seeds"], failed, "{row}");
     let (ok, tasks, _) = run_modar(&["sim", "tasks"]);
     assert!(ok);
     let max_steps: i64 = tasks

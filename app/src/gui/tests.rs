@@ -76,6 +76,9 @@ fn choose_an_episode_and_frame_run_and_step_through_the_denoising() {
     let mut h = harness(startup);
     settle(&mut h, "checkpoint and episode list");
     assert!(h.state().error().is_none(), "{:?}", h.state().error());
+    // The checkpoint's sampling default fills the "Context tau" field: the default was
+    // trained with context noise and ships sampling with finished streams at tau 0.5.
+    assert_eq!(h.state().context_tau(), 0.5);
     // The list shows task, length and labeled/actionless; pick the lift episode.
     h.get_by_label_contains("lift_00099 · lift ·").click();
     settle(&mut h, "the lift episode");
