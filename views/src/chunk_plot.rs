@@ -10,6 +10,7 @@
 //! timeline, and logged at every Euler step of the action stream it shows the chunk converge
 //! from noise to the prediction beside the demonstration's.
 
+use modar_core::Wam;
 use modar_core::model::Moments;
 
 use crate::rerun_log::joint_name;
@@ -55,6 +56,18 @@ impl ChunkPlot {
             if joints >= 4 && joints.is_multiple_of(2) { 2 } else { (joints as f64).sqrt().ceil().max(1.0) as usize };
         let rows = joints.div_ceil(cols).max(1);
         Self { horizon, cols, rows, scale }
+    }
+
+    /// The plot of `model`'s action chunk: its horizon and joints, scaled by its action
+    /// statistics (see [`Self::new`]).
+    pub fn of_model(model: &Wam) -> Self {
+        let m = &model.config().model;
+        Self::new(m.horizon, m.action_dim, Self::action_moments(model))
+    }
+
+    /// `model`'s action statistics, when it has them.
+    pub fn action_moments(model: &Wam) -> Option<&Moments> {
+        model.normalizer().stats().and_then(|s| s.actions.as_ref())
     }
 
     /// Number of joints (cells).

@@ -158,9 +158,9 @@ impl StepRecorder {
             total_steps: phases * steps,
             depth_range: painter.depth_range,
             action_names: (0..cfg.model.action_dim).map(|j| format!("joint {j}")).collect(),
-            action_spans: match model.normalizer().stats().and_then(|s| s.actions.as_ref()) {
-                Some(m) => {
-                    let plot = ChunkPlot::new(cfg.model.horizon, cfg.model.action_dim, Some(m));
+            action_spans: match ChunkPlot::action_moments(model) {
+                Some(_) => {
+                    let plot = ChunkPlot::of_model(model);
                     (0..plot.joints()).map(|j| plot.span(j)).collect()
                 }
                 None => Vec::new(),

@@ -97,7 +97,7 @@ impl<'a> RerunObserver<'a> {
             attention: AttentionSteps::Last,
             final_errors: BTreeMap::new(),
             obs_rgb: None,
-            plot: ChunkPlot::new(m.horizon, m.action_dim, model.normalizer().stats().and_then(|s| s.actions.as_ref())),
+            plot: ChunkPlot::of_model(model),
             failures: 0,
         };
         obs.log_observation(batch)?;
