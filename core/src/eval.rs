@@ -47,6 +47,29 @@ pub fn data_mean_prediction(model: &Wam, batch: usize) -> Result<BTreeMap<Stream
     Ok(out)
 }
 
+/// The no-change predictor for `batch`: every future frame of an observed modality (rgb,
+/// depth, DINO) predicted as the current observation, every track point as not moving.
+/// The baseline a world model must beat to show that it predicts what changes rather than
+/// copying its input; modalities the model does not observe are left out (and actions:
+/// holding still is not an action in every action space).
+pub fn no_change_prediction(batch: &Batch) -> Result<BTreeMap<Stream, Tensor>> {
+    let mut out = BTreeMap::new();
+    for (&modality, target) in &batch.targets {
+        let pred = if modality == Modality::Tracks {
+            // [B, J, Q, 3]: zero displacement, visible
+            let (b, j, q, _) = target.dims4()?;
+            let still = Tensor::zeros((b, j, q, 2), DType::F32, target.device())?;
+            Tensor::cat(&[still, Tensor::ones((b, j, q, 1), DType::F32, target.device())?], 3)?
+        } else {
+            let Some(now) = batch.obs.frames.get(&modality) else { continue };
+            // [B, C, H, W] -> [B, J, C, H, W]
+            now.unsqueeze(1)?.broadcast_as(target.dims())?.contiguous()?
+        };
+        out.insert(Stream::Modality(modality), pred);
+    }
+    Ok(out)
+}
+
 /// Errors of every sampled stream that has ground truth in `batch` (actions only where
 /// the batch is labeled).
 pub fn stream_errors(streams: &BTreeMap<Stream, Tensor>, batch: &Batch) -> Result<BTreeMap<Stream, StreamError>> {
@@ -96,6 +119,9 @@ pub struct ErrorTable {
     pub model: BTreeMap<Stream, f64>,
     /// The data-mean predictor (empty without training statistics).
     pub data_mean: BTreeMap<Stream, f64>,
+    /// The no-change predictor ([`no_change_prediction`]): the future streams the model
+    /// also observes, and tracks.
+    pub no_change: BTreeMap<Stream, f64>,
     /// The actions sampled with every generated modality given as ground truth
     /// ([`crate::sampling::sample_given`]); empty unless asked for.
     pub actions_given_futures: Option<f64>,
@@ -127,6 +153,7 @@ pub struct HeldoutReport {
 struct Sums {
     model: BTreeMap<Stream, (f64, usize)>,
     mean: BTreeMap<Stream, (f64, usize)>,
+    still: BTreeMap<Stream, (f64, usize)>,
     given: (f64, usize),
     /// Joint names and, per joint, summed squared errors (model, given, data mean) and
     /// the number of valid steps.
@@ -146,8 +173,8 @@ pub fn joint_squared_errors(pred: &Tensor, batch: &Batch) -> Result<(Vec<f64>, f
 }
 
 impl Sums {
-    fn add(&mut self, model: &BTreeMap<Stream, StreamError>, mean: &BTreeMap<Stream, StreamError>, given: Option<f64>) {
-        for (map, errs) in [(&mut self.model, model), (&mut self.mean, mean)] {
+    fn add(&mut self, errs: [&BTreeMap<Stream, StreamError>; 3], given: Option<f64>) {
+        for (map, errs) in [&mut self.model, &mut self.mean, &mut self.still].into_iter().zip(errs) {
             for (&s, e) in errs {
                 let a = map.entry(s).or_default();
                 a.0 += e.value;
@@ -198,6 +225,7 @@ impl Sums {
             frames: self.model.iter().map(|(&s, a)| (s, a.1)).collect(),
             model: avg(&self.model),
             data_mean: avg(&self.mean),
+            no_change: avg(&self.still),
             actions_given_futures: (self.given.1 > 0).then(|| self.given.0 / self.given.1 as f64),
         }
     }
@@ -253,7 +281,7 @@ pub fn spread_frames(n: usize, k: usize) -> Vec<usize> {
 
 /// Samples `frames` of each episode (the k-th frame overall with noise seed
 /// `opts.seed + k`) and averages each stream's error, the
-/// data-mean predictor's beside it. With `given_modalities`, each frame's actions are also
+/// data-mean and no-change predictors' beside it. With `given_modalities`, each frame's actions are also
 /// sampled with those modalities' ground truth as context and the others generated after
 /// them (ModAR only): how much of the action error those generated futures cause (all of
 /// them: the world model's share; one: that modality's). `progress(done, total)` after
@@ -289,6 +317,7 @@ pub fn heldout(
                 Some(p) => stream_errors(p, &batch)?,
                 None => BTreeMap::new(),
             };
+            let still = stream_errors(&no_change_prediction(&batch)?, &batch)?;
             let labeled = errs.contains_key(&Stream::Actions);
             let (mut given, mut given_joints) = (None, None);
             if !given_modalities.is_empty() && labeled {
@@ -309,7 +338,7 @@ pub fn heldout(
             };
             let joints = [model_joints.as_ref(), given_joints.as_ref(), mean_joints.as_ref()];
             for sums in [&mut all, by_task.entry(ep.meta.task.clone()).or_default()] {
-                sums.add(&errs, &mean, given);
+                sums.add([&errs, &mean, &still], given);
                 sums.add_joints(&ep.meta.joint_names, joints);
             }
             k += 1;
@@ -362,6 +391,42 @@ mod tests {
         let visible = vis.to_dtype(DType::F32).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(visible > 0.0, "the batch has no visible track point");
         assert!((e[&Stream::Modality(Modality::Tracks)].value - 5.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_no_change_predictor_copies_the_observation_and_holds_every_track_still() {
+        let cfg = Config::tiny();
+        let mut batch = synthetic::batch(&cfg, 2, 0, &Device::Cpu).unwrap();
+        let still = no_change_prediction(&batch).unwrap();
+        let expected: Vec<Stream> = cfg.model.modalities.iter().map(|&m| Stream::Modality(m)).collect();
+        assert_eq!(still.keys().copied().collect::<Vec<_>>(), expected, "every future stream, no actions");
+        // Each future frame of an observed modality is the current observation.
+        for m in [Modality::Rgb, Modality::Depth, Modality::Dino] {
+            let now = &batch.obs.frames[&m];
+            for j in 0..cfg.model.future_times.len() {
+                let d = (still[&Stream::Modality(m)].narrow(1, j, 1).unwrap().squeeze(1).unwrap() - now).unwrap();
+                assert_eq!(scalar(d.abs().unwrap().sum_all().unwrap()).unwrap(), 0.0, "{m} future {j}");
+            }
+        }
+        // Futures equal to the present score zero; a depth change of 0.3 everywhere scores
+        // 0.3; tracks score their mean displacement over visible points (here all 5 px).
+        let depth_now = &batch.obs.frames[&Modality::Depth];
+        let depth_target = batch.targets[&Modality::Depth].dims().to_vec();
+        let future = (depth_now.unsqueeze(1).unwrap().broadcast_as(depth_target).unwrap() + 0.3).unwrap();
+        batch.targets.insert(Modality::Depth, future);
+        let rgb_target = batch.targets[&Modality::Rgb].dims().to_vec();
+        let rgb_now = batch.obs.frames[&Modality::Rgb].unsqueeze(1).unwrap().broadcast_as(rgb_target).unwrap();
+        batch.targets.insert(Modality::Rgb, rgb_now.contiguous().unwrap());
+        let (b, j, q, _) = batch.targets[&Modality::Tracks].dims4().unwrap();
+        let moved: Vec<f32> = (0..b * j * q).flat_map(|_| [3.0, -4.0, 1.0]).collect();
+        batch.targets.insert(Modality::Tracks, Tensor::from_vec(moved, (b, j, q, 3), &Device::Cpu).unwrap());
+        let e = stream_errors(&no_change_prediction(&batch).unwrap(), &batch).unwrap();
+        assert!(e[&Stream::Modality(Modality::Rgb)].value.abs() < 1e-6);
+        assert!((e[&Stream::Modality(Modality::Depth)].value - 0.3).abs() < 1e-5);
+        assert!((e[&Stream::Modality(Modality::Tracks)].value - 5.0).abs() < 1e-5);
+        // A modality the model does not observe has no no-change prediction.
+        batch.obs.frames.remove(&Modality::Dino);
+        assert!(!no_change_prediction(&batch).unwrap().contains_key(&Stream::Modality(Modality::Dino)));
     }
 
     #[test]

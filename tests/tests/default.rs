@@ -48,7 +48,8 @@ fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
     }
 }
 
-/// `modar heldout` over every default episode: the per-stream means beat the data mean,
+/// `modar heldout` over every default episode: the per-stream means beat the data mean and
+/// the future streams the no-change predictor,
 /// each task has its rows, and the actions sampled with ground-truth futures are a second,
 /// different measurement (sampling that ignored the given futures would repeat the
 /// generated-futures error exactly, same seeds); the JSON file holds the same numbers.
@@ -78,6 +79,15 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
         let (model, mean) = (s["model"].as_f64().unwrap(), s["data_mean"].as_f64().unwrap());
         assert!(model.is_finite() && model < 0.7 * mean, "{stream}: model {model} vs data mean {mean}");
     }
+    // The no-change predictor (futures copied from the observation, tracks still): the
+    // default measured 0.33x it on tracks and depth and 0.41x on rgb here, so its futures
+    // predict what moves; a model that copied its input would score 1. Actions have none.
+    for stream in ["tracks", "depth", "rgb"] {
+        let s = &overall["streams"][stream];
+        let (model, still) = (s["model"].as_f64().unwrap(), s["no_change"].as_f64().unwrap());
+        assert!(still > 0.0 && model < 0.6 * still, "{stream}: model {model} vs no change {still}");
+    }
+    assert!(overall["streams"]["actions"]["no_change"].is_null(), "{overall}");
     let generated = overall["streams"]["actions"]["model"].as_f64().unwrap();
     let given = overall["actions_given_futures"].as_f64().unwrap();
     let mean = overall["streams"]["actions"]["data_mean"].as_f64().unwrap();

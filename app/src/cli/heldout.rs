@@ -1,6 +1,6 @@
 //! `modar heldout`: each stream's prediction error over held-out frames of a data folder,
 //! for one or several checkpoints on the same frames and seeds, beside the data-mean
-//! predictor; optionally the actions again with ground-truth futures as context, which
+//! predictor and the no-change one (futures copied from the observation, tracks still); optionally the actions again with ground-truth futures as context, which
 //! splits a policy's action error into what the generated futures cause and what the
 //! action expert does with correct ones.
 
@@ -155,12 +155,28 @@ pub fn run(args: &HeldoutArgs) -> Result<()> {
 
 fn print_report(r: &HeldoutReport, given_text: &str) {
     let e = &r.overall;
-    println!("  {:<8} {:>7} {:>10} {:>10} {:>6}  metric", "stream", "frames", "model", "data mean", "ratio");
+    println!(
+        "  {:<8} {:>7} {:>10} {:>10} {:>6} {:>10} {:>6}  metric",
+        "stream", "frames", "model", "data mean", "ratio", "no change", "ratio"
+    );
+    let against = |base: Option<f64>, v: f64| match base {
+        Some(b) => (format!("{b:.4}"), if b > 0.0 { format!("{:.2}", v / b) } else { "-".into() }),
+        None => ("-".into(), "-".into()),
+    };
     for (&s, &v) in &e.model {
-        let mean = e.data_mean.get(&s).copied();
-        let ratio = mean.filter(|m| *m > 0.0).map(|m| format!("{:.2}", v / m)).unwrap_or_else(|| "-".into());
-        let mean = mean.map(|m| format!("{m:.4}")).unwrap_or_else(|| "-".into());
-        println!("  {:<8} {:>7} {:>10.4} {:>10} {:>6}  {}", s.name(), e.frames[&s], v, mean, ratio, metric(s));
+        let (mean, mean_ratio) = against(e.data_mean.get(&s).copied(), v);
+        let (still, still_ratio) = against(e.no_change.get(&s).copied(), v);
+        println!(
+            "  {:<8} {:>7} {:>10.4} {:>10} {:>6} {:>10} {:>6}  {}",
+            s.name(),
+            e.frames[&s],
+            v,
+            mean,
+            mean_ratio,
+            still,
+            still_ratio,
+            metric(s)
+        );
     }
     if let Some(g) = e.actions_given_futures {
         println!("  {:<8} {:>7} {:>10.4}  actions with the {given_text} as context", "actions*", "", g);
@@ -197,6 +213,7 @@ fn table_json(e: &ErrorTable) -> serde_json::Value {
                 "frames": e.frames[&s],
                 "model": v,
                 "data_mean": e.data_mean.get(&s),
+                "no_change": e.no_change.get(&s),
                 "metric": metric(s),
             });
             (s.name(), j)
