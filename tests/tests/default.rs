@@ -13,38 +13,50 @@ fn asset(name: &str) -> String {
     PathBuf::from(env!("MODAR_ROOT")).join("assets/default").join(name).display().to_string()
 }
 
-/// (model error, data-mean predictor's error) per stream, as `modar sample --episode`
-/// prints them for a checkpoint with statistics.
-fn errors(out: &str) -> BTreeMap<String, (f64, f64)> {
+/// (model error, data-mean predictor's error, no-change predictor's where the stream has
+/// one) per stream, as `modar sample --episode` prints them for a checkpoint with statistics.
+fn errors(out: &str) -> BTreeMap<String, (f64, f64, Option<f64>)> {
     let mut lines = out.lines().skip_while(|l| !l.starts_with("error against"));
     let header = lines.next().unwrap_or_else(|| panic!("no error table in: {out}"));
-    assert!(header.contains("data-mean predictor"), "{header}");
+    assert!(header.contains("data-mean predictor") && header.contains("no-change predictor"), "{header}");
     lines
         .filter_map(|l| {
             let mut it = l.split_whitespace();
-            Some((it.next()?.to_string(), (it.next()?.parse().ok()?, it.next()?.parse().ok()?)))
+            let name = it.next()?.to_string();
+            Some((name, (it.next()?.parse().ok()?, it.next()?.parse().ok()?, it.next()?.parse().ok())))
         })
         .collect()
 }
 
+/// Every stream below `mean_ratio` of the data mean and every future stream below 0.5x
+/// the no-change predictor (actions have none); `who` names the checkpoint in failures.
+fn assert_beats_baselines(who: &str, task: &str, out: &str, mean_ratio: f64) {
+    let e = errors(out);
+    assert_eq!(e.keys().map(String::as_str).collect::<Vec<_>>(), ["actions", "depth", "rgb", "tracks"], "{out}");
+    for (stream, (model, mean, still)) in &e {
+        assert!(model.is_finite() && *mean > 0.0, "{who}, {task} {stream}: {model} vs {mean}");
+        assert!(*model < mean_ratio * mean, "{who}, {task} {stream}: model {model} vs data mean {mean}");
+        match still {
+            Some(still) => assert!(*model < 0.5 * still, "{who}, {task} {stream}: model {model} vs no change {still}"),
+            None => assert_eq!(stream, "actions", "{who}, {task}: {stream} has no no-change error: {out}"),
+        }
+    }
+}
+
 #[test]
-fn the_default_checkpoint_beats_the_data_mean_on_held_out_episodes() {
+fn the_default_checkpoint_beats_the_data_mean_and_no_change_on_held_out_episodes() {
     let ckpt = asset("tiny-sim.safetensors");
     for task in ["lift", "place_in_bin", "press_buttons"] {
         let ep = asset(&format!("{task}_00099.mcap"));
         let (ok, out, err) = run_modar(&["sample", "--checkpoint", &ckpt, "--episode", &ep, "--frame", "10"]);
         assert!(ok, "{err}");
-        let e = errors(&out);
-        assert_eq!(e.keys().map(String::as_str).collect::<Vec<_>>(), ["actions", "depth", "rgb", "tracks"], "{out}");
         // Every stream it predicts, tracks included, by a margin: the default measured
         // 0.13-0.16x the data mean on tracks, 0.05-0.11x on depth, 0.15-0.22x on rgb and
         // 0.04-0.08x on actions on these episodes (the 6,311-step checkpoint it replaced:
-        // 0.26-0.43, 0.09-0.25, 0.25-0.34, 0.07-0.19). A model that predicts no motion,
-        // the layout without the scene, or the mean itself fails this.
-        for (stream, (model, mean)) in &e {
-            assert!(model.is_finite() && *mean > 0.0, "{task} {stream}: {model} vs {mean}");
-            assert!(*model < 0.4 * mean, "{task} {stream}: model {model} vs data mean {mean}");
-        }
+        // 0.26-0.43, 0.09-0.25, 0.25-0.34, 0.07-0.19), and 0.13-0.16x, 0.16-0.20x,
+        // 0.24-0.29x the no-change predictor on tracks, depth and rgb. A model that predicts
+        // no motion, the layout without the scene, or the mean itself fails this.
+        assert_beats_baselines("default", task, &out, 0.4);
     }
 }
 
@@ -199,20 +211,14 @@ fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     assert_eq!(body(&default), body(&twin));
 
     // The twin measured 0.10-0.21x the data mean on tracks, 0.07-0.10x on depth, 0.16-0.18x
-    // on rgb and 0.08-0.13x on actions on these episodes.
+    // on rgb and 0.08-0.13x on actions on these episodes, 0.10-0.21x, 0.14-0.23x and
+    // 0.20-0.32x the no-change predictor on tracks, depth and rgb.
     for task in ["lift", "place_in_bin", "press_buttons"] {
         let ep = asset(&format!("{task}_00099.mcap"));
         let twin = asset("tiny-sim-beta0.safetensors");
         let (ok, out, err) = run_modar(&["sample", "--checkpoint", &twin, "--episode", &ep, "--frame", "10"]);
         assert!(ok, "{err}");
-        let e = errors(&out);
-        assert_eq!(e.len(), 4, "{out}");
-        for (stream, (model, mean)) in e {
-            assert!(
-                model.is_finite() && model < 0.4 * mean,
-                "twin, {task} {stream}: model {model} vs data mean {mean}"
-            );
-        }
+        assert_beats_baselines("twin", task, &out, 0.4);
     }
     let ep = asset("lift_00099.mcap");
 

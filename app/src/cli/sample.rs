@@ -99,23 +99,28 @@ pub fn run(args: &SampleArgs) -> Result<()> {
     println!("total: {total:.3} s");
     if args.episode.is_some() {
         // Beside each error, that of predicting the training data's mean (with the
-        // checkpoint's statistics): the baseline a trained model must beat.
-        let baseline = match model.normalizer().stats() {
+        // checkpoint's statistics), the baseline a trained model must beat, and that of
+        // predicting no change (the observation copied forward, tracks still), the one a
+        // world model must beat to show it predicts motion.
+        let mean = match model.normalizer().stats() {
             Some(_) => {
                 let mean = modar_core::eval::data_mean_prediction(&model, batch.batch_size()?)?;
                 Some(modar_core::eval::stream_errors(&mean, &batch)?)
             }
             None => None,
         };
-        match baseline {
-            Some(_) => println!("error against the episode's ground truth (model, data-mean predictor):"),
-            None => println!("error against the episode's ground truth:"),
-        }
+        let still = modar_core::eval::stream_errors(&modar_core::eval::no_change_prediction(&batch)?, &batch)?;
+        println!(
+            "error against the episode's ground truth (model{}, no-change predictor):",
+            if mean.is_some() { ", data-mean predictor" } else { "" }
+        );
+        let cell = |e: Option<&modar_core::eval::StreamError>| match e {
+            Some(e) => format!("{:>10.4}", e.value),
+            None => format!("{:>10}", "-"),
+        };
         for (s, e) in modar_core::eval::stream_errors(&out.streams, &batch)? {
-            match baseline.as_ref().and_then(|b| b.get(&s)) {
-                Some(mean) => println!("  {:<8} {:>10.4} {:>10.4}  {}", s.name(), e.value, mean.value, e.metric),
-                None => println!("  {:<8} {:>10.4}  {}", s.name(), e.value, e.metric),
-            }
+            let mean = mean.as_ref().map(|m| cell(m.get(&s))).unwrap_or_default();
+            println!("  {:<8} {:>10.4} {mean} {}  {}", s.name(), e.value, cell(still.get(&s)), e.metric);
         }
     }
     Ok(())
