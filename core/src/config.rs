@@ -157,6 +157,12 @@ pub struct TrainConfig {
     pub grad_clip: f64,
     /// Linear learning-rate warmup over this many samples, then constant.
     pub warmup_samples: u64,
+    /// After `decay_start_samples` samples, anneal the learning rate linearly to zero over
+    /// this many (0 = never: the paper's constant rate). `modar train --lr-decay-steps N`
+    /// sets both so a run ends annealed, e.g. resumed from a constant-rate checkpoint.
+    pub decay_samples: u64,
+    /// Samples seen when the decay starts (with `decay_samples` > 0).
+    pub decay_start_samples: u64,
     /// EMA decay of the weights used for sampling.
     pub ema_decay: f64,
     /// Ramp the EMA decay as min(decay, (1 + n) / (10 + n)) so a short run's EMA is not
@@ -194,6 +200,8 @@ impl Default for TrainConfig {
             weight_decay: 0.1,
             grad_clip: 1.0,
             warmup_samples: 48_000,
+            decay_samples: 0,
+            decay_start_samples: 0,
             ema_decay: 0.999,
             ema_warmup: true,
             seed: 0,

@@ -68,6 +68,47 @@ fn learning_curve_checkpoints_are_written_and_kept() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// (step, learning rate) of every training line of a run's metrics.
+fn rates(out: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| (v["step"].as_u64().unwrap(), v["lr"].as_f64().unwrap()))
+        .collect()
+}
+
+/// `--lr-decay-steps N`: a constant-rate run resumed to end annealed; the first steps keep
+/// their rate, the last N fall linearly towards zero, the checkpoint's config records the
+/// decay so a later resume keeps it, and a decay longer than the run is refused.
+#[test]
+fn a_resumed_run_can_end_with_its_learning_rate_annealed_to_zero() {
+    let (dir, data, config) = setup("decay");
+    let out = dir.join("run");
+    let (ok, _, err) = train(&config, &data, &out, 4, &[]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = train(&config, &data, &out, 8, &["--resume", "--lr-decay-steps", "9"]);
+    assert!(!ok && err.contains("--lr-decay-steps 9") && err.contains("--steps (8)"), "{err}");
+    let (ok, _, err) = train(&config, &data, &out, 8, &["--resume", "--lr-decay-steps", "4"]);
+    assert!(ok, "{err}");
+    let r = rates(&out);
+    assert_eq!(r.iter().map(|x| x.0).collect::<Vec<_>>(), (1..=8).collect::<Vec<_>>());
+    // batch 4, warmup 8 samples: the peak 1e-3 from step 2 until the decay starts
+    assert!(r[2..4].iter().all(|x| (x.1 - 1e-3).abs() < 1e-12), "{r:?}");
+    let decay: Vec<f64> = r[4..].iter().map(|x| x.1).collect();
+    assert!(decay.windows(2).all(|w| w[1] < w[0]) && decay[0] <= 1e-3 && decay[3] <= 2.5e-4 + 1e-12, "{decay:?}");
+    let steps = decay.windows(2).map(|w| w[0] - w[1]).collect::<Vec<_>>();
+    assert!(steps.iter().all(|d| (d - 2.5e-4).abs() < 1e-9), "linear, 1/4 of the peak per step: {decay:?}");
+    let ckpt = Checkpoint::load(&out.join("checkpoints/step-00000008.safetensors")).unwrap();
+    assert_eq!((ckpt.config.train.decay_start_samples, ckpt.config.train.decay_samples), (16, 16));
+    // Resumed past the decay's end, the run says its rate is zero there.
+    let (ok, _, err) = train(&config, &data, &out, 9, &["--resume"]);
+    assert!(ok && err.contains("anneals to zero at step 8"), "{err}");
+    assert_eq!(rates(&out).last().unwrap().1, 0.0);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// (step, loss) of every training line of a run's metrics.
 fn losses(out: &Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(out.join("metrics.jsonl"))

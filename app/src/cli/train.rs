@@ -68,6 +68,11 @@ pub struct TrainArgs {
     /// Peak learning rate (overrides train.lr).
     #[arg(long)]
     lr: Option<f64>,
+    /// Anneal the learning rate linearly to zero over the last N steps before --steps
+    /// (sets train.decay_start_samples and train.decay_samples; e.g. `--resume --steps
+    /// 31000 --lr-decay-steps 3000` ends a constant-rate run with 3,000 annealing steps).
+    #[arg(long)]
+    lr_decay_steps: Option<u64>,
     /// Seed of weights, data order and noise (overrides train.seed).
     #[arg(long)]
     seed: Option<u64>,
@@ -135,6 +140,16 @@ fn apply_overrides(cfg: &mut Config, args: &TrainArgs) -> Result<()> {
     }
     if let Some(b) = args.context_noise_beta {
         cfg.objective.context_noise_beta = b;
+    }
+    if let Some(n) = args.lr_decay_steps {
+        anyhow::ensure!(
+            n > 0 && n <= args.steps,
+            "--lr-decay-steps {n}: must be between 1 and --steps ({})",
+            args.steps
+        );
+        let t = &mut cfg.train;
+        t.decay_start_samples = (args.steps - n) * t.batch_size as u64;
+        t.decay_samples = n * t.batch_size as u64;
     }
     cfg.validate().context("the training config (after command-line overrides)")?;
     Ok(())
@@ -327,6 +342,15 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         return Ok(());
     }
     let cfg = trainer.config().clone();
+    let t = &cfg.train;
+    if t.decay_samples > 0 {
+        let end = (t.decay_start_samples + t.decay_samples).div_ceil(t.batch_size as u64);
+        if args.steps > end {
+            eprintln!(
+                "note: the learning rate anneals to zero at step {end} (train.decay_samples); steps after it only move the EMA"
+            );
+        }
+    }
     let data = open_data(&args.data, &cfg, trainer.tasks())?;
     let (train_ds, val, n_val) = (data.train, data.val_batches, data.val_entries.len());
     let (lab, act) = train_ds.pool_sizes();

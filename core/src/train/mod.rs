@@ -78,12 +78,16 @@ pub fn common_camera(entries: &[EpisodeEntry]) -> Option<crate::data::episode::C
     entries.iter().all(|e| e.camera.as_ref() == Some(&first)).then_some(first)
 }
 
-/// Learning rate after `samples` training samples: linear warmup, then constant.
+/// Learning rate after `samples` training samples: linear warmup, then constant, then
+/// (with `decay_samples`) linear decay to zero from `decay_start_samples`, zero after it.
 pub fn learning_rate(t: &TrainConfig, samples: u64) -> f64 {
-    if t.warmup_samples == 0 {
-        return t.lr;
-    }
-    t.lr * (samples as f64 / t.warmup_samples as f64).min(1.0)
+    let warm = if t.warmup_samples == 0 { 1.0 } else { (samples as f64 / t.warmup_samples as f64).min(1.0) };
+    let decay = if t.decay_samples == 0 || samples <= t.decay_start_samples {
+        1.0
+    } else {
+        (1.0 - (samples - t.decay_start_samples) as f64 / t.decay_samples as f64).max(0.0)
+    };
+    t.lr * warm * decay
 }
 
 /// EMA decay at update `n` (0-based).
@@ -570,6 +574,25 @@ mod tests {
         assert!((ema_decay(&t, 0) - 0.1).abs() < 1e-12);
         assert_eq!(ema_decay(&t, 1_000_000), 0.999);
         assert_eq!(ema_decay(&TrainConfig { ema_warmup: false, ..t }, 0), 0.999);
+    }
+
+    #[test]
+    fn the_decay_anneals_linearly_to_zero_after_its_start() {
+        let t = TrainConfig {
+            lr: 1e-3,
+            warmup_samples: 100,
+            decay_start_samples: 1_000,
+            decay_samples: 400,
+            ..TrainConfig::default()
+        };
+        assert!((learning_rate(&t, 50) - 5e-4).abs() < 1e-12, "the warmup is unchanged");
+        assert_eq!(learning_rate(&t, 1_000), 1e-3);
+        assert!((learning_rate(&t, 1_100) - 7.5e-4).abs() < 1e-12);
+        assert!((learning_rate(&t, 1_300) - 2.5e-4).abs() < 1e-12);
+        assert_eq!(learning_rate(&t, 1_400), 0.0);
+        assert_eq!(learning_rate(&t, 5_000), 0.0);
+        // Without decay_samples the start does nothing: the paper's constant rate.
+        assert_eq!(learning_rate(&TrainConfig { decay_samples: 0, ..t }, 5_000), 1e-3);
     }
 
     #[test]
