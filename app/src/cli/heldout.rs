@@ -1,8 +1,9 @@
 //! `modar heldout`: each stream's prediction error over held-out frames of a data folder,
 //! for one or several checkpoints on the same frames and seeds, beside the data-mean
-//! predictor and the no-change one (futures copied from the observation, tracks still); optionally the actions again with ground-truth futures as context, which
-//! splits a policy's action error into what the generated futures cause and what the
-//! action expert does with correct ones.
+//! predictor and the no-change one (futures copied from the observation, tracks still);
+//! optionally the actions again with ground-truth futures as context, which splits a
+//! policy's action error into what the generated futures cause and what the action
+//! expert does with correct ones.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
