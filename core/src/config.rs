@@ -160,8 +160,12 @@ pub struct TrainConfig {
     /// After `decay_start_samples` samples, anneal the learning rate linearly to zero over
     /// this many (0 = never: the paper's constant rate). `modar train --lr-decay-steps N`
     /// sets both so a run ends annealed, e.g. resumed from a constant-rate checkpoint.
+    /// Left out of a written config while 0, so checkpoints trained without it stay
+    /// readable by builds that predate it.
+    #[serde(skip_serializing_if = "is_zero")]
     pub decay_samples: u64,
     /// Samples seen when the decay starts (with `decay_samples` > 0).
+    #[serde(skip_serializing_if = "is_zero")]
     pub decay_start_samples: u64,
     /// EMA decay of the weights used for sampling.
     pub ema_decay: f64,
@@ -187,6 +191,10 @@ pub struct TrainConfig {
     /// cadences, and never pruned (0 = none): the checkpoints of a learning curve, which
     /// wall-time checkpoints would miss and `keep_last` would otherwise delete.
     pub keep_every_steps: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 impl Default for TrainConfig {
@@ -620,7 +628,14 @@ mod tests {
             cfg.validate().unwrap();
             let text = cfg.to_toml_string().unwrap();
             assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
+            // No decay: the fields are left out, as in configs written before them.
+            assert!(!text.contains("decay_samples"), "{text}");
         }
+        let mut cfg = Config::tiny();
+        (cfg.train.decay_start_samples, cfg.train.decay_samples) = (1600, 320);
+        let text = cfg.to_toml_string().unwrap();
+        assert!(text.contains("decay_start_samples = 1600") && text.contains("decay_samples = 320"), "{text}");
+        assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
     }
 
     #[test]

@@ -109,6 +109,72 @@ fn a_resumed_run_can_end_with_its_learning_rate_annealed_to_zero() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Largest absolute difference between two weight sets' common tensors.
+fn max_diff(a: &modar_core::checkpoint::TensorSet, b: &modar_core::checkpoint::TensorSet) -> f32 {
+    a.iter()
+        .map(|(name, w)| (w - &b[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap())
+        .fold(0.0, f32::max)
+}
+
+/// `--init EXPORT`: a new run (step 0, new optimizer) that starts at an export's weights
+/// and normalization statistics, not at the seed's random weights; a config of other
+/// shapes is refused naming the file, and --init cannot be combined with --resume.
+#[test]
+fn fine_tuning_starts_from_the_exported_weights() {
+    let (dir, data, config) = setup("init");
+    let base = dir.join("base");
+    let (ok, _, err) = train(&config, &data, &base, 6, &[]);
+    assert!(ok, "{err}");
+    let export = dir.join("base.safetensors");
+    let ckpt = base.join("checkpoints/step-00000006.safetensors");
+    let (ok, _, err) =
+        run_modar(&["export", "--checkpoint", ckpt.to_str().unwrap(), "--out", export.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let exported = Checkpoint::load(&export).unwrap();
+    // One step at a negligible rate: the fine-tuned weights are the export's, the fresh
+    // run's (same seed) are not.
+    let (tuned, fresh) = (dir.join("tuned"), dir.join("fresh"));
+    let init = ["--init", export.to_str().unwrap()];
+    let (ok, _, err) = run_modar(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        tuned.to_str().unwrap(),
+        "--steps",
+        "1",
+        "--lr",
+        "1e-9",
+        init[0],
+        init[1],
+    ]);
+    assert!(ok && err.contains("fine-tuning from"), "{err}");
+    let (ok, _, err) = train(&config, &data, &fresh, 1, &["--lr", "1e-9"]);
+    assert!(ok, "{err}");
+    let load = |p: &Path| Checkpoint::load(&p.join("checkpoints/step-00000001.safetensors")).unwrap();
+    let (t, f) = (load(&tuned), load(&fresh));
+    assert_eq!(t.state.step, 1);
+    assert!(max_diff(&t.weights, &exported.weights) < 1e-6, "{}", max_diff(&t.weights, &exported.weights));
+    assert!(max_diff(t.ema.as_ref().unwrap(), &exported.weights) < 1e-6);
+    assert!(max_diff(&f.weights, &exported.weights) > 1e-4, "the check could not tell the two apart");
+    assert_eq!(t.stats, exported.stats);
+    // The run folder's statistics are the export's, not recomputed from the episodes.
+    let saved = modar_core::model::NormStats::load(&tuned.join("stats.json")).unwrap();
+    assert_eq!(Some(saved), exported.stats);
+    // Another architecture (a second tracks block): refused, naming the file.
+    let wide = dir.join("wide.toml");
+    std::fs::write(
+        &wide,
+        std::fs::read_to_string(&config).unwrap().replace("tracks = { blocks = 1", "tracks = { blocks = 2"),
+    )
+    .unwrap();
+    let (ok, _, err) = train(&wide, &data, &dir.join("wide"), 1, &init);
+    assert!(!ok && err.contains("base.safetensors") && err.contains("that the model needs"), "{err}");
+    let (ok, _, err) = train(&config, &data, &tuned, 2, &["--resume", init[0], init[1]]);
+    assert!(!ok && err.contains("--init"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// (step, loss) of every training line of a run's metrics.
 fn losses(out: &Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(out.join("metrics.jsonl"))

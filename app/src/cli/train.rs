@@ -62,6 +62,12 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint in --out (its config, unless --config is given).
     #[arg(long, conflicts_with_all = ["preset", "seed", "formulation", "modalities"])]
     resume: bool,
+    /// Start from this checkpoint's weights (its EMA weights; an export's weights) with a
+    /// new optimizer and step count: fine-tuning, e.g. `--init assets/default/tiny-sim.safetensors
+    /// --steps 3000 --lr-decay-steps 3000`. Its config and normalization statistics are
+    /// kept (a --config must have the same shapes).
+    #[arg(long, conflicts_with_all = ["resume", "preset", "formulation", "modalities"])]
+    init: Option<PathBuf>,
     /// Samples per step (overrides train.batch_size).
     #[arg(long)]
     batch: Option<usize>,
@@ -320,18 +326,20 @@ pub fn train(args: &TrainArgs) -> Result<()> {
                 p.display()
             );
         }
-        let mut cfg = base_config(args)?.context("give --preset or --config (or --resume)")?;
-        apply_overrides(&mut cfg, args)?;
-        let entries = index_dir(&args.data)?;
-        let tasks = task_names(&entries);
-        let (train_entries, _) = split_validation(entries, cfg.train.val_fraction);
-        let files: Vec<PathBuf> = train_entries.iter().map(|e| e.path.clone()).collect();
-        let stats = NormStats::compute(&files)?;
-        stats.save(&args.out.join("stats.json"))?;
-        write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
-        let mut t = Trainer::new(&cfg, Some(stats), tasks, &dev)?;
-        t.set_camera(common_camera(&train_entries));
-        t
+        if let Some(path) = &args.init {
+            let ckpt = Checkpoint::load(path)?;
+            let mut cfg = base_config(args)?.unwrap_or_else(|| ckpt.config.clone());
+            apply_overrides(&mut cfg, args)?;
+            if let Some(stats) = &ckpt.stats {
+                stats.save(&args.out.join("stats.json"))?;
+            }
+            write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
+            let t = Trainer::fine_tune(&ckpt, &cfg, path, &dev)?;
+            eprintln!("fine-tuning from {} (a new optimizer, from step 0)", path.display());
+            t
+        } else {
+            fresh(args, &dev)?
+        }
     };
     trainer.set_compute_dtype(args.precision.dtype());
     if args.gpus > 1 {
@@ -398,6 +406,22 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A fresh run of --preset or --config: normalization statistics from the training split.
+fn fresh(args: &TrainArgs, dev: &Device) -> Result<Trainer> {
+    let mut cfg = base_config(args)?.context("give --preset or --config (or --resume, or --init)")?;
+    apply_overrides(&mut cfg, args)?;
+    let entries = index_dir(&args.data)?;
+    let tasks = task_names(&entries);
+    let (train_entries, _) = split_validation(entries, cfg.train.val_fraction);
+    let files: Vec<PathBuf> = train_entries.iter().map(|e| e.path.clone()).collect();
+    let stats = NormStats::compute(&files)?;
+    stats.save(&args.out.join("stats.json"))?;
+    write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
+    let mut t = Trainer::new(&cfg, Some(stats), tasks, dev)?;
+    t.set_camera(common_camera(&train_entries));
+    Ok(t)
 }
 
 fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {

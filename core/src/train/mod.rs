@@ -114,6 +114,25 @@ impl Trainer {
         Self::assemble(model, ema, None, tasks, state)
     }
 
+    /// A fresh run that starts from a checkpoint's weights (fine-tuning): its EMA weights
+    /// where it has them (an export holds only those, as its weights), its normalization
+    /// statistics, tasks and camera; a new optimizer, step count and EMA (started at those
+    /// weights). `cfg` must have the checkpoint's shapes; its `train` table is the recipe.
+    pub fn fine_tune(ckpt: &Checkpoint, cfg: &Config, path: &Path, device: &Device) -> Result<Self> {
+        let seed = cfg.train.seed;
+        let start = ckpt.ema.as_ref().unwrap_or(&ckpt.weights);
+        let mut model = Wam::new(cfg, seed, device)?;
+        load_params(model.params(), start, path, "weights")?;
+        model.set_stats(ckpt.stats.as_ref())?;
+        let mut ema = Wam::new(cfg, seed, device)?;
+        load_params(ema.params(), start, path, "weights")?;
+        ema.set_stats(ckpt.stats.as_ref())?;
+        let state = TrainState { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0 };
+        let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), state)?;
+        t.camera = ckpt.camera.clone();
+        Ok(t)
+    }
+
     /// Continues a run from a training checkpoint; `config` replaces the checkpoint's
     /// (e.g. a different learning rate) where given and must have the same shapes.
     pub fn resume(ckpt: &Checkpoint, config: Option<&Config>, path: &Path, device: &Device) -> Result<Self> {
