@@ -78,6 +78,23 @@ pub fn common_camera(entries: &[EpisodeEntry]) -> Option<crate::data::episode::C
     entries.iter().all(|e| e.camera.as_ref() == Some(&first)).then_some(first)
 }
 
+/// A model of `cfg` holding `set` (read from `ckpt` at `path`; `what` names the set in
+/// errors) and `ckpt`'s normalization statistics.
+fn loaded(
+    cfg: &Config,
+    seed: u64,
+    set: &TensorSet,
+    ckpt: &Checkpoint,
+    path: &Path,
+    what: &str,
+    device: &Device,
+) -> Result<Wam> {
+    let mut model = Wam::new(cfg, seed, device)?;
+    load_params(model.params(), set, path, what)?;
+    model.set_stats(ckpt.stats.as_ref())?;
+    Ok(model)
+}
+
 /// Learning rate after `samples` training samples: linear warmup, then constant, then
 /// (with `decay_samples`) linear decay to zero from `decay_start_samples`, zero after it.
 pub fn learning_rate(t: &TrainConfig, samples: u64) -> f64 {
@@ -121,12 +138,8 @@ impl Trainer {
     pub fn fine_tune(ckpt: &Checkpoint, cfg: &Config, path: &Path, device: &Device) -> Result<Self> {
         let seed = cfg.train.seed;
         let start = ckpt.ema.as_ref().unwrap_or(&ckpt.weights);
-        let mut model = Wam::new(cfg, seed, device)?;
-        load_params(model.params(), start, path, "weights")?;
-        model.set_stats(ckpt.stats.as_ref())?;
-        let mut ema = Wam::new(cfg, seed, device)?;
-        load_params(ema.params(), start, path, "weights")?;
-        ema.set_stats(ckpt.stats.as_ref())?;
+        let model = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
+        let ema = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
         let state = TrainState { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0 };
         let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), state)?;
         t.camera = ckpt.camera.clone();
@@ -141,12 +154,8 @@ impl Trainer {
         let seed = ckpt.state.seed;
         let ema_set = ckpt.ema.as_ref().ok_or_else(|| bad("has no EMA weights (an inference-only export?)"))?;
         let adam = ckpt.adam.as_ref().ok_or_else(|| bad("has no optimizer state (an inference-only export?)"))?;
-        let mut model = Wam::new(cfg, seed, device)?;
-        load_params(model.params(), &ckpt.weights, path, "weights")?;
-        model.set_stats(ckpt.stats.as_ref())?;
-        let mut ema = Wam::new(cfg, seed, device)?;
-        load_params(ema.params(), ema_set, path, "ema")?;
-        ema.set_stats(ckpt.stats.as_ref())?;
+        let model = loaded(cfg, seed, &ckpt.weights, ckpt, path, "weights", device)?;
+        let ema = loaded(cfg, seed, ema_set, ckpt, path, "ema", device)?;
         let mut state = ckpt.state.clone();
         state.seed = seed;
         let mut t = Self::assemble(model, ema, Some((adam, path)), ckpt.tasks.clone(), state)?;
