@@ -45,6 +45,28 @@ pub struct TrainState {
     pub best_val_loss: Option<f64>,
     /// Wall time spent training, summed over resumed runs.
     pub train_secs: f64,
+    /// The checkpoints a fine-tuned run started from (`modar train --init`), the one it
+    /// was initialised from last, its own source before it, and so on; empty for a run
+    /// trained from scratch (and then left out of the file, so builds before the field
+    /// read it).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub init_from: Vec<InitSource>,
+}
+
+/// A checkpoint a run was initialised from, as it stood then.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitSource {
+    /// The file as given to `--init`.
+    pub path: String,
+    /// Its optimizer steps, samples seen and training seconds.
+    pub step: u64,
+    pub samples_seen: u64,
+    pub train_secs: f64,
+    /// Its observation size `[height, width]` and patch side, where they differ from
+    /// the run's (its patch weights were resampled); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observation: Option<[usize; 3]>,
 }
 
 /// Named tensors of one kind, sorted by name.

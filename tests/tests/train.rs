@@ -172,6 +172,39 @@ fn fine_tuning_starts_from_the_exported_weights() {
     assert!(!ok && err.contains("base.safetensors") && err.contains("that the model needs"), "{err}");
     let (ok, _, err) = train(&config, &data, &tuned, 2, &["--resume", init[0], init[1]]);
     assert!(!ok && err.contains("--init"), "{err}");
+    // The run records where it started, and `modar info` says so.
+    assert_eq!(t.state.init_from.len(), 1);
+    assert_eq!((t.state.init_from[0].step, t.state.init_from[0].observation), (6, None));
+    assert!(f.state.init_from.is_empty());
+    let tuned_ckpt = tuned.join("checkpoints/step-00000001.safetensors");
+    let (ok, out, err) = run_modar(&["info", "--checkpoint", tuned_ckpt.to_str().unwrap()]);
+    assert!(ok && out.contains("fine-tuned from") && out.contains("base.safetensors at step 6"), "{out}{err}");
+
+    // Into a 112x112 config on the same 4x4 grid (28 px patches): the patch weights are
+    // resampled, everything else is the export's; a config on another grid is refused.
+    let text = std::fs::read_to_string(&config).unwrap();
+    let big = dir.join("big.toml");
+    std::fs::write(&big, text.replace("[model]\n", "[model]\nimage_height = 112\nimage_width = 112\npatch = 28\n"))
+        .unwrap();
+    let grown = dir.join("grown");
+    let (ok, _, err) = train(&big, &data, &grown, 1, &["--lr", "1e-9", init[0], init[1]]);
+    assert!(ok && err.contains("resampled its patch weights from 56x56 px in 14 px patches"), "{err}");
+    let g = load(&grown);
+    assert_eq!(g.weights["embed.input.rgb.weight"].dims()[1], 3 * 28 * 28);
+    assert_eq!(g.weights["heads.depth.out.bias"].dims(), [28 * 28]);
+    let resampled = |n: &str| {
+        ["rgb", "depth"].iter().any(|m| n == format!("embed.input.{m}.weight") || n.starts_with(&format!("heads.{m}.out.")))
+    };
+    let kept = |set: &modar_core::checkpoint::TensorSet| -> modar_core::checkpoint::TensorSet {
+        set.iter().filter(|(n, _)| !resampled(n)).map(|(n, t)| (n.clone(), t.clone())).collect()
+    };
+    assert_eq!(kept(&g.weights).len() + 6, g.weights.len());
+    assert!(max_diff(&kept(&g.weights), &kept(&exported.weights)) < 1e-6);
+    assert_eq!(g.state.init_from[0].observation, Some([56, 56, 14]));
+    let fine = dir.join("fine.toml");
+    std::fs::write(&fine, text.replace("[model]\n", "[model]\nimage_height = 112\nimage_width = 112\n")).unwrap();
+    let (ok, _, err) = train(&fine, &data, &dir.join("fine"), 1, &init);
+    assert!(!ok && err.contains("base.safetensors") && err.contains("not between grids"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

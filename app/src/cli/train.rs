@@ -65,7 +65,9 @@ pub struct TrainArgs {
     /// Start from this checkpoint's weights (its EMA weights; an export's weights) with a
     /// new optimizer and step count: fine-tuning, e.g. `--init assets/default/tiny-sim.safetensors
     /// --steps 3000 --lr-decay-steps 3000`. Its config and normalization statistics are
-    /// kept (a --config must have the same shapes).
+    /// kept (a --config must have the same shapes, or the same patch grid at another
+    /// observation size: `--config configs/tiny-sim-112.toml` from a 56x56 checkpoint
+    /// resamples its patch weights so it starts as the loaded model).
     #[arg(long, conflicts_with_all = ["resume", "preset", "formulation", "modalities"])]
     init: Option<PathBuf>,
     /// Samples per step (overrides train.batch_size).
@@ -335,6 +337,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             }
             write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
             let t = Trainer::fine_tune(&ckpt, &cfg, path, &dev)?;
+            let (from, to) = (&ckpt.config.model, &cfg.model);
+            if (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch) {
+                eprintln!(
+                    "resampled its patch weights from {}x{} px in {} px patches to {}x{} px in {} px patches",
+                    from.image_height, from.image_width, from.patch, to.image_height, to.image_width, to.patch
+                );
+            }
             eprintln!("fine-tuning from {} (a new optimizer, from step 0)", path.display());
             t
         } else {

@@ -14,6 +14,7 @@
 mod adamw;
 pub mod objective;
 pub mod parallel;
+pub mod resample;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,7 +24,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use self::objective::{TrainingNoise, training_loss};
-use crate::checkpoint::{Checkpoint, TensorSet, TrainState, load_params};
+use crate::checkpoint::{Checkpoint, InitSource, TensorSet, TrainState, load_params};
 use crate::config::{Config, TrainConfig};
 use crate::data::EpisodeEntry;
 use crate::error::{ModarError, Result};
@@ -127,20 +128,58 @@ impl Trainer {
         model.set_stats(stats.as_ref())?;
         let mut ema = Wam::new(cfg, seed, device)?;
         ema.set_stats(stats.as_ref())?;
-        let state = TrainState { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0 };
+        let state = TrainState {
+            step: 0,
+            adam_step: 0,
+            seed,
+            samples_seen: 0,
+            best_val_loss: None,
+            train_secs: 0.0,
+            init_from: Vec::new(),
+        };
         Self::assemble(model, ema, None, tasks, state)
     }
 
     /// A fresh run that starts from a checkpoint's weights (fine-tuning): its EMA weights
     /// where it has them (an export holds only those, as its weights), its normalization
     /// statistics, tasks and camera; a new optimizer, step count and EMA (started at those
-    /// weights). `cfg` must have the checkpoint's shapes; its `train` table is the recipe.
+    /// weights). `cfg` must have the checkpoint's shapes, except that its observation may
+    /// be another size on the same patch grid (the patch weights are then resampled:
+    /// [`resample::resample_patches`]); its `train` table is the recipe. The run's state
+    /// records the checkpoint it started from (and that one's sources).
     pub fn fine_tune(ckpt: &Checkpoint, cfg: &Config, path: &Path, device: &Device) -> Result<Self> {
         let seed = cfg.train.seed;
         let start = ckpt.ema.as_ref().unwrap_or(&ckpt.weights);
+        let (from, to) = (&ckpt.config.model, &cfg.model);
+        let resized = (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch);
+        let resampled;
+        let start = if resized {
+            resampled = resample::resample_patches(start, from, to)
+                .map_err(|reason| ModarError::Checkpoint { path: path.to_path_buf(), reason })?;
+            &resampled
+        } else {
+            start
+        };
         let model = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
         let ema = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
-        let state = TrainState { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0 };
+        let s = &ckpt.state;
+        let source = InitSource {
+            path: path.display().to_string(),
+            step: s.step,
+            samples_seen: s.samples_seen,
+            train_secs: s.train_secs,
+            observation: resized.then_some([from.image_height, from.image_width, from.patch]),
+        };
+        let init_from = std::iter::once(source).chain(s.init_from.iter().cloned()).collect();
+        let state = TrainState {
+            step: 0,
+            adam_step: 0,
+            seed,
+            samples_seen: 0,
+            best_val_loss: None,
+            train_secs: 0.0,
+            init_from,
+        };
         let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), state)?;
         t.camera = ckpt.camera.clone();
         Ok(t)
