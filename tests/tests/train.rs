@@ -181,7 +181,8 @@ fn fine_tuning_starts_from_the_exported_weights() {
     assert!(ok && out.contains("fine-tuned from") && out.contains("base.safetensors at step 6"), "{out}{err}");
 
     // Into a 112x112 config on the same 4x4 grid (28 px patches): the patch weights are
-    // resampled, everything else is the export's; a config on another grid is refused.
+    // resampled, everything else is the export's; another grid and another patch side at
+    // once are refused.
     let text = std::fs::read_to_string(&config).unwrap();
     let big = dir.join("big.toml");
     std::fs::write(&big, text.replace("[model]\n", "[model]\nimage_height = 112\nimage_width = 112\npatch = 28\n"))
@@ -193,7 +194,9 @@ fn fine_tuning_starts_from_the_exported_weights() {
     assert_eq!(g.weights["embed.input.rgb.weight"].dims()[1], 3 * 28 * 28);
     assert_eq!(g.weights["heads.depth.out.bias"].dims(), [28 * 28]);
     let resampled = |n: &str| {
-        ["rgb", "depth"].iter().any(|m| n == format!("embed.input.{m}.weight") || n.starts_with(&format!("heads.{m}.out.")))
+        ["rgb", "depth"]
+            .iter()
+            .any(|m| n == format!("embed.input.{m}.weight") || n.starts_with(&format!("heads.{m}.out.")))
     };
     let kept = |set: &modar_core::checkpoint::TensorSet| -> modar_core::checkpoint::TensorSet {
         set.iter().filter(|(n, _)| !resampled(n)).map(|(n, t)| (n.clone(), t.clone())).collect()
@@ -202,9 +205,10 @@ fn fine_tuning_starts_from_the_exported_weights() {
     assert!(max_diff(&kept(&g.weights), &kept(&exported.weights)) < 1e-6);
     assert_eq!(g.state.init_from[0].observation, Some([56, 56, 14]));
     let fine = dir.join("fine.toml");
-    std::fs::write(&fine, text.replace("[model]\n", "[model]\nimage_height = 112\nimage_width = 112\n")).unwrap();
+    std::fs::write(&fine, text.replace("[model]\n", "[model]\nimage_height = 224\nimage_width = 224\npatch = 28\n"))
+        .unwrap();
     let (ok, _, err) = train(&fine, &data, &dir.join("fine"), 1, &init);
-    assert!(!ok && err.contains("base.safetensors") && err.contains("not between grids"), "{err}");
+    assert!(!ok && err.contains("base.safetensors") && err.contains("not both"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -338,7 +338,19 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
             let t = Trainer::fine_tune(&ckpt, &cfg, path, &dev)?;
             let (from, to) = (&ckpt.config.model, &cfg.model);
-            if (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch) {
+            if from.patch == to.patch && (from.grid_rows(), from.grid_cols()) != (to.grid_rows(), to.grid_cols()) {
+                eprintln!(
+                    "its {}x{} patch grid ({}x{} px) becomes the config's {}x{} ({}x{} px): the same weights over more, smaller patches",
+                    from.grid_rows(),
+                    from.grid_cols(),
+                    from.image_height,
+                    from.image_width,
+                    to.grid_rows(),
+                    to.grid_cols(),
+                    to.image_height,
+                    to.image_width
+                );
+            } else if (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch) {
                 eprintln!(
                     "resampled its patch weights from {}x{} px in {} px patches to {}x{} px in {} px patches",
                     from.image_height, from.image_width, from.patch, to.image_height, to.image_width, to.patch

@@ -1,6 +1,10 @@
 //! Weights trained at one observation size, resampled for another with the same patch grid
 //! (`modar train --init` from a 56x56 checkpoint into a 112x112 config, 14 px patches
-//! into 28 px ones).
+//! into 28 px ones). With the same patch side and another grid (56x56 into 112x112, both
+//! in 14 px patches: 4x4 into 8x8) every tensor fits as it is and is loaded unchanged:
+//! positions are rotary in grid units and the tracks are per patch, so that model is the
+//! same network over more, smaller patches — a pretrained start, not an equivalent of the
+//! loaded model as the resampling below is.
 //!
 //! Only the pixel-patch tensors depend on the patch side: the rgb and depth patch
 //! embeddings (`embed.input.{rgb,depth}.weight`, `[width, C * p * p]`) and their output
@@ -25,10 +29,16 @@ use crate::stream::{Modality, Stream};
 /// makes the two incompatible (another patch grid, patch sides that do not divide).
 pub fn resample_patches(set: &TensorSet, from: &ModelConfig, to: &ModelConfig) -> Result<TensorSet, String> {
     let (p, q) = (from.patch, to.patch);
+    let mut out = set.clone();
+    if p == q {
+        // Same patch side: every tensor fits as it is, whatever the grid.
+        return Ok(out);
+    }
     if (from.grid_rows(), from.grid_cols()) != (to.grid_rows(), to.grid_cols()) {
         return Err(format!(
             "its {}x{} observation in {p} px patches is a {}x{} patch grid, the config's {}x{} in {q} px patches \
-             a {}x{} one; weights can be resampled between patch sides, not between grids",
+             a {}x{} one; patch weights can be resampled to another patch side on the same grid, or loaded as \
+             they are into another grid with the same patch side, not both",
             from.image_height,
             from.image_width,
             from.grid_rows(),
@@ -41,10 +51,6 @@ pub fn resample_patches(set: &TensorSet, from: &ModelConfig, to: &ModelConfig) -
     }
     if p % q != 0 && q % p != 0 {
         return Err(format!("its {p} px patches and the config's {q} px ones: neither side divides the other"));
-    }
-    let mut out = set.clone();
-    if p == q {
-        return Ok(out);
     }
     let err = |name: &str, e: candle_core::Error| format!("resampling `{name}`: {e}");
     for m in [Modality::Rgb, Modality::Depth] {
@@ -163,8 +169,16 @@ mod tests {
     #[test]
     fn other_grids_and_sides_that_do_not_divide_are_refused() {
         let set = TensorSet::new();
-        let e = resample_patches(&set, &cfg(56, 14), &cfg(112, 14)).unwrap_err();
+        let e = resample_patches(&set, &cfg(56, 14), &cfg(224, 28)).unwrap_err();
         assert!(e.contains("4x4 patch grid") && e.contains("8x8"), "{e}");
+        // Another grid with the same patch side: loaded as it is.
+        let mut one = TensorSet::new();
+        one.insert(
+            "embed.input.rgb.weight".into(),
+            Tensor::ones((2, 588), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+        let same = resample_patches(&one, &cfg(56, 14), &cfg(112, 14)).unwrap();
+        assert_eq!(same["embed.input.rgb.weight"].dims(), [2, 588]);
         let e = resample_patches(&set, &cfg(56, 14), &cfg(84, 21)).unwrap_err();
         assert!(e.contains("neither side divides"), "{e}");
         assert!(resample_patches(&set, &cfg(56, 14), &cfg(56, 14)).unwrap().is_empty());
