@@ -53,6 +53,13 @@ pub struct TrainState {
     pub init_from: Vec<InitSource>,
 }
 
+impl TrainState {
+    /// A run at step 0 seeded `seed`, started from `init_from` (empty: from scratch).
+    pub fn start(seed: u64, init_from: Vec<InitSource>) -> Self {
+        Self { step: 0, adam_step: 0, seed, samples_seen: 0, best_val_loss: None, train_secs: 0.0, init_from }
+    }
+}
+
 /// A checkpoint a run was initialised from, as it stood then.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -63,8 +70,8 @@ pub struct InitSource {
     pub step: u64,
     pub samples_seen: u64,
     pub train_secs: f64,
-    /// Its observation size `[height, width]` and patch side, where they differ from
-    /// the run's (its patch weights were resampled); absent otherwise.
+    /// Its observation `[height, width, patch side]`, where it differs from the run's
+    /// (patch weights resampled, or loaded into another patch grid); absent otherwise.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub observation: Option<[usize; 3]>,
 }

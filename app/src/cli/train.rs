@@ -65,9 +65,10 @@ pub struct TrainArgs {
     /// Start from this checkpoint's weights (its EMA weights; an export's weights) with a
     /// new optimizer and step count: fine-tuning, e.g. `--init assets/default/tiny-sim.safetensors
     /// --steps 3000 --lr-decay-steps 3000`. Its config and normalization statistics are
-    /// kept (a --config must have the same shapes, or the same patch grid at another
-    /// observation size: `--config configs/tiny-sim-112.toml` from a 56x56 checkpoint
-    /// resamples its patch weights so it starts as the loaded model).
+    /// kept. A --config must have the same shapes, except for the observation: on the same
+    /// patch grid at another size (`--config configs/tiny-sim-112.toml` from a 56x56
+    /// checkpoint) the patch weights are resampled so the run starts as the loaded model;
+    /// on another grid with the same patch side they are loaded as they are.
     #[arg(long, conflicts_with_all = ["resume", "preset", "formulation", "modalities"])]
     init: Option<PathBuf>,
     /// Samples per step (overrides train.batch_size).

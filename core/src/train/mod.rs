@@ -128,24 +128,16 @@ impl Trainer {
         model.set_stats(stats.as_ref())?;
         let mut ema = Wam::new(cfg, seed, device)?;
         ema.set_stats(stats.as_ref())?;
-        let state = TrainState {
-            step: 0,
-            adam_step: 0,
-            seed,
-            samples_seen: 0,
-            best_val_loss: None,
-            train_secs: 0.0,
-            init_from: Vec::new(),
-        };
-        Self::assemble(model, ema, None, tasks, state)
+        Self::assemble(model, ema, None, tasks, TrainState::start(seed, Vec::new()))
     }
 
     /// A fresh run that starts from a checkpoint's weights (fine-tuning): its EMA weights
     /// where it has them (an export holds only those, as its weights), its normalization
     /// statistics, tasks and camera; a new optimizer, step count and EMA (started at those
     /// weights). `cfg` must have the checkpoint's shapes, except that its observation may
-    /// be another size on the same patch grid (the patch weights are then resampled:
-    /// [`resample::resample_patches`]); its `train` table is the recipe. The run's state
+    /// be another size on the same patch grid (the patch weights are then resampled) or
+    /// another grid with the same patch side ([`resample::resample_patches`]); its `train`
+    /// table is the recipe. The run's state
     /// records the checkpoint it started from (and that one's sources).
     pub fn fine_tune(ckpt: &Checkpoint, cfg: &Config, path: &Path, device: &Device) -> Result<Self> {
         let seed = cfg.train.seed;
@@ -171,16 +163,7 @@ impl Trainer {
             observation: resized.then_some([from.image_height, from.image_width, from.patch]),
         };
         let init_from = std::iter::once(source).chain(s.init_from.iter().cloned()).collect();
-        let state = TrainState {
-            step: 0,
-            adam_step: 0,
-            seed,
-            samples_seen: 0,
-            best_val_loss: None,
-            train_secs: 0.0,
-            init_from,
-        };
-        let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), state)?;
+        let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), TrainState::start(seed, init_from))?;
         t.camera = ckpt.camera.clone();
         Ok(t)
     }
