@@ -25,11 +25,11 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             s.best_val_loss.map_or("n/a".to_string(), |b| format!("{b:.4}"))
         );
         for (i, src) in s.init_from.iter().enumerate() {
-            let resampled = src
+            let observation = src
                 .observation
                 .map_or(String::new(), |[h, w, p]| format!("; its observation was {h}x{w} px in {p} px patches"));
             println!(
-                "  {} {} at step {} ({} samples, {:.0} s of training){resampled}",
+                "  {} {} at step {} ({} samples, {:.0} s of training){observation}",
                 if i == 0 { "fine-tuned from" } else { "  which started from" },
                 src.path,
                 src.step,

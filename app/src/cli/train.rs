@@ -16,6 +16,7 @@ use modar_core::checkpoint::{Checkpoint, write_atomic};
 use modar_core::data::{Dataset, EpisodeEntry, Prefetcher, index_dir, task_names};
 use modar_core::device::{DeviceChoice, Precision};
 use modar_core::model::NormStats;
+use modar_core::train::resample::ObservationChange;
 use modar_core::train::{RunDir, StepReport, Trainer, common_camera, evaluate, split_validation};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream};
 use modar_views::rerun_log::AttentionSteps;
@@ -339,7 +340,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
             let t = Trainer::fine_tune(&ckpt, &cfg, path, &dev)?;
             let (from, to) = (&ckpt.config.model, &cfg.model);
-            if from.patch == to.patch && (from.grid_rows(), from.grid_cols()) != (to.grid_rows(), to.grid_cols()) {
+            let change = ObservationChange::between(from, to);
+            if change == ObservationChange::Grid {
                 eprintln!(
                     "its {}x{} patch grid ({}x{} px) becomes the config's {}x{} ({}x{} px): the same weights over more, smaller patches",
                     from.grid_rows(),
@@ -351,7 +353,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
                     to.image_height,
                     to.image_width
                 );
-            } else if (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch) {
+            } else if change == ObservationChange::PatchSide {
                 eprintln!(
                     "resampled its patch weights from {}x{} px in {} px patches to {}x{} px in {} px patches",
                     from.image_height, from.image_width, from.patch, to.image_height, to.image_width, to.patch

@@ -137,21 +137,16 @@ impl Trainer {
     /// weights). `cfg` must have the checkpoint's shapes, except that its observation may
     /// be another size on the same patch grid (the patch weights are then resampled) or
     /// another grid with the same patch side ([`resample::resample_patches`]); its `train`
-    /// table is the recipe. The run's state
-    /// records the checkpoint it started from (and that one's sources).
+    /// table is the recipe. The run's state records the checkpoint it started from (and
+    /// that one's sources).
     pub fn fine_tune(ckpt: &Checkpoint, cfg: &Config, path: &Path, device: &Device) -> Result<Self> {
         let seed = cfg.train.seed;
         let start = ckpt.ema.as_ref().unwrap_or(&ckpt.weights);
         let (from, to) = (&ckpt.config.model, &cfg.model);
-        let resized = (from.image_height, from.image_width, from.patch) != (to.image_height, to.image_width, to.patch);
-        let resampled;
-        let start = if resized {
-            resampled = resample::resample_patches(start, from, to)
-                .map_err(|reason| ModarError::Checkpoint { path: path.to_path_buf(), reason })?;
-            &resampled
-        } else {
-            start
-        };
+        let resized = resample::ObservationChange::between(from, to) != resample::ObservationChange::None;
+        let start = resample::resample_patches(start, from, to)
+            .map_err(|reason| ModarError::Checkpoint { path: path.to_path_buf(), reason })?;
+        let start = &start;
         let model = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
         let ema = loaded(cfg, seed, start, ckpt, path, "weights", device)?;
         let s = &ckpt.state;

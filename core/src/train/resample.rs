@@ -25,29 +25,55 @@ use crate::checkpoint::TensorSet;
 use crate::config::ModelConfig;
 use crate::stream::{Modality, Stream};
 
+/// How a config's observation differs from a checkpoint's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObservationChange {
+    /// Same size and patch side.
+    None,
+    /// Same patch grid, another patch side: the patch weights are resampled.
+    PatchSide,
+    /// Same patch side, another grid: the weights load as they are.
+    Grid,
+    /// Both (refused by [`resample_patches`]).
+    Both,
+}
+
+impl ObservationChange {
+    pub fn between(from: &ModelConfig, to: &ModelConfig) -> Self {
+        let grid = (from.grid_rows(), from.grid_cols()) != (to.grid_rows(), to.grid_cols());
+        match (from.patch != to.patch, grid) {
+            (false, false) => Self::None,
+            (true, false) => Self::PatchSide,
+            (false, true) => Self::Grid,
+            (true, true) => Self::Both,
+        }
+    }
+}
+
 /// `set`, trained with `from`'s observation size, for a model of `to`'s. Err names what
 /// makes the two incompatible (another patch grid, patch sides that do not divide).
 pub fn resample_patches(set: &TensorSet, from: &ModelConfig, to: &ModelConfig) -> Result<TensorSet, String> {
     let (p, q) = (from.patch, to.patch);
     let mut out = set.clone();
-    if p == q {
+    match ObservationChange::between(from, to) {
         // Same patch side: every tensor fits as it is, whatever the grid.
-        return Ok(out);
-    }
-    if (from.grid_rows(), from.grid_cols()) != (to.grid_rows(), to.grid_cols()) {
-        return Err(format!(
-            "its {}x{} observation in {p} px patches is a {}x{} patch grid, the config's {}x{} in {q} px patches \
+        ObservationChange::None | ObservationChange::Grid => return Ok(out),
+        ObservationChange::PatchSide => {}
+        ObservationChange::Both => {
+            return Err(format!(
+                "its {}x{} observation in {p} px patches is a {}x{} patch grid, the config's {}x{} in {q} px patches \
              a {}x{} one; patch weights can be resampled to another patch side on the same grid, or loaded as \
              they are into another grid with the same patch side, not both",
-            from.image_height,
-            from.image_width,
-            from.grid_rows(),
-            from.grid_cols(),
-            to.image_height,
-            to.image_width,
-            to.grid_rows(),
-            to.grid_cols()
-        ));
+                from.image_height,
+                from.image_width,
+                from.grid_rows(),
+                from.grid_cols(),
+                to.image_height,
+                to.image_width,
+                to.grid_rows(),
+                to.grid_cols()
+            ));
+        }
     }
     if p % q != 0 && q % p != 0 {
         return Err(format!("its {p} px patches and the config's {q} px ones: neither side divides the other"));
