@@ -7,11 +7,12 @@ use std::time::Instant;
 
 use modar_core::data::episode::{
     EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame, RolloutMeta, TOPIC_ACTION, TOPIC_DEPTH, TOPIC_PROPRIO,
+    TakeoverMeta,
 };
 
 use crate::env::{Action, CameraFrame};
 use crate::error::{Result, SimError};
-use crate::rollout::{Outcome, RolloutObserver, StepView};
+use crate::rollout::{Outcome, Policy, RolloutObserver, StepView};
 use crate::scene::CONTROL_HZ;
 use crate::tracks::{TrackFrame, query_pixels, tracks_for};
 use crate::world::World;
@@ -105,8 +106,13 @@ impl Capture {
 
     /// Writes the episode to `dir/{task}_{seed:05}.mcap` (atomically): the tracks of every
     /// frame are computed now that the whole episode is known. `actionless` leaves out
-    /// proprio and actions; `rollout` marks a policy's rollout.
-    pub fn write(self, world: &World, dir: &Path, actionless: bool, rollout: Option<RolloutMeta>) -> Result<PathBuf> {
+    /// proprio and actions; `source` says who drove it.
+    pub fn write(self, world: &World, dir: &Path, actionless: bool, source: Source) -> Result<PathBuf> {
+        let (rollout, takeover) = match source {
+            Source::Expert => (None, None),
+            Source::Rollout(r) => (Some(r), None),
+            Source::Takeover(t) => (None, Some(t)),
+        };
         let cam = world.env.camera.clone();
         let meta = EpisodeMeta {
             format_version: FORMAT_VERSION,
@@ -130,6 +136,7 @@ impl Capture {
             .map(|(k, v)| (k.to_string(), v.to_string()))
             .collect(),
             rollout,
+            takeover,
         };
         std::fs::create_dir_all(dir).map_err(|e| crate::error::SimError::Io { path: dir.to_path_buf(), source: e })?;
         let file = dir.join(format!("{}_{:05}.mcap", world.task.name, world.seed));
@@ -147,6 +154,17 @@ impl Capture {
     }
 }
 
+/// Who drove a captured episode.
+#[derive(Debug, Clone)]
+pub enum Source {
+    /// The scripted expert from the first frame (a demonstration).
+    Expert,
+    /// A policy's closed-loop rollout (`modar sim eval --record`).
+    Rollout(RolloutMeta),
+    /// The scripted expert, from the state a policy left it (`modar sim record --takeover`).
+    Takeover(TakeoverMeta),
+}
+
 /// Runs the expert on episode `seed` and, when it succeeds (or `keep_failures`), writes
 /// the episode to `dir/{task}_{seed}.mcap`.
 pub fn record_episode(
@@ -157,7 +175,59 @@ pub fn record_episode(
     keep_failures: bool,
 ) -> Result<Recorded> {
     world.reset(seed)?;
-    let mut plan = world.expert()?;
+    let plan = world.expert()?;
+    record_plan(world, plan, dir, opts, keep_failures, Source::Expert)
+}
+
+/// Lets `policy` drive episode `seed` for its first `handover` control steps, then the
+/// scripted expert replans from the state it left ([`crate::tasks::Task::replan`]) and
+/// finishes; only the expert's part is recorded, as a demonstration that starts where the
+/// policy was (its metadata names the policy and the handover step). When it succeeds (or
+/// `keep_failures`) it is written to `dir/{task}_{seed}.mcap`. Demonstrations of recovering
+/// from the states a policy actually reaches — a grasp closed on air, a cube pushed aside —
+/// which the expert's own episodes never visit (the DAgger idea, with the expert executing
+/// its labels so the recorded future frames follow from the recorded actions).
+pub fn record_takeover(
+    world: &mut World,
+    policy: &mut dyn Policy,
+    seed: u64,
+    handover: usize,
+    dir: &Path,
+    opts: &RecordOptions,
+    keep_failures: bool,
+) -> Result<Recorded> {
+    world.reset(seed)?;
+    policy.reset(world)?;
+    let mut step = 0;
+    while step < handover {
+        let image = if policy.needs_image() { Some(world.env.render()?) } else { None };
+        let chunk = crate::rollout::ask(world, policy, step, image.as_ref())?;
+        for a in chunk.iter().take(handover - step) {
+            world.env.step(a)?;
+            world.task.update(&world.env);
+            step += 1;
+        }
+    }
+    let meta = TakeoverMeta {
+        policy: policy.name(),
+        seed,
+        handover_step: handover,
+        policy_solved: world.task.success(&world.env),
+    };
+    let plan = world.task.replan(&world.env, world.env.target())?;
+    record_plan(world, plan, dir, opts, keep_failures, Source::Takeover(meta))
+}
+
+/// Executes `plan` from the world's current state (up to the task's step limit), capturing
+/// every frame, and writes the episode when it succeeds or `keep_failures`.
+fn record_plan(
+    world: &mut World,
+    mut plan: crate::tasks::Plan,
+    dir: &Path,
+    opts: &RecordOptions,
+    keep_failures: bool,
+    source: Source,
+) -> Result<Recorded> {
     let steps = plan.len().min(world.task.max_steps());
     let t0 = Instant::now();
     let mut capture = Capture::new(world, &opts.grids);
@@ -172,10 +242,10 @@ pub fn record_episode(
     let success = world.task.success(&world.env);
     let sim_secs = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let path = if success || keep_failures { Some(capture.write(world, dir, opts.actionless, None)?) } else { None };
+    let path = if success || keep_failures { Some(capture.write(world, dir, opts.actionless, source)?) } else { None };
     let n = steps.max(1) as f64;
     Ok(Recorded {
-        seed,
+        seed: world.seed,
         success,
         frames: steps,
         sim_ms_per_frame: sim_secs * 1e3 / n,
@@ -238,7 +308,7 @@ impl RolloutObserver for RolloutRecorder {
             closest_m: outcome.closest_m,
             replan_every: self.replan_every,
         };
-        self.written.push(capture.write(world, &self.dir, false, Some(meta))?);
+        self.written.push(capture.write(world, &self.dir, false, Source::Rollout(meta))?);
         Ok(())
     }
 }

@@ -130,15 +130,7 @@ pub fn rollout_observed(
     let mut closest = world.task.gap_m(&world.env).unwrap_or(f64::INFINITY);
     while step < max {
         let mut image = if policy.needs_image() || every_frame { Some(world.env.render()?) } else { None };
-        let input = PolicyInput { task: world.task.name, step, image: image.as_ref(), proprio: world.env.proprio() };
-        let chunk = policy.act(world, &input)?;
-        if chunk.is_empty() || chunk.len() > CHUNK {
-            return Err(SimError::Policy(format!(
-                "{} returned {} actions (1 to {CHUNK} expected)",
-                policy.name(),
-                chunk.len()
-            )));
-        }
+        let chunk = ask(world, policy, step, image.as_ref())?;
         if !observers.is_empty() {
             let plan = policy.plan().map(<[Action]>::to_vec).unwrap_or_else(|| chunk.clone());
             for o in observers.iter_mut() {
@@ -167,6 +159,26 @@ pub fn rollout_observed(
         o.on_end(world, &name, &outcome)?;
     }
     Ok(outcome)
+}
+
+/// Asks `policy` for its next chunk at control step `step` (seeing `image` when rendered),
+/// refusing an empty or over-long one.
+pub(crate) fn ask(
+    world: &mut World,
+    policy: &mut dyn Policy,
+    step: usize,
+    image: Option<&CameraFrame>,
+) -> Result<Vec<Action>> {
+    let input = PolicyInput { task: world.task.name, step, image, proprio: world.env.proprio() };
+    let chunk = policy.act(world, &input)?;
+    if chunk.is_empty() || chunk.len() > CHUNK {
+        return Err(SimError::Policy(format!(
+            "{} returned {} actions (1 to {CHUNK} expected)",
+            policy.name(),
+            chunk.len()
+        )));
+    }
+    Ok(chunk)
 }
 
 /// The 95 % Wilson score interval (z = 1.96) of a success rate of `successes` out of

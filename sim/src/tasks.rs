@@ -230,19 +230,9 @@ impl Task {
                 let arm = if self.name == "lift" { Arm::Right } else { Arm::Left };
                 let (c, yaw) = layout.cube.unwrap_or(([0.3, 0.0, CUBE_HALF], 0.0));
                 let r = down(grasp_yaw(yaw));
-                let above = |p: V3, z: f64| [p[0], p[1], z];
-                let mut s = vec![
-                    Segment::to(above(c, 0.14), r, GRIPPER_OPEN, 12),
-                    Segment::to(above(c, c[2] + 0.005), r, GRIPPER_OPEN, 10),
-                    Segment::hold(GRIPPER_CLOSED, 6),
-                    Segment::to(above(c, 0.20), r, GRIPPER_CLOSED, 12),
-                ];
+                let mut s = grasp_and_lift(c, r).to_vec();
                 if let Some(bin) = layout.bin {
-                    let rb = down(0.0);
-                    s.push(Segment::to(above(bin, 0.20), rb, GRIPPER_CLOSED, 16));
-                    s.push(Segment::to(above(bin, 0.13), rb, GRIPPER_CLOSED, 8));
-                    s.push(Segment::hold(GRIPPER_OPEN, 6));
-                    s.push(Segment::to(above(bin, 0.22), rb, GRIPPER_OPEN, 10));
+                    s.extend(carry_to_bin(bin));
                 } else {
                     s.push(Segment::hold(GRIPPER_CLOSED, 8));
                 }
@@ -266,6 +256,94 @@ impl Task {
         }
         Ok(plan)
     }
+}
+
+impl Task {
+    /// The scripted expert's plan from wherever the episode is now (`q0`: the current joint
+    /// targets): the privileged state of the objects decides the phase, so the plan can take
+    /// over from another policy part-way (`modar sim record --takeover`). A cube in the gripper
+    /// is carried on (lifted, or put into the bin); a cube anywhere else is approached again
+    /// from above at its current pose and yaw, the gripper opening while the tool first rises
+    /// clear of it (a falling one where it will land); a cube already in the bin is let go,
+    /// one already lifted is held on. press_buttons plans as from the start
+    /// (the buttons do not move).
+    pub fn replan(&self, env: &SimEnv, q0: Action) -> Result<Plan> {
+        let layout = self.layout.clone().ok_or_else(|| SimError::Policy("the task has no layout yet".into()))?;
+        if !matches!(self.name, "lift" | "place_in_bin") {
+            return self.expert(q0);
+        }
+        let arm = if self.name == "lift" { Arm::Right } else { Arm::Left };
+        let id = env.body_id("cube")?;
+        let (c, rot) = env.body_pose(id);
+        let side = if arm == Arm::Left { "left" } else { "right" };
+        let tcp = env.data.site_xpos()[env.site_id(&format!("{side}_tcp"))?];
+        let gap = ((tcp[0] - c[0]).powi(2) + (tcp[1] - c[1]).powi(2) + (tcp[2] - c[2]).powi(2)).sqrt();
+        // The command, not the fingers: closed on a 4 cm cube they stay about half open.
+        let closed = q0[arm.gripper()] < 0.5 * GRIPPER_OPEN;
+        let held = closed && c[2] > CUBE_HALF + 0.01 && gap < HELD_GAP;
+        let above = |p: V3, z: f64| [p[0], p[1], z];
+        let mut plan = Plan::new(q0);
+        let s = &mut plan.arms[arm as usize];
+        if layout.bin.is_some() && self.success(env) {
+            // Already in the bin: let go and rise clear.
+            s.push(Segment::hold(GRIPPER_OPEN, 6));
+            s.push(Segment::to(above(tcp, 0.22), tool_down(0.0), GRIPPER_OPEN, 10));
+        } else if held {
+            match layout.bin {
+                Some(bin) => s.extend(carry_to_bin(bin)),
+                None => {
+                    s.push(Segment::to(above(c, 0.20), tool_down(grasp_yaw(cube_yaw(&rot))), GRIPPER_CLOSED, 12));
+                    s.push(Segment::hold(GRIPPER_CLOSED, 8));
+                }
+            }
+        } else {
+            let r = tool_down(grasp_yaw(cube_yaw(&rot)));
+            // A cube in the air that nothing holds is falling: it lands where it is.
+            let c = if c[2] > 2.0 * CUBE_HALF { [c[0], c[1], CUBE_HALF] } else { c };
+            // Rise clear of the cube first (opening), so a missed grasp is not dragged along.
+            let clear = tcp[2].max(c[2] + 0.08);
+            s.push(Segment::to(above(tcp, clear), r, GRIPPER_OPEN, 6));
+            s.extend(grasp_and_lift(c, r));
+            match layout.bin {
+                Some(bin) => s.extend(carry_to_bin(bin)),
+                None => s.push(Segment::hold(GRIPPER_CLOSED, 8)),
+            }
+        }
+        Ok(plan)
+    }
+}
+
+/// Largest tool-centre-to-cube distance at which a closed gripper above the table counts as
+/// holding the cube (the cube's half diagonal plus slack).
+const HELD_GAP: f64 = 0.035;
+
+/// Approach the cube at `c` from above with the tool at `r`, close on it and lift it.
+fn grasp_and_lift(c: V3, r: M3) -> [Segment; 4] {
+    [
+        Segment::to([c[0], c[1], 0.14], r, GRIPPER_OPEN, 12),
+        Segment::to([c[0], c[1], c[2] + 0.005], r, GRIPPER_OPEN, 10),
+        Segment::hold(GRIPPER_CLOSED, 6),
+        Segment::to([c[0], c[1], 0.20], r, GRIPPER_CLOSED, 12),
+    ]
+}
+
+/// Carry a held cube above `bin`, lower it, let go and rise.
+fn carry_to_bin(bin: V3) -> [Segment; 4] {
+    let rb = tool_down(0.0);
+    [
+        Segment::to([bin[0], bin[1], 0.20], rb, GRIPPER_CLOSED, 16),
+        Segment::to([bin[0], bin[1], 0.13], rb, GRIPPER_CLOSED, 8),
+        Segment::hold(GRIPPER_OPEN, 6),
+        Segment::to([bin[0], bin[1], 0.22], rb, GRIPPER_OPEN, 10),
+    ]
+}
+
+/// The yaw of a cube's faces about world z from its rotation (row-major): of its x and y
+/// axes, the one closer to horizontal (a cube knocked onto its side still has one).
+fn cube_yaw(m: &M3) -> f64 {
+    let (x, y) = ([m[0], m[3], m[6]], [m[1], m[4], m[7]]);
+    let a = if x[2].abs() <= y[2].abs() { x } else { y };
+    a[1].atan2(a[0])
 }
 
 /// The cube yaw the fingers close across, folded into (-pi/4, pi/4] so the wrist turns the

@@ -348,3 +348,139 @@ fn a_policy_evaluates_through_the_camera_it_was_trained_on() {
     assert!(e.contains("none of the simulator's") && e.contains("workspace"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Closes the left gripper 7 cm beside the place_in_bin cube and lifts: a missed grasp,
+/// the mistake learned policies make on that task.
+#[derive(Default)]
+struct MissedGrasp {
+    plan: Option<modar_sim::tasks::Plan>,
+}
+impl Policy for MissedGrasp {
+    fn name(&self) -> String {
+        "missed grasp".into()
+    }
+    fn reset(&mut self, world: &World) -> Result<()> {
+        use modar_sim::tasks::{GRIPPER_CLOSED, GRIPPER_OPEN, Plan, Segment, tool_down};
+        let (c, _) = world.env.body_pose(world.env.body_id("cube")?);
+        let beside = |z: f64| [c[0], c[1] + 0.07, z];
+        let r = tool_down(0.0);
+        let mut plan = Plan::new(world.env.target());
+        plan.arms[modar_sim::ik::Arm::Left as usize] = vec![
+            Segment::to(beside(0.14), r, GRIPPER_OPEN, 10),
+            Segment::to(beside(c[2] + 0.005), r, GRIPPER_OPEN, 8),
+            Segment::hold(GRIPPER_CLOSED, 6),
+            Segment::to(beside(0.20), r, GRIPPER_CLOSED, 8),
+        ];
+        self.plan = Some(plan);
+        Ok(())
+    }
+    fn act(&mut self, world: &mut World, _: &PolicyInput) -> Result<Vec<Action>> {
+        let plan = self.plan.as_mut().unwrap();
+        Ok((0..16).map(|_| plan.next(&mut world.ik)).collect())
+    }
+    fn needs_image(&self) -> bool {
+        false
+    }
+}
+
+/// Executes `plan` to its end; whether the task is solved then.
+fn run_plan(world: &mut World, mut plan: modar_sim::tasks::Plan) -> bool {
+    for _ in 0..plan.len() {
+        let a = plan.next(&mut world.ik);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+    }
+    world.task.success(&world.env)
+}
+
+/// The expert replans from the state it finds, not from the episode's first layout: it
+/// retries after a missed grasp, follows a cube that moved, carries on with a cube already
+/// in the gripper; and `record_takeover` writes only its part, starting where the policy
+/// left the robot, with the policy and handover step in the metadata.
+#[test]
+fn the_expert_takes_over_from_a_missed_grasp_a_moved_cube_and_a_held_one() {
+    use modar_sim::record::record_takeover;
+    let dir = std::env::temp_dir().join(format!("modar-sim-takeover-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let mut world = World::new("place_in_bin", &default_urdf(), true).unwrap();
+    let seed = 900;
+    assert!(!rollout(&mut world, &mut MissedGrasp::default(), seed).unwrap().success, "the missed grasp alone fails");
+
+    // A missed grasp, then the expert: it rises, opens, grasps again and puts the cube away.
+    let opts = RecordOptions { grids: vec![[4, 4]], actionless: false };
+    let r = record_takeover(&mut world, &mut MissedGrasp::default(), seed, 32, &dir, &opts, false).unwrap();
+    assert!(r.success, "the expert recovers from the missed grasp");
+    let ep = read_episode(r.path.as_ref().unwrap()).unwrap();
+    let meta = ep.meta.takeover.as_ref().unwrap();
+    assert_eq!(
+        (meta.policy.as_str(), meta.seed, meta.handover_step, meta.policy_solved),
+        ("missed grasp", seed, 32, false)
+    );
+    assert!(ep.meta.rollout.is_none(), "a demonstration, not a rollout");
+    assert_eq!(ep.frames.len(), r.frames);
+    // Its first frame is the state after the policy's 32 steps.
+    world.reset(seed).unwrap();
+    let mut missed = MissedGrasp::default();
+    missed.reset(&world).unwrap();
+    let input = PolicyInput { task: "place_in_bin", step: 0, image: None, proprio: world.env.proprio() };
+    for chunk in 0..2 {
+        for a in missed.act(&mut world, &PolicyInput { step: 16 * chunk, ..input }).unwrap() {
+            world.env.step(&a).unwrap();
+        }
+    }
+    let q: Vec<f32> = world.env.proprio().iter().map(|&v| v as f32).collect();
+    assert_eq!(ep.frames[0].proprio.as_deref(), Some(q.as_slice()));
+    // The gripper was closed on air at the handover; the expert's first commands open it.
+    let gripper = modar_sim::ik::Arm::Left.gripper();
+    assert!(q[gripper] < 0.01, "closed at the handover: {}", q[gripper]);
+    let opened = ep.frames[..6].iter().map(|f| f.action.as_ref().unwrap()[gripper]).fold(0.0, f32::max);
+    assert!(opened > 0.03, "the expert opens before grasping again: {opened}");
+
+    // A cube pushed 6 cm: the open-loop plan of the first layout misses it, the replan does not.
+    let push = |world: &mut World| {
+        world.reset(seed).unwrap();
+        let adr = world.env.joint_qpos("cube").unwrap();
+        world.env.data.qpos_mut()[adr + 1] -= 0.06;
+        world.env.data.forward();
+    };
+    push(&mut world);
+    let open_loop = world.expert().unwrap();
+    assert!(!run_plan(&mut world, open_loop), "the first layout's plan grasps where the cube was");
+    push(&mut world);
+    let replanned = world.task.replan(&world.env, world.env.target()).unwrap();
+    assert!(run_plan(&mut world, replanned), "the replan follows the cube");
+
+    // A cube already lifted: the replan only carries it to the bin (no second grasp).
+    world.reset(seed).unwrap();
+    let mut expert = world.expert().unwrap();
+    let full = expert.len();
+    for _ in 0..40 {
+        let a = expert.next(&mut world.ik);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+    }
+    let carry = world.task.replan(&world.env, world.env.target()).unwrap();
+    assert_eq!(carry.len(), full - 40, "carry, lower, open, rise: the rest of the expert's plan");
+    assert!(run_plan(&mut world, carry));
+
+    // lift, with the cube already up: the replan holds on to it rather than letting go.
+    let mut world = World::new("lift", &default_urdf(), false).unwrap();
+    world.reset(seed).unwrap();
+    let mut expert = world.expert().unwrap();
+    for _ in 0..40 {
+        let a = expert.next(&mut world.ik);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+    }
+    assert!(world.task.success(&world.env), "lifted after 40 expert steps");
+    let mut hold = world.task.replan(&world.env, world.env.target()).unwrap();
+    let right = modar_sim::ik::Arm::Right.gripper();
+    for _ in 0..hold.len() {
+        let a = hold.next(&mut world.ik);
+        assert!(a[right] < 0.005, "the gripper stays closed: {}", a[right]);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+    }
+    assert!(world.task.success(&world.env), "still lifted");
+    std::fs::remove_dir_all(&dir).ok();
+}

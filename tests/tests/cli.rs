@@ -120,6 +120,7 @@ fn data_inspect_summarises_episodes_and_names_bad_files() {
             track_offsets: vec![8, 16],
             units: Default::default(),
             rollout: None,
+            takeover: None,
         };
         let mut w = EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &meta).unwrap();
         for _ in 0..(5 + i) {

@@ -65,6 +65,65 @@ fn record_then_inspect_then_evaluate() {
     let (ok, _, err) =
         run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", d, "--urdf", "/nonexistent/r.urdf"]);
     assert!(!ok && err.contains("/nonexistent/r.urdf"), "{err}");
+
+    // The expert taking over from the embedded default part-way; bad handovers are named.
+    let ckpt = std::path::Path::new(env!("MODAR_ROOT")).join("assets/default/tiny-sim.safetensors");
+    let ckpt = ckpt.to_str().unwrap();
+    let tk = dir.join("takeover");
+    let tk = tk.to_str().unwrap();
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--out",
+        tk,
+        "--seed",
+        "40",
+        "--grids",
+        "4x4",
+        "--takeover",
+        ckpt,
+        "--handover",
+        "16",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("lift: wrote 1 episodes"), "{out}");
+    let (ok, out, err) = run_modar(&["data", "inspect", tk]);
+    assert!(ok, "{err}");
+    assert!(out.contains("the scripted expert taking over from") && out.contains("at step 16 of seed 40"), "{out}");
+    for (bad, why) in [("0", "at least 1"), ("16,x", "`x` is not a number")] {
+        let (ok, _, err) = run_modar(&[
+            "sim",
+            "record",
+            "--task",
+            "lift",
+            "--episodes",
+            "1",
+            "--out",
+            tk,
+            "--takeover",
+            ckpt,
+            "--handover",
+            bad,
+        ]);
+        assert!(!ok && err.contains("--handover") && err.contains(why), "{bad}: {err}");
+    }
+    let (ok, _, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--out",
+        tk,
+        "--takeover",
+        "/nonexistent/c.safetensors",
+    ]);
+    assert!(!ok && err.contains("/nonexistent/c.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

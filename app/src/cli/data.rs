@@ -154,6 +154,15 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
                 modar_core::data::episode::TOPIC_PLAN,
             );
         }
+        if let Some(t) = &m.takeover {
+            println!(
+                "  the scripted expert taking over from {} at step {} of seed {}{}",
+                t.policy,
+                t.handover_step,
+                t.seed,
+                if t.policy_solved { " (the policy had already solved it)" } else { "" }
+            );
+        }
         let t = tasks.entry(m.task.clone()).or_default();
         t.0 += 1;
         t.1 += ep.frames.len();

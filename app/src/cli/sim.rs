@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Subcommand;
 use modar_sim::World;
-use modar_sim::record::{RecordOptions, RolloutRecorder, record_episode};
+use modar_sim::record::{RecordOptions, RolloutRecorder, record_episode, record_takeover};
 use modar_sim::robot::default_urdf;
 use modar_sim::rollout::{ExpertPolicy, Policy, RolloutObserver, rollout_observed};
 use modar_sim::scene::HeadCamera;
@@ -63,6 +63,20 @@ pub enum SimCommand {
         /// `modar data dino --pca` fit on a folder, so new episodes match it).
         #[arg(long, requires = "dino_weights")]
         dino_pca: Option<PathBuf>,
+        /// Record the scripted expert taking over from this checkpoint part-way: the policy
+        /// drives each episode's first --handover steps, then the expert replans from the
+        /// state it left and only the expert's part is written (demonstrations of recovering
+        /// from the policy's own mistakes; the metadata names the policy and handover step).
+        #[arg(long)]
+        takeover: Option<PathBuf>,
+        /// Control steps the --takeover policy drives before the expert, cycled over the
+        /// attempts.
+        #[arg(long, default_value = "16,32,48,64")]
+        handover: String,
+        /// Context noise of the --takeover policy at inference (default: the checkpoint's
+        /// sampling.context_tau).
+        #[arg(long, requires = "takeover", value_parser = super::context_tau)]
+        context_tau: Option<f64>,
     },
     /// A contact sheet (PNG) of the scripted expert's episode: frames from start to end.
     Snapshot {
@@ -136,6 +150,71 @@ pub enum SimCommand {
     },
 }
 
+/// The DINOv2 encoder (and PCA basis) for checkpoints that observe DINO: features of every
+/// live frame.
+fn live_dino(
+    weights: Option<&std::path::Path>,
+    pca: Option<&std::path::Path>,
+) -> Result<Option<modar_sim::model_policy::LiveDino>> {
+    let Some(w) = weights else { return Ok(None) };
+    let setup = DinoSetup::for_live(w, pca, "DINO features of live frames")?;
+    Ok(Some(modar_sim::model_policy::LiveDino {
+        encoder: std::sync::Arc::new(setup.encoder),
+        pca: setup.pca.map(std::sync::Arc::new),
+        grid: setup.grid,
+    }))
+}
+
+/// `--handover 16,32,48`: control steps, each at least 1.
+fn parse_handovers(s: &str) -> Result<Vec<usize>> {
+    let steps = s
+        .split(',')
+        .map(|x| {
+            let n: usize = x.trim().parse().with_context(|| format!("--handover: `{x}` is not a number of steps"))?;
+            anyhow::ensure!(n > 0, "--handover: steps must be at least 1 (0 is the expert's own demonstration)");
+            Ok(n)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(!steps.is_empty(), "--handover: no steps given");
+    Ok(steps)
+}
+
+/// Loads checkpoint `path` as the policy for task `name`: through the camera its episodes
+/// were recorded with (`asked` must be that one), with live DINO features when it observes
+/// them, and context noise at `context_tau` when given.
+fn model_policy(
+    path: &std::path::Path,
+    name: &str,
+    asked: Option<HeadCamera>,
+    live_dino: Option<&modar_sim::model_policy::LiveDino>,
+    context_tau: Option<f64>,
+) -> Result<modar_sim::model_policy::ModelPolicy> {
+    let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
+    if let Some(a) = asked
+        && a != p.camera()
+    {
+        anyhow::bail!(
+            "{} was trained on `{}` camera episodes; --camera {} would show it another scene",
+            path.display(),
+            p.camera().name,
+            a.name
+        );
+    }
+    if p.observes_dino() {
+        let d = live_dino.cloned().with_context(|| {
+            format!(
+                "{} observes DINO features: pass the encoder its episodes were annotated with (--dino-weights W [--dino-pca F])",
+                path.display()
+            )
+        })?;
+        p = p.with_dino(d);
+    }
+    if let Some(tau) = context_tau {
+        p = p.with_context_tau(tau)?;
+    }
+    Ok(p)
+}
+
 /// Track grids of recorded episodes: the paper preset's and the tiny preset's.
 const DEFAULT_GRIDS: &str = "12x16,4x4";
 
@@ -172,9 +251,28 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::Record { task, episodes, out, seed, actionless, camera, grids, urdf, dino_weights, dino_pca } => {
+        SimCommand::Record {
+            task,
+            episodes,
+            out,
+            seed,
+            actionless,
+            camera,
+            grids,
+            urdf,
+            dino_weights,
+            dino_pca,
+            takeover,
+            handover,
+            context_tau,
+        } => {
             let camera = HeadCamera::by_name(&camera)?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            let handovers = parse_handovers(&handover)?;
+            let live = match &takeover {
+                Some(_) => live_dino(dino_weights.as_deref(), dino_pca.as_deref())?,
+                None => None,
+            };
             let opts = RecordOptions { grids: parse_grids(&grids).context("--grids")?, actionless };
             let urdf = urdf.unwrap_or_else(default_urdf);
             let dino = dino_weights
@@ -184,6 +282,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let mut dino_secs = 0.0;
             for name in tasks_of(&task)? {
                 let mut world = World::with_camera(name, &urdf, true, &camera)?;
+                let mut policy = takeover
+                    .as_deref()
+                    .map(|p| model_policy(p, name, Some(camera), live.as_ref(), context_tau))
+                    .transpose()?;
                 let pb = bar(episodes as u64);
                 pb.set_message(name);
                 let (mut written, mut tried, mut s) = (0, 0, seed);
@@ -194,7 +296,13 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         tried < 3 * episodes + 10,
                         "{name}: the expert failed too often ({tried} attempts for {written} episodes)"
                     );
-                    let r = record_episode(&mut world, s, &out, &opts, false)?;
+                    let r = match policy.as_mut() {
+                        None => record_episode(&mut world, s, &out, &opts, false)?,
+                        Some(p) => {
+                            let h = handovers[tried % handovers.len()];
+                            record_takeover(&mut world, p, s, h, &out, &opts, false)?
+                        }
+                    };
                     tried += 1;
                     s += 1;
                     if r.success {
@@ -288,15 +396,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     .send(rec, rerun::blueprint::BlueprintActivation::default())
                     .context("sending the rollout blueprint")?;
             }
-            let live_dino = dino_weights
-                .as_deref()
-                .map(|w| DinoSetup::for_live(w, dino_pca.as_deref(), "DINO features of live frames"))
-                .transpose()?
-                .map(|setup| modar_sim::model_policy::LiveDino {
-                    encoder: std::sync::Arc::new(setup.encoder),
-                    pca: setup.pca.map(std::sync::Arc::new),
-                    grid: setup.grid,
-                });
+            let live_dino = live_dino(dino_weights.as_deref(), dino_pca.as_deref())?;
             let grids = parse_grids(DEFAULT_GRIDS)?;
             let mut rows = Vec::new();
             let mut written = 0usize;
@@ -308,30 +408,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
-                            let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
-                            if let Some(a) = asked
-                                && a != p.camera()
-                            {
-                                anyhow::bail!(
-                                    "{} was trained on `{}` camera episodes; --camera {} would show it another scene",
-                                    path.display(),
-                                    p.camera().name,
-                                    a.name
-                                );
-                            }
+                            let p = model_policy(path, name, asked, live_dino.as_ref(), context_tau)?;
                             view = p.camera();
-                            if p.observes_dino() {
-                                let d = live_dino.clone().with_context(|| {
-                                    format!(
-                                        "{} observes DINO features: pass the encoder its episodes were annotated with (--dino-weights W [--dino-pca F])",
-                                        path.display()
-                                    )
-                                })?;
-                                p = p.with_dino(d);
-                            }
-                            if let Some(tau) = context_tau {
-                                p = p.with_context_tau(tau)?;
-                            }
                             used_tau = Some(p.context_tau());
                             Box::new(p.replanning_every(replan_every))
                         }

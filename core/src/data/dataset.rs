@@ -349,6 +349,7 @@ mod tests {
             track_offsets: vec![],
             units: Default::default(),
             rollout: None,
+            takeover: None,
         };
         Arc::new(Episode { meta, frames: vec![Frame { rgb: Some(vec![0; bytes]), ..Default::default() }] })
     }

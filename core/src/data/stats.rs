@@ -115,6 +115,7 @@ mod tests {
             track_offsets: vec![],
             units: Default::default(),
             rollout: None,
+            takeover: None,
         };
         let path = dir.join("e.mcap");
         let mut w = EpisodeWriter::create(&path, &meta).unwrap();

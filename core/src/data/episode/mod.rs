@@ -95,6 +95,24 @@ pub struct EpisodeMeta {
     /// --record`) rather than a demonstration; such episodes may carry `/policy/chunk`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rollout: Option<RolloutMeta>,
+    /// Set when the episode is the scripted expert taking over from a policy part-way
+    /// (`modar sim record --takeover`): its first frame is the state the policy left.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub takeover: Option<TakeoverMeta>,
+}
+
+/// Where an expert demonstration that took over from a policy began.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TakeoverMeta {
+    /// The policy that drove first, e.g. the checkpoint's path and formulation.
+    pub policy: String,
+    /// The simulator seed of the episode's initial conditions.
+    pub seed: u64,
+    /// Control steps the policy drove before the expert replanned from that state.
+    pub handover_step: usize,
+    /// Whether the policy had already solved the task at the handover.
+    pub policy_solved: bool,
 }
 
 /// Who drove a rollout episode and how it ended.
@@ -163,6 +181,7 @@ impl EpisodeMeta {
                 .map(|(k, v)| (k.to_string(), v.to_string()))
                 .collect(),
             rollout: None,
+            takeover: None,
         }
     }
 

@@ -39,6 +39,7 @@ fn meta(labeled: bool) -> EpisodeMeta {
         track_offsets: vec![8, 16],
         units: BTreeMap::from([(TOPIC_DEPTH.to_string(), "m".to_string())]),
         rollout: None,
+        takeover: None,
     }
 }
 
@@ -118,7 +119,7 @@ fn a_rollout_keeps_its_policy_chunks_on_the_frames_that_replanned() {
 
     // A demonstration's metadata has no rollout field at all (files stay as before)...
     let json = serde_json::to_string(&meta(true)).unwrap();
-    assert!(!json.contains("rollout"), "{json}");
+    assert!(!json.contains("rollout") && !json.contains("takeover"), "{json}");
     // ...and may not carry chunks.
     let mut w = EpisodeWriter::create(&tmp("demo-with-plan"), &meta(true)).unwrap();
     let mut f = frame(&meta(true), 0);
@@ -265,4 +266,29 @@ proptest::proptest! {
         bytes.truncate(cut % (n + 1));
         let _ = parse_episode_bytes(&path, &bytes);
     }
+}
+
+#[test]
+fn a_takeover_demonstration_keeps_who_drove_before_the_expert() {
+    let mut m = meta(true);
+    m.takeover = Some(TakeoverMeta {
+        policy: "ckpt.safetensors (modar)".into(),
+        seed: 200_017,
+        handover_step: 48,
+        policy_solved: false,
+    });
+    let path = tmp("takeover");
+    let mut w = EpisodeWriter::create(&path, &m).unwrap();
+    for i in 0..3 {
+        w.write_frame(&frame(&m, i)).unwrap();
+    }
+    w.finish().unwrap();
+    let read = read_episode(&path).unwrap();
+    assert_eq!(read.meta.takeover, m.takeover);
+    assert_eq!(read.meta.rollout, None);
+    // A demonstration, not a rollout: it may not carry policy chunks.
+    let mut w = EpisodeWriter::create(&tmp("takeover-with-plan"), &m).unwrap();
+    let mut f = frame(&m, 0);
+    f.plan = Some(vec![0.0; 16 * 14]);
+    assert!(w.write_frame(&f).is_err());
 }
