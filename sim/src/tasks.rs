@@ -241,16 +241,10 @@ impl Task {
             _ => {
                 let [l, rgt] = layout.buttons.unwrap_or([[0.3, 0.2, 0.0], [0.3, -0.2, 0.0]]);
                 for (arm, b) in [(Arm::Left, l), (Arm::Right, rgt)] {
-                    let top = 0.03 + 0.008; // cap centre + half height
-                    let r = down(0.0);
-                    plan.arms[arm as usize] = vec![
-                        Segment::hold(GRIPPER_CLOSED, 4),
-                        Segment::to([b[0], b[1], 0.14], r, GRIPPER_CLOSED, 14),
-                        Segment::to([b[0], b[1], top + 0.03], r, GRIPPER_CLOSED, 8),
-                        Segment::to([b[0], b[1], top - 0.004], r, GRIPPER_CLOSED, 8),
-                        Segment::hold(GRIPPER_CLOSED, 6),
-                        Segment::to([b[0], b[1], 0.16], r, GRIPPER_CLOSED, 10),
-                    ];
+                    let mut s = vec![Segment::hold(GRIPPER_CLOSED, 4)];
+                    s.extend(approach_button(b));
+                    s.extend(press_button(b));
+                    plan.arms[arm as usize] = s;
                 }
             }
         }
@@ -265,12 +259,12 @@ impl Task {
     /// is carried on (lifted, or put into the bin); a cube anywhere else is approached again
     /// from above at its current pose and yaw, the gripper opening while the tool first rises
     /// clear of it (a falling one where it will land); a cube already in the bin is let go,
-    /// one already lifted is held on. press_buttons plans as from the start
-    /// (the buttons do not move).
+    /// one already lifted is held on. On press_buttons an arm already over its button goes
+    /// on down from where it is.
     pub fn replan(&self, env: &SimEnv, q0: Action) -> Result<Plan> {
         let layout = self.layout.clone().ok_or_else(|| SimError::Policy("the task has no layout yet".into()))?;
-        if !matches!(self.name, "lift" | "place_in_bin") {
-            return self.expert(q0);
+        if let Some(buttons) = layout.buttons {
+            return press_from(env, q0, buttons);
         }
         let arm = if self.name == "lift" { Arm::Right } else { Arm::Left };
         let id = env.body_id("cube")?;
@@ -311,6 +305,67 @@ impl Task {
         }
         Ok(plan)
     }
+}
+
+/// Height of a button's cap top above its base (cap centre + half height).
+const BUTTON_TOP: f64 = 0.03 + 0.008;
+/// The height above a button's cap the approach ends at, before pressing.
+const BUTTON_ABOVE: f64 = BUTTON_TOP + 0.03;
+/// Approach height over a button.
+const BUTTON_APPROACH: f64 = 0.14;
+
+/// Over the button at `b`, then down to just above its cap.
+fn approach_button(b: V3) -> [Segment; 2] {
+    let r = tool_down(0.0);
+    [
+        Segment::to([b[0], b[1], BUTTON_APPROACH], r, GRIPPER_CLOSED, 14),
+        Segment::to([b[0], b[1], BUTTON_ABOVE], r, GRIPPER_CLOSED, 8),
+    ]
+}
+
+/// Press the button at `b` through most of its travel, hold, rise.
+fn press_button(b: V3) -> [Segment; 3] {
+    let r = tool_down(0.0);
+    [
+        Segment::to([b[0], b[1], BUTTON_TOP - 0.004], r, GRIPPER_CLOSED, 8),
+        Segment::hold(GRIPPER_CLOSED, 6),
+        Segment::to([b[0], b[1], 0.16], r, GRIPPER_CLOSED, 10),
+    ]
+}
+
+/// press_buttons from the current state: an arm whose tool is over its button (within 2 cm
+/// across, at most at the approach height) goes on down from where it is rather than
+/// rising to the approach again; a gripper not yet closed closes first; the arm with less
+/// to do first waits, so both reach the bottom together as in the expert's plan (success
+/// needs both pressed at once).
+fn press_from(env: &SimEnv, q0: Action, buttons: [V3; 2]) -> Result<Plan> {
+    let steps = |s: &[Segment]| s.iter().map(|x| x.steps).sum::<usize>();
+    let mut before: [Vec<Segment>; 2] = [Vec::new(), Vec::new()];
+    for (arm, b, side) in [(Arm::Left, buttons[0], "left"), (Arm::Right, buttons[1], "right")] {
+        let tcp = env.data.site_xpos()[env.site_id(&format!("{side}_tcp"))?];
+        let over = (tcp[0] - b[0]).hypot(tcp[1] - b[1]) < 0.02 && tcp[2] <= BUTTON_APPROACH + 0.005;
+        let s = &mut before[arm as usize];
+        if q0[arm.gripper()] > 0.5 * GRIPPER_OPEN {
+            s.push(Segment::hold(GRIPPER_CLOSED, 4));
+        }
+        if !over {
+            s.extend(approach_button(b));
+        } else if tcp[2] > BUTTON_ABOVE + 0.005 {
+            s.push(approach_button(b)[1].clone());
+        }
+    }
+    let longest = before.iter().map(|s| steps(s)).max().unwrap_or(0);
+    let mut plan = Plan::new(q0);
+    for (a, pre) in before.into_iter().enumerate() {
+        let wait = longest - steps(&pre);
+        let s = &mut plan.arms[a];
+        if wait > 0 {
+            s.push(Segment::hold(GRIPPER_CLOSED, wait));
+        }
+        s.extend(pre);
+        s.extend(press_button(buttons[a]));
+    }
+    Ok(plan)
 }
 
 /// Largest tool-centre-to-cube distance at which a closed gripper above the table counts as

@@ -395,10 +395,10 @@ fn run_plan(world: &mut World, mut plan: modar_sim::tasks::Plan) -> bool {
 
 /// The expert replans from the state it finds, not from the episode's first layout: it
 /// retries after a missed grasp, follows a cube that moved, carries on with a cube already
-/// in the gripper; and `record_takeover` writes only its part, starting where the policy
+/// in the gripper, presses on from above the buttons; and `record_takeover` writes only its part, starting where the policy
 /// left the robot, with the policy and handover step in the metadata.
 #[test]
-fn the_expert_takes_over_from_a_missed_grasp_a_moved_cube_and_a_held_one() {
+fn the_expert_replans_after_a_missed_grasp_a_moved_cube_a_held_one_and_a_press_under_way() {
     use modar_sim::record::record_takeover;
     let dir = std::env::temp_dir().join(format!("modar-sim-takeover-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
@@ -482,5 +482,20 @@ fn the_expert_takes_over_from_a_missed_grasp_a_moved_cube_and_a_held_one() {
         world.task.update(&world.env);
     }
     assert!(world.task.success(&world.env), "still lifted");
+
+    // press_buttons: from the start the replan is the expert's plan; with both tools already
+    // above their caps it only presses (no second approach from above) and still succeeds.
+    let mut world = World::new("press_buttons", &default_urdf(), false).unwrap();
+    world.reset(seed).unwrap();
+    let mut expert = world.expert().unwrap();
+    assert_eq!(world.task.replan(&world.env, world.env.target()).unwrap().len(), expert.len());
+    for _ in 0..26 {
+        let a = expert.next(&mut world.ik);
+        world.env.step(&a).unwrap();
+        world.task.update(&world.env);
+    }
+    let press = world.task.replan(&world.env, world.env.target()).unwrap();
+    assert_eq!(press.len(), 24, "press, hold, rise");
+    assert!(!world.task.success(&world.env) && run_plan(&mut world, press), "both pressed at once");
     std::fs::remove_dir_all(&dir).ok();
 }
