@@ -124,6 +124,9 @@ fn record_then_inspect_then_evaluate() {
         "/nonexistent/c.safetensors",
     ]);
     assert!(!ok && err.contains("/nonexistent/c.safetensors"), "{err}");
+    let (ok, _, err) =
+        run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", tk, "--handover", "8"]);
+    assert!(!ok && err.contains("--takeover"), "--handover without a policy to hand over from: {err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -70,9 +70,9 @@ pub enum SimCommand {
         #[arg(long)]
         takeover: Option<PathBuf>,
         /// Control steps the --takeover policy drives before the expert, cycled over the
-        /// attempts.
-        #[arg(long, default_value = "16,32,48,64")]
-        handover: String,
+        /// attempts (default: 16,32,48,64).
+        #[arg(long, requires = "takeover")]
+        handover: Option<String>,
         /// Context noise of the --takeover policy at inference (default: the checkpoint's
         /// sampling.context_tau).
         #[arg(long, requires = "takeover", value_parser = super::context_tau)]
@@ -268,7 +268,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         } => {
             let camera = HeadCamera::by_name(&camera)?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-            let handovers = parse_handovers(&handover)?;
+            let handovers = parse_handovers(handover.as_deref().unwrap_or("16,32,48,64"))?;
             let live = match &takeover {
                 Some(_) => live_dino(dino_weights.as_deref(), dino_pca.as_deref())?,
                 None => None,
