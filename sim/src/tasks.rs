@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::env::{Action, SimEnv};
 use crate::error::{Result, SimError};
 use crate::ik::{Arm, Ik};
-use crate::math::{M3, V3, cross, from_cols};
+use crate::math::{M3, V3, cross, from_cols, norm, sub};
 
 /// Gripper targets (finger opening in metres).
 pub const GRIPPER_OPEN: f64 = 0.04;
@@ -192,15 +192,15 @@ impl Task {
     /// larger of the two tool-to-button-top distances. A graded measure for policies that
     /// do not succeed yet (rollouts report its minimum over the episode).
     pub fn gap_m(&self, env: &SimEnv) -> Option<f64> {
-        let tcp = |arm: &str| env.site_id(&format!("{arm}_tcp")).ok().map(|id| env.data.site_xpos()[id]);
-        let dist = |a: V3, b: V3| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        let tcp = |arm: Arm| tool_centre(env, arm).ok();
+        let dist = |a: V3, b: V3| norm(sub(a, b));
         match self.name {
-            "lift" => Some(dist(tcp("right")?, Self::cube_pos(env)?)),
-            "place_in_bin" => Some(dist(tcp("left")?, Self::cube_pos(env)?)),
+            "lift" => Some(dist(tcp(Arm::Right)?, Self::cube_pos(env)?)),
+            "place_in_bin" => Some(dist(tcp(Arm::Left)?, Self::cube_pos(env)?)),
             _ => {
                 let top = |side: &str| env.body_id(&format!("{side}_button")).ok().map(|id| env.body_pose(id).0);
-                let l = dist(tcp("left")?, top("left")?);
-                let r = dist(tcp("right")?, top("right")?);
+                let l = dist(tcp(Arm::Left)?, top("left")?);
+                let r = dist(tcp(Arm::Right)?, top("right")?);
                 Some(l.max(r))
             }
         }
@@ -269,9 +269,8 @@ impl Task {
         let arm = if self.name == "lift" { Arm::Right } else { Arm::Left };
         let id = env.body_id("cube")?;
         let (c, rot) = env.body_pose(id);
-        let side = if arm == Arm::Left { "left" } else { "right" };
-        let tcp = env.data.site_xpos()[env.site_id(&format!("{side}_tcp"))?];
-        let gap = ((tcp[0] - c[0]).powi(2) + (tcp[1] - c[1]).powi(2) + (tcp[2] - c[2]).powi(2)).sqrt();
+        let tcp = tool_centre(env, arm)?;
+        let gap = norm(sub(tcp, c));
         // The command, not the fingers: closed on a 4 cm cube they stay about half open.
         let closed = q0[arm.gripper()] < 0.5 * GRIPPER_OPEN;
         let held = closed && c[2] > CUBE_HALF + 0.01 && gap < HELD_GAP;
@@ -305,6 +304,11 @@ impl Task {
         }
         Ok(plan)
     }
+}
+
+/// Where `arm`'s tool centre (its `{arm}_tcp` site) is now.
+fn tool_centre(env: &SimEnv, arm: Arm) -> Result<V3> {
+    Ok(env.data.site_xpos()[env.site_id(&format!("{}_tcp", arm.name()))?])
 }
 
 /// Height of a button's cap top above its base (cap centre + half height).
@@ -341,8 +345,8 @@ fn press_button(b: V3) -> [Segment; 3] {
 fn press_from(env: &SimEnv, q0: Action, buttons: [V3; 2]) -> Result<Plan> {
     let steps = |s: &[Segment]| s.iter().map(|x| x.steps).sum::<usize>();
     let mut before: [Vec<Segment>; 2] = [Vec::new(), Vec::new()];
-    for (arm, b, side) in [(Arm::Left, buttons[0], "left"), (Arm::Right, buttons[1], "right")] {
-        let tcp = env.data.site_xpos()[env.site_id(&format!("{side}_tcp"))?];
+    for (arm, b) in Arm::BOTH.into_iter().zip(buttons) {
+        let tcp = tool_centre(env, arm)?;
         let over = (tcp[0] - b[0]).hypot(tcp[1] - b[1]) < 0.02 && tcp[2] <= BUTTON_APPROACH + 0.005;
         let s = &mut before[arm as usize];
         if q0[arm.gripper()] > 0.5 * GRIPPER_OPEN {

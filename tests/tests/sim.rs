@@ -71,61 +71,24 @@ fn record_then_inspect_then_evaluate() {
     let ckpt = ckpt.to_str().unwrap();
     let tk = dir.join("takeover");
     let tk = tk.to_str().unwrap();
-    let (ok, out, err) = run_modar(&[
-        "sim",
-        "record",
-        "--task",
-        "lift",
-        "--episodes",
-        "1",
-        "--out",
-        tk,
-        "--seed",
-        "40",
-        "--grids",
-        "4x4",
-        "--takeover",
-        ckpt,
-        "--handover",
-        "16",
-    ]);
+    let record_lift = |extra: &[&str]| {
+        let mut args = vec!["sim", "record", "--task", "lift", "--episodes", "1", "--out", tk];
+        args.extend(extra);
+        run_modar(&args)
+    };
+    let (ok, out, err) = record_lift(&["--seed", "40", "--grids", "4x4", "--takeover", ckpt, "--handover", "16"]);
     assert!(ok, "{err}");
     assert!(out.contains("lift: wrote 1 episodes"), "{out}");
     let (ok, out, err) = run_modar(&["data", "inspect", tk]);
     assert!(ok, "{err}");
     assert!(out.contains("the scripted expert taking over from") && out.contains("at step 16 of seed 40"), "{out}");
     for (bad, why) in [("0", "at least 1"), ("16,x", "`x` is not a number")] {
-        let (ok, _, err) = run_modar(&[
-            "sim",
-            "record",
-            "--task",
-            "lift",
-            "--episodes",
-            "1",
-            "--out",
-            tk,
-            "--takeover",
-            ckpt,
-            "--handover",
-            bad,
-        ]);
+        let (ok, _, err) = record_lift(&["--takeover", ckpt, "--handover", bad]);
         assert!(!ok && err.contains("--handover") && err.contains(why), "{bad}: {err}");
     }
-    let (ok, _, err) = run_modar(&[
-        "sim",
-        "record",
-        "--task",
-        "lift",
-        "--episodes",
-        "1",
-        "--out",
-        tk,
-        "--takeover",
-        "/nonexistent/c.safetensors",
-    ]);
+    let (ok, _, err) = record_lift(&["--takeover", "/nonexistent/c.safetensors"]);
     assert!(!ok && err.contains("/nonexistent/c.safetensors"), "{err}");
-    let (ok, _, err) =
-        run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", tk, "--handover", "8"]);
+    let (ok, _, err) = record_lift(&["--handover", "8"]);
     assert!(!ok && err.contains("--takeover"), "--handover without a policy to hand over from: {err}");
     std::fs::remove_dir_all(&dir).ok();
 }
