@@ -167,6 +167,14 @@ pub struct TrainConfig {
     /// Samples seen when the decay starts (with `decay_samples` > 0).
     #[serde(skip_serializing_if = "is_zero")]
     pub decay_start_samples: u64,
+    /// Standard deviation of Gaussian noise added to the proprio input of every training
+    /// sample, in normalized units (each joint's data standard deviation; 0 = none). An
+    /// augmentation, not part of the objective: targets stay clean, so a model cannot
+    /// reproduce a chunk from the arm's state alone and has to read the scene (behaviour
+    /// cloning's "copycat" shortcut). `modar train --proprio-noise`. Left out of a
+    /// written config while 0, like the decay fields.
+    #[serde(skip_serializing_if = "is_zero_f64")]
+    pub proprio_noise: f64,
     /// EMA decay of the weights used for sampling.
     pub ema_decay: f64,
     /// Ramp the EMA decay as min(decay, (1 + n) / (10 + n)) so a short run's EMA is not
@@ -197,6 +205,10 @@ fn is_zero(v: &u64) -> bool {
     *v == 0
 }
 
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
@@ -210,6 +222,7 @@ impl Default for TrainConfig {
             warmup_samples: 48_000,
             decay_samples: 0,
             decay_start_samples: 0,
+            proprio_noise: 0.0,
             ema_decay: 0.999,
             ema_warmup: true,
             seed: 0,
@@ -506,6 +519,7 @@ impl Config {
             ("train.weight_decay", t.weight_decay),
             ("train.grad_clip", t.grad_clip),
             ("train.checkpoint_every_secs", t.checkpoint_every_secs),
+            ("train.proprio_noise", t.proprio_noise),
         ];
         for (field, v) in non_negative {
             if !(v >= 0.0 && v.is_finite()) {
@@ -629,12 +643,14 @@ mod tests {
             let text = cfg.to_toml_string().unwrap();
             assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
             // No decay: the fields are left out, as in configs written before them.
-            assert!(!text.contains("decay_samples"), "{text}");
+            assert!(!text.contains("decay_samples") && !text.contains("proprio_noise"), "{text}");
         }
         let mut cfg = Config::tiny();
         (cfg.train.decay_start_samples, cfg.train.decay_samples) = (1600, 320);
+        cfg.train.proprio_noise = 0.25;
         let text = cfg.to_toml_string().unwrap();
         assert!(text.contains("decay_start_samples = 1600") && text.contains("decay_samples = 320"), "{text}");
+        assert!(text.contains("proprio_noise = 0.25"), "{text}");
         assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
     }
 

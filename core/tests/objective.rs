@@ -336,3 +336,63 @@ fn actionless_samples_and_padded_action_steps_contribute_nothing() {
     let want = (4.0 + 4.0 + 1.5625 + 400.0) / 4.0;
     assert!((none.per_stream[&s] - want).abs() < 1e-3, "{}: {} vs {want}", s, none.per_stream[&s]);
 }
+
+// ---- The proprio augmentation ----------------------------------------------------
+
+/// `train.proprio_noise` is an input augmentation: standard normals times sigma added to
+/// the normalized proprio of the training forward, drawn after every other draw (a run
+/// without it draws what it drew before the option existed), never in the targets and
+/// never in validation.
+#[test]
+fn proprio_noise_perturbs_the_proprio_input_only_and_not_validation() {
+    fast_alloc();
+    let dev = Device::Cpu;
+    let clean_cfg = Config::tiny();
+    let mut cfg = clean_cfg.clone();
+    cfg.train.proprio_noise = 0.5;
+    let clean = TrainingNoise::sample(&clean_cfg, DRAWS, &mut ChaCha8Rng::seed_from_u64(4), &dev).unwrap();
+    let noisy = TrainingNoise::sample(&cfg, DRAWS, &mut ChaCha8Rng::seed_from_u64(4), &dev).unwrap();
+    assert!(clean.proprio.is_none());
+    let same = |a: &BTreeMap<Stream, Tensor>, b: &BTreeMap<Stream, Tensor>| {
+        a.keys().eq(b.keys()) && a.iter().all(|(k, t)| max_abs_diff(t, &b[k]) == 0.0)
+    };
+    assert!(same(&clean.tau, &noisy.tau) && same(&clean.eps, &noisy.eps), "the other draws changed");
+    for (m, t) in &clean.context_eps {
+        assert_eq!(max_abs_diff(t, &noisy.context_eps[m]), 0.0, "context noise of {m} changed");
+        assert_eq!(max_abs_diff(&clean.context_tau[m], &noisy.context_tau[m]), 0.0);
+    }
+    let p = noisy.proprio.as_ref().expect("proprio noise drawn");
+    assert_eq!(p.dims(), [DRAWS, cfg.model.proprio_dim]);
+    let (m, s) = mean_std(&values(&p.flatten_all().unwrap()));
+    // 28,000 draws: the mean's standard error is 0.003, the std's 0.4 %.
+    assert!(m.abs() < 0.02 && (s - 0.5).abs() < 0.02, "proprio noise mean {m:.4}, std {s:.4}, expected 0 and 0.5");
+
+    // In the forward pass it is exactly a shift of the proprio input (a model without
+    // statistics normalizes proprio as the identity), and the targets stay clean.
+    let b = 4;
+    let model = Wam::new(&cfg, 1, &dev).unwrap();
+    randomize(&model, 0.05, 3);
+    let mut batch = synthetic::batch(&cfg, b, 5, &dev).unwrap();
+    batch.obs.has_proprio = Tensor::ones(b, DType::F32, &dev).unwrap();
+    let noisy = TrainingNoise::sample(&cfg, b, &mut ChaCha8Rng::seed_from_u64(6), &dev).unwrap();
+    let mut without = noisy.clone();
+    without.proprio = None;
+    let out = training_forward(&model, &batch, &noisy).unwrap();
+    let plain = training_forward(&model, &batch, &without).unwrap();
+    let mut shifted = batch.clone();
+    shifted.obs.proprio = (&batch.obs.proprio + noisy.proprio.as_ref().unwrap()).unwrap();
+    let moved = training_forward(&model, &shifted, &without).unwrap();
+    for s in cfg.streams() {
+        assert!(max_abs_diff(&out.x_hat[&s], &moved.x_hat[&s]) < 1e-5, "{s}: not a shift of the proprio input");
+        assert!(max_abs_diff(&out.x_hat[&s], &plain.x_hat[&s]) > 1e-4, "{s}: the noise did not reach the prediction");
+        assert_eq!(max_abs_diff(&out.target[&s], &plain.target[&s]), 0.0, "{s}: the noise reached the target");
+    }
+
+    // Validation measures the clean model: the same loss with and without the option.
+    let clean_model = Wam::new(&clean_cfg, 1, &dev).unwrap();
+    randomize(&clean_model, 0.05, 3);
+    let batches = [batch];
+    let (a, _) = modar_core::train::evaluate(&model, &batches, 8).unwrap();
+    let (c, _) = modar_core::train::evaluate(&clean_model, &batches, 8).unwrap();
+    assert_eq!(a, c, "validation loss {a} with proprio noise configured, {c} without");
+}

@@ -109,6 +109,41 @@ fn a_resumed_run_can_end_with_its_learning_rate_annealed_to_zero() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `--proprio-noise S`: the run's config records it, the loss of a later step (same
+/// seed and data; the first steps are the same, as the zero-initialised adaLN modulations
+/// pass no gradient to the proprio embedding at first) changes with it, `modar info` names it, and a negative value is
+/// refused naming the field.
+#[test]
+fn proprio_noise_is_recorded_changes_the_training_loss_and_is_shown_by_info() {
+    let (dir, data, config) = setup("proprio");
+    let last_loss = |out: &Path| -> f64 {
+        let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+        let mut lines = text.lines().rev().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap());
+        let v = lines.find(|v| v["kind"] == "train").unwrap();
+        assert_eq!(v["step"], 4, "{v}");
+        v["loss"].as_f64().unwrap()
+    };
+    let (plain, noisy) = (dir.join("plain"), dir.join("noisy"));
+    let (ok, _, err) = train(&config, &data, &plain, 4, &[]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = train(&config, &data, &noisy, 4, &["--proprio-noise", "0.5"]);
+    assert!(ok, "{err}");
+    let (a, b) = (last_loss(&plain), last_loss(&noisy));
+    assert!((a - b).abs() > 1e-6, "the same loss at step 4 ({a}) with and without proprio noise");
+    let ckpt = |out: &Path| out.join("checkpoints/step-00000004.safetensors");
+    assert_eq!(Checkpoint::load(&ckpt(&noisy)).unwrap().config.train.proprio_noise, 0.5);
+    let info = |out: &Path| {
+        let (ok, info, err) = run_modar(&["info", "--checkpoint", ckpt(out).to_str().unwrap()]);
+        assert!(ok, "{err}");
+        info
+    };
+    assert!(info(&noisy).contains("training augmentation: proprio input + N(0, 0.5^2)"), "{}", info(&noisy));
+    assert!(!info(&plain).contains("augmentation"), "{}", info(&plain));
+    let (ok, _, err) = train(&config, &data, &dir.join("bad"), 2, &["--proprio-noise=-0.1"]);
+    assert!(!ok && err.contains("train.proprio_noise") && err.contains("-0.1"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// Largest absolute difference between two weight sets' common tensors.
 fn max_diff(a: &modar_core::checkpoint::TensorSet, b: &modar_core::checkpoint::TensorSet) -> f32 {
     a.iter()

@@ -70,6 +70,12 @@ pub fn run(args: &ModelArgs) -> Result<()> {
         }
     };
     println!("training timesteps: logit-normal (mu, sigma): {}", taus.join(", "));
+    if cfg.train.proprio_noise > 0.0 {
+        println!(
+            "training augmentation: proprio input + N(0, {}^2) in each joint's data standard deviations (targets clean)",
+            cfg.train.proprio_noise
+        );
+    }
     println!(
         "sampling defaults: {} steps per stream, context tau {}{}",
         cfg.sampling.steps_per_stream,

@@ -83,6 +83,10 @@ pub struct TrainArgs {
     /// 31000 --lr-decay-steps 3000` ends a constant-rate run with 3,000 annealing steps).
     #[arg(long)]
     lr_decay_steps: Option<u64>,
+    /// Gaussian noise of this standard deviation (in each joint's data standard deviations)
+    /// added to every training sample's proprio input (overrides train.proprio_noise).
+    #[arg(long)]
+    proprio_noise: Option<f64>,
     /// Seed of weights, data order and noise (overrides train.seed).
     #[arg(long)]
     seed: Option<u64>,
@@ -150,6 +154,9 @@ fn apply_overrides(cfg: &mut Config, args: &TrainArgs) -> Result<()> {
     }
     if let Some(b) = args.context_noise_beta {
         cfg.objective.context_noise_beta = b;
+    }
+    if let Some(s) = args.proprio_noise {
+        cfg.train.proprio_noise = s;
     }
     if let Some(n) = args.lr_decay_steps {
         anyhow::ensure!(

@@ -264,6 +264,12 @@ impl Wam {
 
     /// Condition shared by all segments of a sample: proprio (or the null embedding) + task. `[B, D]`
     pub fn base_condition(&self, obs: &Observation) -> Result<Tensor> {
+        self.base_condition_noised(obs, None)
+    }
+
+    /// [`Wam::base_condition`] with `noise` `[B, proprio_dim]` added to the normalized
+    /// proprio (the training augmentation `train.proprio_noise`).
+    pub fn base_condition_noised(&self, obs: &Observation, noise: Option<&Tensor>) -> Result<Tensor> {
         let b = obs.batch_size()?;
         let m = &self.cfg.model;
         if obs.proprio.dims() != [b, m.proprio_dim] {
@@ -274,7 +280,11 @@ impl Wam {
             });
         }
         let has = obs.has_proprio.to_dtype(DType::F32)?.reshape((b, 1))?;
-        let q = self.proprio.forward(&self.norm.normalize_proprio(&obs.proprio)?)?;
+        let mut normalized = self.norm.normalize_proprio(&obs.proprio)?;
+        if let Some(n) = noise {
+            normalized = (normalized + n)?;
+        }
+        let q = self.proprio.forward(&normalized)?;
         let null = self.null_proprio.unsqueeze(0)?;
         let proprio = (q.broadcast_mul(&has)? + null.broadcast_mul(&(1.0 - &has)?)?)?;
         let task = obs.task.to_dtype(DType::U32)?;

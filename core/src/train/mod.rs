@@ -489,7 +489,10 @@ pub fn evaluate(model: &Wam, batches: &[Batch], seed: u64) -> Result<(f32, BTree
     let mut per_stream: BTreeMap<Stream, f32> = BTreeMap::new();
     for (k, batch) in batches.iter().enumerate() {
         let mut rng = step_rng(seed ^ 0x7661_6c00, k as u64);
-        let noise = TrainingNoise::sample(model.config(), batch.batch_size()?, &mut rng, model.device())?;
+        let mut noise = TrainingNoise::sample(model.config(), batch.batch_size()?, &mut rng, model.device())?;
+        // Validation measures the model on clean inputs, as it is used: no proprio
+        // augmentation (drawn last, so the other draws are those of a run without it).
+        noise.proprio = None;
         let loss = training_loss(&frozen, &batch.to_device(model.device())?, &noise)?;
         total += loss.total.to_scalar::<f32>()?;
         for (s, v) in loss.per_stream {

@@ -28,6 +28,10 @@ pub struct TrainingNoise {
     pub eps: BTreeMap<Stream, Tensor>,
     /// Gaussian noise of each context copy, token space.
     pub context_eps: BTreeMap<Modality, Tensor>,
+    /// Noise added to the normalized proprio `[B, proprio_dim]` (`train.proprio_noise`
+    /// times a standard normal; None when it is 0). Drawn after everything else, so a run
+    /// without it draws exactly what it drew before the option existed.
+    pub proprio: Option<Tensor>,
 }
 
 fn logit_normal<R: Rng>(rng: &mut R, d: LogitNormal, n: usize) -> Result<Vec<f32>> {
@@ -58,6 +62,10 @@ impl TrainingNoise {
             context_tau: cut(&self.context_tau, start, len, device)?,
             eps: cut(&self.eps, start, len, device)?,
             context_eps: cut(&self.context_eps, start, len, device)?,
+            proprio: match &self.proprio {
+                Some(t) => Some(t.narrow(0, start, len)?.to_device(device)?),
+                None => None,
+            },
         })
     }
 
@@ -97,7 +105,13 @@ impl TrainingNoise {
                 context_eps.insert(modality, gaussian(rng, (batch, m.stream_tokens(s), m.token_dim(s)), device)?);
             }
         }
-        Ok(Self { tau, context_tau, eps, context_eps })
+        let sigma = cfg.train.proprio_noise;
+        let proprio = if sigma > 0.0 {
+            Some((gaussian(rng, (batch, 1, m.proprio_dim), device)?.reshape((batch, m.proprio_dim))? * sigma)?)
+        } else {
+            None
+        };
+        Ok(Self { tau, context_tau, eps, context_eps, proprio })
     }
 }
 
@@ -140,7 +154,7 @@ pub fn training_forward(model: &Wam, batch: &Batch, noise: &TrainingNoise) -> Re
         .collect::<Result<BTreeMap<_, _>>>()?;
     let b = batch.batch_size()?;
     let device = model.device();
-    let base = model.base_condition(&batch.obs)?;
+    let base = model.base_condition_noised(&batch.obs, noise.proprio.as_ref())?;
     let missing = |what: &str| ModarError::Batch(format!("training noise has no {what}"));
     let mut segments = vec![Segment {
         role: Role::Observation,
