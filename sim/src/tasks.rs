@@ -271,8 +271,7 @@ impl Task {
         let (c, rot) = env.body_pose(id);
         let tcp = tool_centre(env, arm)?;
         let gap = norm(sub(tcp, c));
-        // The command, not the fingers: closed on a 4 cm cube they stay about half open.
-        let closed = q0[arm.gripper()] < 0.5 * GRIPPER_OPEN;
+        let closed = commanded_closed(&q0, arm);
         let held = closed && c[2] > CUBE_HALF + 0.01 && gap < HELD_GAP;
         let above = |p: V3, z: f64| [p[0], p[1], z];
         let mut plan = Plan::new(q0);
@@ -304,6 +303,17 @@ impl Task {
         }
         Ok(plan)
     }
+}
+
+/// Whether `arm`'s gripper is commanded closed in `q`. The command, not the fingers:
+/// closed on a 4 cm cube they stay about half open.
+fn commanded_closed(q: &Action, arm: Arm) -> bool {
+    q[arm.gripper()] < 0.5 * GRIPPER_OPEN
+}
+
+/// Control steps of a sequence of segments.
+fn total_steps(s: &[Segment]) -> usize {
+    s.iter().map(|x| x.steps).sum()
 }
 
 /// Where `arm`'s tool centre (its `{arm}_tcp` site) is now.
@@ -343,13 +353,12 @@ fn press_button(b: V3) -> [Segment; 3] {
 /// to do first waits, so both reach the bottom together as in the expert's plan (success
 /// needs both pressed at once).
 fn press_from(env: &SimEnv, q0: Action, buttons: [V3; 2]) -> Result<Plan> {
-    let steps = |s: &[Segment]| s.iter().map(|x| x.steps).sum::<usize>();
     let mut before: [Vec<Segment>; 2] = [Vec::new(), Vec::new()];
     for (arm, b) in Arm::BOTH.into_iter().zip(buttons) {
         let tcp = tool_centre(env, arm)?;
         let over = (tcp[0] - b[0]).hypot(tcp[1] - b[1]) < 0.02 && tcp[2] <= BUTTON_APPROACH + 0.005;
         let s = &mut before[arm as usize];
-        if q0[arm.gripper()] > 0.5 * GRIPPER_OPEN {
+        if !commanded_closed(&q0, arm) {
             s.push(Segment::hold(GRIPPER_CLOSED, 4));
         }
         if !over {
@@ -358,10 +367,10 @@ fn press_from(env: &SimEnv, q0: Action, buttons: [V3; 2]) -> Result<Plan> {
             s.push(approach_button(b)[1].clone());
         }
     }
-    let longest = before.iter().map(|s| steps(s)).max().unwrap_or(0);
+    let longest = before.iter().map(|s| total_steps(s)).max().unwrap_or(0);
     let mut plan = Plan::new(q0);
     for (a, pre) in before.into_iter().enumerate() {
-        let wait = longest - steps(&pre);
+        let wait = longest - total_steps(&pre);
         let s = &mut plan.arms[a];
         if wait > 0 {
             s.push(Segment::hold(GRIPPER_CLOSED, wait));
@@ -466,7 +475,7 @@ impl Plan {
 
     /// Control steps until both arms are done.
     pub fn len(&self) -> usize {
-        self.arms.iter().map(|a| a.iter().map(|s| s.steps).sum::<usize>()).max().unwrap_or(0)
+        self.arms.iter().map(|a| total_steps(a)).max().unwrap_or(0)
     }
 
     pub fn is_empty(&self) -> bool {

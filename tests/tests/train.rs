@@ -68,15 +68,19 @@ fn learning_curve_checkpoints_are_written_and_kept() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// (step, learning rate) of every training line of a run's metrics.
-fn rates(out: &Path) -> Vec<(u64, f64)> {
+/// Every training line of a run's metrics, in order.
+fn train_lines(out: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(out.join("metrics.jsonl"))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
         .filter(|v| v["kind"] == "train")
-        .map(|v| (v["step"].as_u64().unwrap(), v["lr"].as_f64().unwrap()))
         .collect()
+}
+
+/// (step, learning rate) of every training line of a run's metrics.
+fn rates(out: &Path) -> Vec<(u64, f64)> {
+    train_lines(out).iter().map(|v| (v["step"].as_u64().unwrap(), v["lr"].as_f64().unwrap())).collect()
 }
 
 /// `--lr-decay-steps N`: a constant-rate run resumed to end annealed; the first steps keep
@@ -117,9 +121,7 @@ fn a_resumed_run_can_end_with_its_learning_rate_annealed_to_zero() {
 fn proprio_noise_is_recorded_changes_the_training_loss_and_is_shown_by_info() {
     let (dir, data, config) = setup("proprio");
     let last_loss = |out: &Path| -> f64 {
-        let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-        let mut lines = text.lines().rev().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap());
-        let v = lines.find(|v| v["kind"] == "train").unwrap();
+        let v = train_lines(out).pop().unwrap();
         assert_eq!(v["step"], 4, "{v}");
         v["loss"].as_f64().unwrap()
     };
