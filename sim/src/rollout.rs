@@ -3,7 +3,7 @@
 
 use crate::env::{Action, CameraFrame};
 use crate::error::{Result, SimError};
-use crate::tasks::Plan;
+use crate::tasks::{Layout, Plan};
 use crate::world::World;
 
 /// Replanning period: the action chunk length of the model.
@@ -105,6 +105,22 @@ pub struct Outcome {
     pub steps: usize,
     /// Closest approach of the tool centre(s) to the task's object over the episode (m).
     pub closest_m: f64,
+    /// Where the episode's objects started.
+    pub layout: Option<Layout>,
+    /// The first time the grasping arm's gripper was commanded closed after being open
+    /// (lift, place_in_bin): where its tool centre was relative to the cube. `None` when it
+    /// never closed on anything, or the task has no cube.
+    pub grasp: Option<Grasp>,
+}
+
+/// The moment a rollout first commanded its gripper closed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grasp {
+    /// The control step of the close command.
+    pub step: usize,
+    /// Tool centre minus cube centre (world frame, metres) just before that step ran: how
+    /// far the grasp was aimed off the cube.
+    pub offset_m: [f64; 3],
 }
 
 /// Runs `policy` on episode `seed` of `world`'s task until the task's step limit.
@@ -128,6 +144,8 @@ pub fn rollout_observed(
     let max = world.task.max_steps();
     let mut step = 0;
     let mut closest = world.task.gap_m(&world.env).unwrap_or(f64::INFINITY);
+    let layout = world.task.layout().cloned();
+    let (mut grasp, mut was_open) = (None, false);
     while step < max {
         let mut image = if policy.needs_image() || every_frame { Some(world.env.render()?) } else { None };
         let chunk = ask(world, policy, step, image.as_ref())?;
@@ -147,13 +165,19 @@ pub fn rollout_observed(
                     o.on_step(world, &view)?;
                 }
             }
+            let closing = world.task.commands_grasp(a);
+            if closing && was_open && grasp.is_none() {
+                grasp = world.task.grasp_offset(&world.env).map(|offset_m| Grasp { step, offset_m });
+            }
+            was_open = !closing;
             world.env.step(a)?;
             world.task.update(&world.env);
             closest = closest.min(world.task.gap_m(&world.env).unwrap_or(f64::INFINITY));
             step += 1;
         }
     }
-    let outcome = Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest };
+    let outcome =
+        Outcome { seed, success: world.task.success(&world.env), steps: step, closest_m: closest, layout, grasp };
     let name = policy.name();
     for o in observers.iter_mut() {
         o.on_end(world, &name, &outcome)?;

@@ -206,6 +206,32 @@ impl Task {
         }
     }
 
+    /// The layout this episode started from (after [`Task::apply`]).
+    pub fn layout(&self) -> Option<&Layout> {
+        self.layout.as_ref()
+    }
+
+    /// The arm that grasps the cube (lift: right, place_in_bin: left; press_buttons none).
+    pub fn grasping_arm(&self) -> Option<Arm> {
+        match self.name {
+            "lift" => Some(Arm::Right),
+            "place_in_bin" => Some(Arm::Left),
+            _ => None,
+        }
+    }
+
+    /// Where the grasping arm's tool centre is relative to the cube right now (tool centre
+    /// minus cube centre, world frame, metres); `None` for tasks without a cube.
+    pub fn grasp_offset(&self, env: &SimEnv) -> Option<V3> {
+        let arm = self.grasping_arm()?;
+        Some(sub(tool_centre(env, arm).ok()?, Self::cube_pos(env)?))
+    }
+
+    /// Whether `action` commands the grasping arm's gripper closed.
+    pub fn commands_grasp(&self, action: &Action) -> bool {
+        self.grasping_arm().is_some_and(|arm| commanded_closed(action, arm))
+    }
+
     /// Whether the episode succeeded (checked at its end).
     pub fn success(&self, env: &SimEnv) -> bool {
         match self.name {

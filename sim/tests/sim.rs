@@ -499,3 +499,54 @@ fn the_expert_replans_after_a_missed_grasp_a_moved_cube_a_held_one_and_a_press_u
     assert!(!world.task.success(&world.env) && run_plan(&mut world, press), "both pressed at once");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The scripted expert, with the cube moved `dx` metres away from the robot after it planned.
+struct MovedCube {
+    expert: ExpertPolicy,
+    dx: f64,
+}
+impl Policy for MovedCube {
+    fn name(&self) -> String {
+        "expert, cube moved".into()
+    }
+    fn reset(&mut self, world: &World) -> Result<()> {
+        self.expert.reset(world)
+    }
+    fn act(&mut self, world: &mut World, input: &PolicyInput) -> Result<Vec<Action>> {
+        if input.step == 0 {
+            let adr = world.env.joint_qpos("cube")?;
+            world.env.data.qpos_mut()[adr] += self.dx;
+            world.env.data.forward();
+        }
+        self.expert.act(world, input)
+    }
+    fn needs_image(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn rollouts_report_their_layout_and_where_the_grasp_was_aimed() {
+    for task in ["lift", "place_in_bin"] {
+        let mut world = World::new(task, &default_urdf(), false).unwrap();
+        let o = rollout(&mut world, &mut ExpertPolicy::default(), 700).unwrap();
+        world.reset(700).unwrap();
+        assert_eq!(o.layout.as_ref(), world.task.layout(), "{task}: the outcome's layout is the episode's");
+        let g = o.grasp.unwrap_or_else(|| panic!("{task}: the expert closes its gripper"));
+        let [dx, dy, dz] = g.offset_m;
+        assert!(dx.hypot(dy) < 0.01 && dz.abs() < 0.02, "{task}: the expert aims at the cube: {:?}", g.offset_m);
+        assert!(g.step > 8 && g.step < o.steps, "{task}: grasp at step {}", g.step);
+        // the same plan with the cube 10 cm further out (clear of the fingers): the offset says so
+        let moved = rollout(&mut world, &mut MovedCube { expert: ExpertPolicy::default(), dx: 0.10 }, 700).unwrap();
+        let m = moved.grasp.unwrap();
+        assert!((m.offset_m[0] - (dx - 0.10)).abs() < 0.003, "{task}: moved 10 cm, offset {:?}", m.offset_m);
+        assert!((m.offset_m[1] - dy).abs() < 0.003, "{task}: moved along x only, offset {:?}", m.offset_m);
+        assert!(!moved.success, "{task}: a grasp 10 cm off does not succeed");
+        assert_eq!(m.step, g.step, "{task}: the plan closes at the same step");
+        // never closing on anything, and a task without a cube, report no grasp
+        assert_eq!(rollout(&mut world, &mut Hold, 700).unwrap().grasp, None, "{task}: holding still");
+    }
+    let mut world = World::new("press_buttons", &default_urdf(), false).unwrap();
+    let o = rollout(&mut world, &mut ExpertPolicy::default(), 700).unwrap();
+    assert!(o.grasp.is_none() && o.layout.as_ref().is_some_and(|l| l.buttons.is_some() && l.cube.is_none()));
+}

@@ -58,6 +58,28 @@ fn record_then_inspect_then_evaluate() {
     assert!(rows[0]["context_tau"].is_null(), "the expert samples nothing: {}", rows[0]);
     let lo = rows[0]["wilson95"][0].as_f64().unwrap();
     assert!((lo - 0.4385).abs() < 1e-3, "{lo}");
+    // Each episode's layout and grasp: the expert's grasps land on the cube; the buttons
+    // task has buttons and no grasp.
+    for row in &rows[..2] {
+        let eps = row["per_episode"].as_array().unwrap();
+        assert_eq!(eps.len(), 3, "{row}");
+        for (k, e) in eps.iter().enumerate() {
+            assert_eq!(e["seed"], 1_000_000 + k, "{e}");
+            assert_eq!(e["success"], true, "{e}");
+            assert_eq!(e["cube"].as_array().map(Vec::len), Some(3), "{e}");
+            let off: Vec<f64> = e["grasp_offset_cm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert!(off[0].hypot(off[1]) < 1.0, "{e}");
+        }
+        assert!(row["grasp_xy_cm_median"].as_f64().is_some_and(|c| c < 1.0), "{row}");
+    }
+    assert!(rows[1]["per_episode"][0]["bin"].is_array(), "{}", rows[1]);
+    let press = &rows[2]["per_episode"][0];
+    assert!(press["buttons"].is_array() && press["grasp_offset_cm"].is_null() && press["cube"].is_null(), "{press}");
+    assert!(rows[2]["grasp_xy_cm_median"].is_null(), "{}", rows[2]);
+    let lift = out.lines().find(|l| l.starts_with("lift")).unwrap();
+    let press = out.lines().find(|l| l.starts_with("press_buttons")).unwrap();
+    assert!(out.contains("grasp cm") && press.split_whitespace().nth(5) == Some("-"), "{out}");
+    assert!(lift.split_whitespace().nth(5).and_then(|c| c.parse::<f64>().ok()).is_some_and(|c| c < 1.0), "{lift}");
     let (ok, _, err) = run_modar(&["sim", "eval", "--episodes", "1", "--replan-every", "17"]);
     assert!(!ok && err.contains("--replan-every must be 1 to 16"), "{err}");
     let (ok, _, err) = run_modar(&["sim", "record", "--task", "juggle", "--episodes", "1", "--out", d]);

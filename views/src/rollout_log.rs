@@ -195,11 +195,30 @@ impl<'a> RolloutLog<'a> {
         Ok(())
     }
 
-    /// The episode ended after `steps` control steps.
-    pub fn end(&mut self, steps: usize, success: bool, closest_m: f64, policy: &str) -> Result<()> {
+    /// The episode ended after `steps` control steps. `grasp`: the control step the
+    /// gripper was first commanded closed and the tool centre's offset from the cube then
+    /// (world x, y, z, metres), for tasks with a cube.
+    pub fn end(
+        &mut self,
+        steps: usize,
+        success: bool,
+        closest_m: f64,
+        grasp: Option<(usize, [f64; 3])>,
+        policy: &str,
+    ) -> Result<()> {
         self.at(steps);
+        let grasp = match grasp {
+            Some((step, [x, y, z])) => format!(
+                " Gripper first closed at step {step}, the tool centre {:.1} cm from the cube horizontally (x {:+.1}, y {:+.1}, z {:+.1} cm).",
+                100.0 * x.hypot(y),
+                100.0 * x,
+                100.0 * y,
+                100.0 * z
+            ),
+            None => String::new(),
+        };
         let text = format!(
-            "# {}\n\n**{}** after {steps} steps; closest approach of the tool centre to the object {:.1} cm.\n\nPolicy: {policy}\n",
+            "# {}\n\n**{}** after {steps} steps; closest approach of the tool centre to the object {:.1} cm.{grasp}\n\nPolicy: {policy}\n",
             self.root.trim_start_matches("rollouts/"),
             if success { "success" } else { "failure" },
             100.0 * closest_m,

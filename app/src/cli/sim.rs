@@ -226,6 +226,34 @@ fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     Ok(vec![t.name])
 }
 
+/// One episode of `modar sim eval` for its JSON line: what it started from (cube
+/// centre and yaw, bin and button centres, metres and radians) and where the grasp was
+/// aimed, so failures can be read against the layout.
+fn episode_json(o: &modar_sim::rollout::Outcome) -> serde_json::Value {
+    let mut e = serde_json::json!({
+        "seed": o.seed,
+        "success": o.success,
+        "closest_cm": 100.0 * o.closest_m,
+    });
+    if let Some(l) = &o.layout {
+        if let Some((c, yaw)) = l.cube {
+            e["cube"] = serde_json::json!(c);
+            e["cube_yaw"] = serde_json::json!(yaw);
+        }
+        if let Some(b) = l.bin {
+            e["bin"] = serde_json::json!(b);
+        }
+        if let Some(b) = l.buttons {
+            e["buttons"] = serde_json::json!(b);
+        }
+    }
+    if let Some(g) = &o.grasp {
+        e["grasp_step"] = serde_json::json!(g.step);
+        e["grasp_offset_cm"] = serde_json::json!(g.offset_m.map(|v| 100.0 * v));
+    }
+    e
+}
+
 /// One (policy, task) line of `modar sim eval`.
 struct EvalRow {
     task: &'static str,
@@ -238,6 +266,11 @@ struct EvalRow {
     context_tau: Option<f64>,
     /// Seeds of the episodes it did not solve, for `--seed S --episodes 1 --record`.
     failed_seeds: Vec<u64>,
+    /// Median over the episodes that closed their gripper of how far (horizontally) the
+    /// tool centre was from the cube at the close command, cm; `None` without a cube or a grasp.
+    grasp_xy_cm: Option<f64>,
+    /// One JSON object per episode: seed, success, closest approach, layout, grasp.
+    per_episode: Vec<serde_json::Value>,
     /// 95 % Wilson interval of the success rate.
     interval: (f64, f64),
 }
@@ -425,6 +458,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     pb.set_message(name);
                     let t = Instant::now();
                     let (mut ok, mut closest, mut failed_seeds) = (0, Vec::with_capacity(episodes), Vec::new());
+                    let (mut grasp_xy, mut per_episode) = (Vec::new(), Vec::with_capacity(episodes));
                     for i in 0..episodes as u64 {
                         let mut observers: Vec<&mut dyn RolloutObserver> = Vec::new();
                         if let Some(r) = recorder.as_mut() {
@@ -439,12 +473,18 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             failed_seeds.push(o.seed);
                         }
                         closest.push(o.closest_m);
+                        if let Some(g) = &o.grasp {
+                            grasp_xy.push(100.0 * g.offset_m[0].hypot(g.offset_m[1]));
+                        }
+                        per_episode.push(episode_json(&o));
                         pb.inc(1);
                     }
                     pb.finish_and_clear();
                     written += recorder.map_or(0, |r| r.written.len());
                     closest.sort_by(f64::total_cmp);
                     let median_cm = 100.0 * closest[closest.len() / 2];
+                    grasp_xy.sort_by(f64::total_cmp);
+                    let grasp_xy_cm = grasp_xy.get(grasp_xy.len() / 2).copied();
                     rows.push(EvalRow {
                         task: name,
                         ok,
@@ -454,28 +494,34 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         checkpoint: path.clone(),
                         context_tau: used_tau,
                         failed_seeds,
+                        grasp_xy_cm,
+                        per_episode,
                         interval: modar_sim::rollout::wilson_interval(ok, episodes),
                     });
                 }
             }
             println!(
-                "{:<14} {:>9} {:>6} {:>13} {:>11} {:>8}  policy",
-                "task", "success", "rate", "95% interval", "closest cm", "wall s"
+                "{:<14} {:>9} {:>6} {:>13} {:>11} {:>8} {:>8}  policy",
+                "task", "success", "rate", "95% interval", "closest cm", "grasp cm", "wall s"
             );
             for r in &rows {
                 let (lo, hi) = r.interval;
                 println!(
-                    "{:<14} {:>9} {:>5.0}% {:>13} {:>11.1} {:>8.1}  {}",
+                    "{:<14} {:>9} {:>5.0}% {:>13} {:>11.1} {:>8} {:>8.1}  {}",
                     r.task,
                     format!("{}/{episodes}", r.ok),
                     100.0 * r.ok as f64 / episodes as f64,
                     format!("{:.0}-{:.0}%", 100.0 * lo, 100.0 * hi),
                     r.median_cm,
+                    r.grasp_xy_cm.map_or_else(|| "-".to_string(), |c| format!("{c:.1}")),
                     r.secs,
                     r.policy
                 );
             }
             println!("closest cm: median over episodes of the closest approach of the tool centre to the object");
+            println!(
+                "grasp cm: median over episodes of how far the tool centre was from the cube, horizontally, when the gripper was first commanded closed (--json has each episode's layout and offset)"
+            );
             if let Some(out) = &json {
                 let mut text = String::new();
                 for r in &rows {
@@ -493,7 +539,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         "wilson95": [lo, hi],
                         "closest_cm_median": r.median_cm,
                         "failed_seeds": r.failed_seeds,
+                        "grasp_xy_cm_median": r.grasp_xy_cm,
                         "wall_secs": r.secs,
+                        "per_episode": r.per_episode,
                     });
                     text.push_str(&line.to_string());
                     text.push('\n');

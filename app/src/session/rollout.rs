@@ -65,6 +65,6 @@ impl RolloutObserver for RolloutRerun<'_> {
             .map_err(obs_err)
     }
     fn on_end(&mut self, _world: &mut World, policy: &str, o: &Outcome) -> modar_sim::Result<()> {
-        self.log.end(o.steps, o.success, o.closest_m, policy).map_err(obs_err)
+        self.log.end(o.steps, o.success, o.closest_m, o.grasp.map(|g| (g.step, g.offset_m)), policy).map_err(obs_err)
     }
 }
