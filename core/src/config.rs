@@ -130,6 +130,9 @@ pub struct ObjectiveConfig {
     pub tau: TauDistributions,
 }
 
+/// The most action chunks a policy may average per inference (`sampling.action_samples`).
+pub const MAX_ACTION_SAMPLES: usize = 64;
+
 /// Sampling defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -138,6 +141,46 @@ pub struct SamplingConfig {
     pub steps_per_stream: usize,
     /// Flow time a finished stream is re-embedded at as context (1 = clean).
     pub context_tau: f64,
+    /// Action chunks a closed-loop policy samples per inference (independent initial
+    /// noises, one batch) and executes the mean of; 1 = one draw. Left out of the file
+    /// while 1, so such configs stay readable by builds from before the field.
+    #[serde(skip_serializing_if = "is_one")]
+    pub action_samples: usize,
+    /// How those chunks become the one executed (with `action_samples` > 1). Left out of
+    /// the file while the default.
+    #[serde(skip_serializing_if = "is_medoid")]
+    pub action_consensus: ActionConsensus,
+}
+
+/// How a policy turns several sampled action chunks into the one it executes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionConsensus {
+    /// The sampled chunk with the least summed distance to the others: a real draw, the
+    /// most typical one (outliers never win, timings are not blended).
+    #[default]
+    Medoid,
+    /// The elementwise mean: the posterior mean, which blends draws that disagree (e.g.
+    /// on when to press).
+    Mean,
+}
+
+impl ActionConsensus {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Medoid => "medoid",
+            Self::Mean => "mean",
+        }
+    }
+
+    /// Parses a name (`medoid` or `mean`).
+    pub fn by_name(name: &str) -> Result<Self> {
+        match name {
+            "medoid" => Ok(Self::Medoid),
+            "mean" => Ok(Self::Mean),
+            _ => Err(ModarError::config("sampling.action_consensus", format!("`{name}` is not medoid or mean"))),
+        }
+    }
 }
 
 /// The optimisation recipe (defaults: the paper's, "Implementation details", Optimization).
@@ -199,6 +242,14 @@ pub struct TrainConfig {
     /// cadences, and never pruned (0 = none): the checkpoints of a learning curve, which
     /// wall-time checkpoints would miss and `keep_last` would otherwise delete.
     pub keep_every_steps: u64,
+}
+
+fn is_medoid(v: &ActionConsensus) -> bool {
+    *v == ActionConsensus::Medoid
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 fn is_zero(v: &u64) -> bool {
@@ -309,7 +360,7 @@ impl Default for ObjectiveConfig {
 
 impl Default for SamplingConfig {
     fn default() -> Self {
-        Self { steps_per_stream: 8, context_tau: 1.0 }
+        Self { steps_per_stream: 8, context_tau: 1.0, action_samples: 1, action_consensus: ActionConsensus::Medoid }
     }
 }
 
@@ -541,6 +592,9 @@ impl Config {
         if !(0.0..=1.0).contains(&self.sampling.context_tau) {
             return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));
         }
+        if !(1..=MAX_ACTION_SAMPLES).contains(&self.sampling.action_samples) {
+            return Err(ModarError::config("sampling.action_samples", format!("must be 1 to {MAX_ACTION_SAMPLES}")));
+        }
         if o.formulation != Formulation::ActionOnly && m.modalities.is_empty() {
             return Err(ModarError::config(
                 "model.modalities",
@@ -644,14 +698,23 @@ mod tests {
             assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
             // No decay: the fields are left out, as in configs written before them.
             assert!(!text.contains("decay_samples") && !text.contains("proprio_noise"), "{text}");
+            assert!(!text.contains("action_samples"), "{text}");
         }
         let mut cfg = Config::tiny();
         (cfg.train.decay_start_samples, cfg.train.decay_samples) = (1600, 320);
         cfg.train.proprio_noise = 0.25;
+        cfg.sampling.action_samples = 8;
+        cfg.sampling.action_consensus = ActionConsensus::Mean;
         let text = cfg.to_toml_string().unwrap();
         assert!(text.contains("decay_start_samples = 1600") && text.contains("decay_samples = 320"), "{text}");
-        assert!(text.contains("proprio_noise = 0.25"), "{text}");
+        assert!(text.contains("proprio_noise = 0.25") && text.contains("action_samples = 8"), "{text}");
+        assert!(text.contains("action_consensus = \"mean\""), "{text}");
         assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
+        for bad in [0, 65] {
+            cfg.sampling.action_samples = bad;
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains("sampling.action_samples") && e.contains("1 to 64"), "{bad}: {e}");
+        }
     }
 
     #[test]

@@ -97,6 +97,58 @@ fn the_same_seed_gives_the_same_sample_and_another_seed_does_not() {
 }
 
 #[test]
+fn repeating_an_observation_samples_each_copy_with_its_own_noise() {
+    fast_alloc();
+    let m = model(Formulation::ModAr);
+    let obs = synthetic::batch(m.config(), 2, 3, &Device::Cpu).unwrap().obs;
+    let rep = obs.repeat_each(3).unwrap();
+    assert_eq!(rep.batch_size().unwrap(), 6);
+    // sample 0 three times, then sample 1 three times, in every tensor
+    let rows = |t: &candle_core::Tensor, i: usize| t.narrow(0, i, 1).unwrap();
+    let tensors = |o: &modar_core::Observation| {
+        let mut v: Vec<candle_core::Tensor> = o.frames.values().cloned().collect();
+        v.extend([o.proprio.clone(), o.has_proprio.to_dtype(candle_core::DType::F32).unwrap()]);
+        v.push(o.task.to_dtype(candle_core::DType::F32).unwrap());
+        v
+    };
+    for (orig, r) in tensors(&obs).iter().zip(tensors(&rep)) {
+        for i in 0..6 {
+            assert_eq!(max_abs_diff(&rows(&r, i), &rows(orig, i / 3)), 0.0, "row {i} of {:?}", r.dims());
+        }
+        assert!(max_abs_diff(&rows(orig, 0), &rows(orig, 1)) > 0.0 || orig.dims().len() == 1, "the fixture differs");
+    }
+    assert!(obs.repeat_each(0).is_err());
+    // one pass over the repeated batch: different noise per copy, so different actions
+    let out = sample(&m, &rep, SampleOptions::from_config(&m, 5), &mut NoObserver).unwrap();
+    let a = &out.streams[&Stream::Actions];
+    assert!(max_abs_diff(&rows(a, 0), &rows(a, 1)) > 1e-4, "copies of one observation draw their own noise");
+}
+
+#[test]
+fn the_consensus_of_action_chunks_is_their_mean_or_their_most_typical_draw() {
+    use modar_core::config::ActionConsensus;
+    use modar_core::sampling::action_consensus;
+    // four 2x1 chunks: three close together, one far off
+    let v = [0.0f32, 0.0, 0.1, 0.0, -0.1, 0.0, 5.0, 5.0];
+    let chunks = candle_core::Tensor::from_slice(&v, (4, 2, 1), &Device::Cpu).unwrap();
+    let mean: Vec<f32> =
+        action_consensus(&chunks, ActionConsensus::Mean).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!((mean[0] - 1.25).abs() < 1e-6 && (mean[1] - 1.25).abs() < 1e-6, "{mean:?}");
+    // the outlier drags the mean, never the medoid: the chunk nearest the other three
+    let med: Vec<f32> =
+        action_consensus(&chunks, ActionConsensus::Medoid).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(med, vec![0.0, 0.0]);
+    // one chunk: itself, either way
+    let one = chunks.narrow(0, 3, 1).unwrap();
+    for how in [ActionConsensus::Mean, ActionConsensus::Medoid] {
+        let c: Vec<f32> = action_consensus(&one, how).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(c, vec![5.0, 5.0], "{how:?}");
+    }
+    assert_eq!(ActionConsensus::by_name("mean").unwrap(), ActionConsensus::Mean);
+    assert!(ActionConsensus::by_name("median").unwrap_err().to_string().contains("sampling.action_consensus"));
+}
+
+#[test]
 fn zero_steps_is_an_error() {
     fast_alloc();
     let m = model(Formulation::Unified);

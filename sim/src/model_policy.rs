@@ -7,10 +7,11 @@ use std::sync::Arc;
 use candle_core::Device;
 use modar_core::Wam;
 use modar_core::checkpoint::{Checkpoint, WeightSet};
+use modar_core::config::ActionConsensus;
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::dino::Dinov2;
 use modar_core::dino::pca::DinoPca;
-use modar_core::sampling::{NoObserver, SampleOptions, sample};
+use modar_core::sampling::{NoObserver, SampleOptions, action_consensus, sample};
 use modar_core::stream::Stream;
 
 use crate::env::Action;
@@ -34,6 +35,7 @@ pub struct ModelPolicy {
     dino: Option<LiveDino>,
     model: Wam,
     task: u32,
+    /// The checkpoint and its formulation.
     label: String,
     seed: u64,
     calls: u64,
@@ -41,6 +43,10 @@ pub struct ModelPolicy {
     execute: usize,
     /// Flow time finished streams are re-embedded at as context (default: the config's).
     context_tau: f64,
+    /// Action chunks sampled per inference (independent noises, one batch) and how the
+    /// executed one is made of them.
+    action_samples: usize,
+    consensus: ActionConsensus,
     /// The last predicted chunk, whole.
     last: Vec<Action>,
     /// The scene camera the checkpoint's training episodes were recorded with.
@@ -75,6 +81,8 @@ impl ModelPolicy {
         };
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
         let context_tau = model.config().sampling.context_tau;
+        let (action_samples, consensus) =
+            (model.config().sampling.action_samples, model.config().sampling.action_consensus);
         Ok(Self {
             dino: None,
             model,
@@ -84,6 +92,8 @@ impl ModelPolicy {
             calls: 0,
             execute: CHUNK,
             context_tau,
+            action_samples,
+            consensus,
             last: Vec::new(),
             camera,
         })
@@ -110,9 +120,6 @@ impl ModelPolicy {
     /// before replanning (default: the whole chunk).
     pub fn replanning_every(mut self, steps: usize) -> Self {
         self.execute = steps.clamp(1, CHUNK);
-        if self.execute != CHUNK {
-            self.label = format!("{}, replan every {}", self.label, self.execute);
-        }
         self
     }
 }
@@ -124,11 +131,37 @@ impl ModelPolicy {
         if !(0.0..=1.0).contains(&tau) {
             return Err(SimError::Policy(format!("context tau {tau} is not in [0, 1]")));
         }
-        if tau != self.model.config().sampling.context_tau {
-            self.label = format!("{}, context tau {tau}", self.label);
-        }
         self.context_tau = tau;
         Ok(self)
+    }
+
+    /// Samples `k` action chunks per inference (the whole pipeline, every stream, with `k`
+    /// independent initial noises in one batch) and executes their consensus (1 = one
+    /// draw; default: the checkpoint's `sampling.action_samples`).
+    pub fn with_action_samples(mut self, k: usize) -> Result<Self> {
+        use modar_core::config::MAX_ACTION_SAMPLES;
+        if !(1..=MAX_ACTION_SAMPLES).contains(&k) {
+            return Err(SimError::Policy(format!("action samples {k} is not in 1..={MAX_ACTION_SAMPLES}")));
+        }
+        self.action_samples = k;
+        Ok(self)
+    }
+
+    /// How the sampled chunks become the executed one (default: the checkpoint's
+    /// `sampling.action_consensus`).
+    pub fn with_action_consensus(mut self, how: ActionConsensus) -> Self {
+        self.consensus = how;
+        self
+    }
+
+    /// Action chunks sampled per inference.
+    pub fn action_samples(&self) -> usize {
+        self.action_samples
+    }
+
+    /// How they become the executed one.
+    pub fn action_consensus(&self) -> ActionConsensus {
+        self.consensus
     }
 
     /// The flow time finished streams are re-embedded at as context: the checkpoint's
@@ -140,7 +173,18 @@ impl ModelPolicy {
 
 impl Policy for ModelPolicy {
     fn name(&self) -> String {
-        self.label.clone()
+        // what differs from one draw of the whole chunk at the checkpoint's context tau
+        let mut name = self.label.clone();
+        if self.context_tau != self.model.config().sampling.context_tau {
+            name = format!("{name}, context tau {}", self.context_tau);
+        }
+        if self.execute != CHUNK {
+            name = format!("{name}, replan every {}", self.execute);
+        }
+        if self.action_samples != 1 {
+            name = format!("{name}, {} of {} samples", self.consensus.name(), self.action_samples);
+        }
+        name
     }
     fn reset(&mut self, world: &World) -> Result<()> {
         self.seed = world.seed;
@@ -170,7 +214,10 @@ impl Policy for ModelPolicy {
             size,
             dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
         };
-        let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
+        let mut obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
+        if self.action_samples > 1 {
+            obs = obs.repeat_each(self.action_samples)?;
+        }
         let opts = SampleOptions {
             context_tau: self.context_tau,
             ..SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls))
@@ -178,7 +225,9 @@ impl Policy for ModelPolicy {
         self.calls += 1;
         let out = sample(&self.model, &obs, opts, &mut NoObserver)?;
         let a = out.streams.get(&Stream::Actions).ok_or_else(|| SimError::Policy("no action chunk sampled".into()))?;
-        let rows = a.squeeze(0).and_then(|t| t.to_vec2::<f32>()).map_err(modar_core::ModarError::from)?;
+        // [k, T, D] -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
+        let chunk = action_consensus(a, self.consensus)?;
+        let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
         self.last = rows
             .iter()
             .map(|r| {

@@ -550,3 +550,77 @@ fn rollouts_report_their_layout_and_where_the_grasp_was_aimed() {
     let o = rollout(&mut world, &mut ExpertPolicy::default(), 700).unwrap();
     assert!(o.grasp.is_none() && o.layout.as_ref().is_some_and(|l| l.buttons.is_some() && l.cube.is_none()));
 }
+
+#[test]
+fn several_action_samples_execute_their_mean_or_their_medoid() {
+    use modar_core::config::ActionConsensus;
+    use modar_core::data::{LiveFrame, live_observation};
+    use modar_core::sampling::{NoObserver, SampleOptions, sample};
+    use modar_sim::model_policy::ModelPolicy;
+    use modar_sim::rollout::Policy as _;
+    let default = std::path::PathBuf::from(env!("MODAR_ROOT")).join("assets/default/tiny-sim.safetensors");
+    let mut world = World::new("place_in_bin", &default_urdf(), true).unwrap();
+    world.reset(1_000_021).unwrap();
+    let image = world.env.render().unwrap();
+    let input = PolicyInput { task: "place_in_bin", step: 0, image: Some(&image), proprio: world.env.proprio() };
+    // the first chunk of `k` samples for episode seeds 0..6, flattened
+    let chunks = |k: usize, how: ActionConsensus, world: &mut World| -> Vec<Vec<f64>> {
+        let mut p = ModelPolicy::load(&default, "place_in_bin").unwrap().with_action_samples(k).unwrap();
+        p = p.with_action_consensus(how);
+        (0..6)
+            .map(|s| {
+                world.seed = s;
+                p.reset(world).unwrap();
+                p.act(world, &input).unwrap().concat()
+            })
+            .collect()
+    };
+    let spread = |c: &[Vec<f64>]| -> f64 {
+        let n = c.len() as f64;
+        (0..c[0].len())
+            .map(|i| {
+                let m = c.iter().map(|r| r[i]).sum::<f64>() / n;
+                c.iter().map(|r| (r[i] - m).powi(2)).sum::<f64>() / n
+            })
+            .sum::<f64>()
+            .sqrt()
+    };
+    let (one, eight) = (chunks(1, ActionConsensus::Mean, &mut world), chunks(8, ActionConsensus::Mean, &mut world));
+    let (one_m, medoid) =
+        (chunks(1, ActionConsensus::Medoid, &mut world), chunks(8, ActionConsensus::Medoid, &mut world));
+    assert_eq!(one, one_m, "one sample is that sample, whatever the consensus");
+    let (s1, s8) = (spread(&one), spread(&eight));
+    eprintln!("first-chunk spread over 6 seeds: one draw {s1:.4}, mean of 8 {s8:.4}");
+    // independent draws average out: 1/sqrt(8) = 0.35 of the spread in expectation
+    assert!(s8 < 0.6 * s1, "one draw {s1}, mean of 8 {s8}");
+    assert!(one.iter().zip(&eight).all(|(a, b)| a != b), "averaging changes every chunk");
+
+    // the mean is over the 8 draws of one batch: the model sampled on the repeated observation
+    let ckpt = modar_core::Checkpoint::load(&default).unwrap();
+    let model = ckpt.model(modar_core::checkpoint::WeightSet::Ema, &default, &candle_core::Device::Cpu).unwrap();
+    let q: Vec<f32> = input.proprio.iter().map(|&v| v as f32).collect();
+    let size = (modar_sim::scene::IMAGE_HEIGHT, modar_sim::scene::IMAGE_WIDTH);
+    let live = LiveFrame { rgb: &image.rgb, depth: &image.depth, size, dino: None };
+    let task = ckpt.tasks.iter().position(|t| t == "place_in_bin").unwrap() as u32;
+    let obs = live_observation(&model.config().model, &live, Some(&q), task, &candle_core::Device::Cpu).unwrap();
+    let obs8 = obs.repeat_each(8).unwrap();
+    assert_eq!(obs8.batch_size().unwrap(), 8);
+    let opts = SampleOptions { context_tau: ckpt.config.sampling.context_tau, ..SampleOptions::from_config(&model, 3) };
+    let out = sample(&model, &obs8, opts, &mut NoObserver).unwrap();
+    let a = out.streams[&modar_core::stream::Stream::Actions].to_dtype(candle_core::DType::F64).unwrap();
+    let mean: Vec<f64> = a.mean(0).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let executed = &eight[3];
+    let worst = mean.iter().zip(executed).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-5, "the executed chunk is the batch mean: {worst}");
+    let rows: Vec<Vec<f32>> =
+        a.to_dtype(candle_core::DType::F32).unwrap().narrow(1, 0, 1).unwrap().squeeze(1).unwrap().to_vec2().unwrap();
+    assert!(rows.windows(2).all(|w| w[0] != w[1]), "each of the 8 draws has its own noise");
+    // the medoid is one of the 8 draws, the one with the least summed distance to the rest
+    let draws: Vec<Vec<f64>> = (0..8).map(|i| a.get(i).unwrap().flatten_all().unwrap().to_vec1().unwrap()).collect();
+    let dist = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| (p - q).powi(2)).sum::<f64>().sqrt();
+    let total: Vec<f64> = draws.iter().map(|d| draws.iter().map(|o| dist(d, o)).sum()).collect();
+    let best = (0..8).min_by(|&i, &j| total[i].total_cmp(&total[j])).unwrap();
+    assert!(dist(&draws[best], &medoid[3]) < 1e-5, "the executed chunk is draw {best}");
+    assert!(ModelPolicy::load(&default, "lift").unwrap().with_action_samples(0).is_err());
+    assert!(ModelPolicy::load(&default, "lift").unwrap().with_action_samples(65).is_err());
+}

@@ -56,6 +56,7 @@ fn record_then_inspect_then_evaluate() {
     assert_eq!(rows[0]["successes"], 3);
     assert_eq!(rows[0]["failed_seeds"], serde_json::json!([]), "{}", rows[0]);
     assert!(rows[0]["context_tau"].is_null(), "the expert samples nothing: {}", rows[0]);
+    assert!(rows[0]["action_samples"].is_null(), "{}", rows[0]);
     let lo = rows[0]["wilson95"][0].as_f64().unwrap();
     assert!((lo - 0.4385).abs() < 1e-3, "{lo}");
     // Each episode's layout and grasp: the expert's grasps land on the cube; the buttons
@@ -156,6 +157,48 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
         .and_then(|l| l.split_whitespace().nth(3))
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("{tasks}"));
+
+    // the shipped default executes the medoid of 8 sampled chunks
+    assert_eq!(
+        (&row["action_samples"], &row["action_consensus"]),
+        (&serde_json::json!(8), &serde_json::json!("medoid"))
+    );
+    // The mean of several action samples per chunk, shipped as a checkpoint's sampling
+    // default (export --action-samples) and overridden per run; named in the table, the
+    // JSON line and info; out of range refused.
+    let avg = dir.join("avg.safetensors");
+    let (ck, av) = (ckpt.to_str().unwrap(), avg.to_str().unwrap());
+    let export_avg = |k: &str| run_modar(&["export", "--checkpoint", ck, "--out", av, "--action-samples", k]);
+    let (ok, out, err) = export_avg("3");
+    assert!(ok && out.contains("3 action sample(s) per chunk (medoid)"), "{out}{err}");
+    let (ok, out, _) = run_modar(&["info", "--checkpoint", avg.to_str().unwrap()]);
+    assert!(ok && out.contains("samples 3 action chunks per inference and executes their medoid"), "{out}");
+    let json2 = dir.join("eval2.jsonl");
+    let eval_avg = |extra: &[&str]| {
+        let mut args =
+            vec!["sim", "eval", "--task", "lift", "--episodes", "1", "--checkpoint", avg.to_str().unwrap(), "--json"];
+        args.push(json2.to_str().unwrap());
+        args.extend(extra);
+        let (ok, out, err) = run_modar(&args);
+        assert!(ok, "{err}");
+        let row: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json2).unwrap().trim()).unwrap();
+        (out, row)
+    };
+    let (out, row2) = eval_avg(&[]);
+    assert!(out.contains("medoid of 3 samples") && row2["action_samples"] == 3, "{out}{row2}");
+    assert_eq!(row2["action_consensus"], "medoid", "{row2}");
+    let (out, row2) = eval_avg(&["--action-consensus", "mean"]);
+    assert!(out.contains("mean of 3 samples") && row2["action_consensus"] == "mean", "{out}{row2}");
+    let (out, row2) = eval_avg(&["--action-samples", "1"]);
+    assert!(!out.contains("mean of") && row2["action_samples"] == 1, "{out}{row2}");
+    for bad in ["0", "65"] {
+        let (ok, _, err) = run_modar(&["sim", "eval", "--episodes", "1", "--action-samples", bad]);
+        assert!(!ok && err.contains("--action-samples"), "{bad}: {err}");
+    }
+    let (ok, _, err) = run_modar(&["sim", "eval", "--episodes", "1", "--action-consensus", "median"]);
+    assert!(!ok && err.contains("`median` is not medoid or mean"), "{err}");
+    let (ok, _, err) = export_avg("0");
+    assert!(!ok && err.contains("sampling.action_samples"), "{err}");
 
     // The Rerun log: every step of the camera, robot and objects; a plan every 8 steps.
     let t = rrd::times(&rrd_path, "sim_step");

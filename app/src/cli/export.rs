@@ -11,6 +11,8 @@ use modar_core::checkpoint::Checkpoint;
 pub struct Sampling {
     pub context_tau: Option<f64>,
     pub steps_per_stream: Option<usize>,
+    pub action_samples: Option<usize>,
+    pub action_consensus: Option<modar_core::config::ActionConsensus>,
 }
 
 pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampling) -> Result<()> {
@@ -22,18 +24,26 @@ pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampli
     if let Some(steps) = sampling.steps_per_stream {
         slim.config.sampling.steps_per_stream = steps;
     }
+    if let Some(k) = sampling.action_samples {
+        slim.config.sampling.action_samples = k;
+    }
+    if let Some(how) = sampling.action_consensus {
+        slim.config.sampling.action_consensus = how;
+    }
     slim.config.validate().context("the exported sampling defaults")?;
     slim.save(out)?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}; sampling: {} steps per stream, context tau {}",
+        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}; sampling: {} steps per stream, context tau {}, {} action sample(s) per chunk ({})",
         out.display(),
         size as f64 / 1e6,
         slim.state.step,
         if ckpt.ema.is_some() { "EMA" } else { "raw" },
         slim.tasks.join(", "),
         slim.config.sampling.steps_per_stream,
-        slim.config.sampling.context_tau
+        slim.config.sampling.context_tau,
+        slim.config.sampling.action_samples,
+        slim.config.sampling.action_consensus.name()
     );
     Ok(())
 }

@@ -82,6 +82,13 @@ pub fn run(args: &ModelArgs) -> Result<()> {
         cfg.sampling.context_tau,
         if cfg.sampling.context_tau < 1.0 { " (finished streams re-noised as context)" } else { " (clean context)" }
     );
+    if cfg.sampling.action_samples > 1 {
+        println!(
+            "closed-loop policy: samples {} action chunks per inference and executes their {} (sampling.action_samples, action_consensus)",
+            cfg.sampling.action_samples,
+            cfg.sampling.action_consensus.name()
+        );
+    }
     println!(
         "observation: {}x{} px, patch {} -> {}x{} grid ({} patches); inputs: {}",
         m.image_height,

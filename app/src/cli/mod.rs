@@ -80,6 +80,13 @@ enum Command {
         /// Sampling default to ship with it (`sampling.steps_per_stream`).
         #[arg(long)]
         steps_per_stream: Option<usize>,
+        /// Sampling default to ship with it (`sampling.action_samples`: action chunks a
+        /// closed-loop policy samples per inference and executes the consensus of; 1 to 64).
+        #[arg(long)]
+        action_samples: Option<usize>,
+        /// Sampling default to ship with it (`sampling.action_consensus`: medoid or mean).
+        #[arg(long, value_parser = action_consensus)]
+        action_consensus: Option<modar_core::config::ActionConsensus>,
     },
     /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
     #[command(subcommand)]
@@ -138,6 +145,11 @@ pub(crate) fn context_tau(text: &str) -> std::result::Result<f64, String> {
     if (0.0..=1.0).contains(&tau) { Ok(tau) } else { Err(format!("{tau} is not in [0, 1]")) }
 }
 
+/// Parses an `--action-consensus` value: `medoid` or `mean`.
+pub(crate) fn action_consensus(text: &str) -> std::result::Result<modar_core::config::ActionConsensus, String> {
+    modar_core::config::ActionConsensus::by_name(text.trim()).map_err(|_| format!("`{text}` is not medoid or mean"))
+}
+
 pub fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Info(args) => info::run(&args),
@@ -150,8 +162,12 @@ pub fn run() -> Result<()> {
         Command::Compare(args) => inspect::compare(&args),
         Command::Gui(args) => gui::run(&args),
         Command::Sim(cmd) => sim::run(cmd),
-        Command::Export { checkpoint, out, context_tau, steps_per_stream } => {
-            export::run(&checkpoint, &out, export::Sampling { context_tau, steps_per_stream })
+        Command::Export { checkpoint, out, context_tau, steps_per_stream, action_samples, action_consensus } => {
+            export::run(
+                &checkpoint,
+                &out,
+                export::Sampling { context_tau, steps_per_stream, action_samples, action_consensus },
+            )
         }
         Command::Data(cmd) => data::run(cmd),
     }

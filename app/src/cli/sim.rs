@@ -110,6 +110,16 @@ pub enum SimCommand {
         /// sampling.context_tau).
         #[arg(long, value_parser = super::context_tau)]
         context_tau: Option<f64>,
+        /// Action chunks sampled per inference, each from its own initial noise (one batch,
+        /// every stream); the policy executes their mean instead of one draw (1 to 64;
+        /// default: the checkpoint's sampling.action_samples; inference costs about this
+        /// many times more).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=64))]
+        action_samples: Option<u64>,
+        /// How those chunks become the executed one: `medoid` (the most typical draw) or
+        /// `mean` (default: the checkpoint's sampling.action_consensus, medoid).
+        #[arg(long, value_parser = super::action_consensus)]
+        action_consensus: Option<modar_core::config::ActionConsensus>,
         /// Also write the results as JSON lines (one per checkpoint and task) to this file:
         /// successes, Wilson interval, closest approach, the context tau sampled with and
         /// the seeds of the failed episodes.
@@ -264,6 +274,8 @@ struct EvalRow {
     checkpoint: Option<PathBuf>,
     /// The context noise the policy sampled with (checkpoints only).
     context_tau: Option<f64>,
+    /// Action chunks it sampled per inference and how it chose among them (checkpoints only).
+    action_samples: Option<(usize, &'static str)>,
     /// Seeds of the episodes it did not solve, for `--seed S --episodes 1 --record`.
     failed_seeds: Vec<u64>,
     /// Median over the episodes that closed their gripper of how far (horizontally) the
@@ -385,6 +397,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             checkpoint,
             replan_every,
             context_tau,
+            action_samples,
+            action_consensus,
             json,
             task,
             episodes,
@@ -437,13 +451,21 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 let prefix = prefix(k, path);
                 for &name in &tasks {
                     let mut view = asked.unwrap_or(modar_sim::scene::HEAD_CAMERA);
-                    let mut used_tau = None;
+                    let (mut used_tau, mut used_samples) = (None, None);
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
                             let p = model_policy(path, name, asked, live_dino.as_ref(), context_tau)?;
                             view = p.camera();
+                            let mut p = match action_samples {
+                                Some(k) => p.with_action_samples(k as usize)?,
+                                None => p,
+                            };
+                            if let Some(how) = action_consensus {
+                                p = p.with_action_consensus(how);
+                            }
                             used_tau = Some(p.context_tau());
+                            used_samples = Some((p.action_samples(), p.action_consensus().name()));
                             Box::new(p.replanning_every(replan_every))
                         }
                     };
@@ -493,6 +515,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         policy: policy.name(),
                         checkpoint: path.clone(),
                         context_tau: used_tau,
+                        action_samples: used_samples,
                         failed_seeds,
                         grasp_xy_cm,
                         per_episode,
@@ -533,6 +556,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         "episodes": episodes,
                         "first_seed": seed,
                         "replan_every": replan_every,
+                        "action_samples": r.action_samples.map(|a| a.0),
+                        "action_consensus": r.action_samples.map(|a| a.1),
                         "context_tau": r.context_tau,
                         "successes": r.ok,
                         "rate": r.ok as f64 / episodes as f64,

@@ -56,6 +56,21 @@ impl Observation {
         self.map(|t| t.to_device(device))
     }
 
+    /// Every sample of the batch repeated `k` times in a row (sample 0 k times, then
+    /// sample 1, ...): one observation sampled with `k` independent noises in one pass.
+    pub fn repeat_each(&self, k: usize) -> Result<Self> {
+        if k == 0 {
+            return Err(crate::ModarError::config("action samples", "must be at least 1"));
+        }
+        self.map(|t| {
+            let mut times = vec![1; t.rank() + 1];
+            times[1] = k;
+            let mut shape = t.dims().to_vec();
+            shape[0] *= k;
+            t.unsqueeze(1)?.repeat(times)?.reshape(shape)
+        })
+    }
+
     /// `f` applied to every tensor of the observation.
     pub(crate) fn map(&self, f: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Self> {
         let mut frames = BTreeMap::new();

@@ -53,6 +53,27 @@ impl SampleOptions {
     }
 }
 
+/// Reduces `k` sampled action chunks `[k, T, D]` to the one executed, `[T, D]`: their
+/// elementwise mean, or the medoid (the chunk whose summed Euclidean distance to the
+/// others is least; the first of equals). `k` = 1 gives that chunk back unchanged.
+pub fn action_consensus(chunks: &Tensor, how: crate::config::ActionConsensus) -> Result<Tensor> {
+    let k = chunks.dim(0)?;
+    if k == 0 {
+        return Err(ModarError::config("sampling.action_samples", "must be at least 1"));
+    }
+    Ok(match how {
+        crate::config::ActionConsensus::Mean => chunks.mean(0)?,
+        crate::config::ActionConsensus::Medoid => {
+            let flat = chunks.flatten_from(1)?.to_dtype(candle_core::DType::F64)?;
+            // [k, k] pairwise distances, summed per chunk
+            let diff = flat.unsqueeze(1)?.broadcast_sub(&flat.unsqueeze(0)?)?;
+            let total: Vec<f64> = diff.sqr()?.sum(2)?.sqrt()?.sum(1)?.to_vec1()?;
+            let best = (0..k).fold(0, |b, i| if total[i] < total[b] { i } else { b });
+            chunks.get(best)?
+        }
+    })
+}
+
 /// The result of one inference.
 #[derive(Debug, Clone)]
 pub struct Sample {
