@@ -150,6 +150,10 @@ pub struct SamplingConfig {
     /// the file while the default.
     #[serde(skip_serializing_if = "is_medoid")]
     pub action_consensus: ActionConsensus,
+    /// Control steps a closed-loop policy executes from each chunk before it replans
+    /// (1 to `model.horizon`); `None`: the whole chunk. Left out of the file while `None`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replan_every: Option<usize>,
 }
 
 /// How a policy turns several sampled action chunks into the one it executes.
@@ -360,7 +364,13 @@ impl Default for ObjectiveConfig {
 
 impl Default for SamplingConfig {
     fn default() -> Self {
-        Self { steps_per_stream: 8, context_tau: 1.0, action_samples: 1, action_consensus: ActionConsensus::Medoid }
+        Self {
+            steps_per_stream: 8,
+            context_tau: 1.0,
+            action_samples: 1,
+            action_consensus: ActionConsensus::Medoid,
+            replan_every: None,
+        }
     }
 }
 
@@ -592,6 +602,14 @@ impl Config {
         if !(0.0..=1.0).contains(&self.sampling.context_tau) {
             return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));
         }
+        if let Some(n) = self.sampling.replan_every
+            && !(1..=m.horizon).contains(&n)
+        {
+            return Err(ModarError::config(
+                "sampling.replan_every",
+                format!("must be 1 to {} (model.horizon)", m.horizon),
+            ));
+        }
         if !(1..=MAX_ACTION_SAMPLES).contains(&self.sampling.action_samples) {
             return Err(ModarError::config("sampling.action_samples", format!("must be 1 to {MAX_ACTION_SAMPLES}")));
         }
@@ -698,18 +716,25 @@ mod tests {
             assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
             // No decay: the fields are left out, as in configs written before them.
             assert!(!text.contains("decay_samples") && !text.contains("proprio_noise"), "{text}");
-            assert!(!text.contains("action_samples"), "{text}");
+            assert!(!text.contains("action_samples") && !text.contains("replan_every"), "{text}");
         }
         let mut cfg = Config::tiny();
         (cfg.train.decay_start_samples, cfg.train.decay_samples) = (1600, 320);
         cfg.train.proprio_noise = 0.25;
         cfg.sampling.action_samples = 8;
         cfg.sampling.action_consensus = ActionConsensus::Mean;
+        cfg.sampling.replan_every = Some(8);
         let text = cfg.to_toml_string().unwrap();
         assert!(text.contains("decay_start_samples = 1600") && text.contains("decay_samples = 320"), "{text}");
         assert!(text.contains("proprio_noise = 0.25") && text.contains("action_samples = 8"), "{text}");
-        assert!(text.contains("action_consensus = \"mean\""), "{text}");
+        assert!(text.contains("action_consensus = \"mean\"") && text.contains("replan_every = 8"), "{text}");
         assert_eq!(Config::from_toml_str(&text).unwrap(), cfg);
+        for bad in [0, 17] {
+            cfg.sampling.replan_every = Some(bad);
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains("sampling.replan_every") && e.contains("1 to 16"), "{bad}: {e}");
+        }
+        cfg.sampling.replan_every = None;
         for bad in [0, 65] {
             cfg.sampling.action_samples = bad;
             let e = cfg.validate().unwrap_err().to_string();

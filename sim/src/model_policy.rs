@@ -81,6 +81,7 @@ impl ModelPolicy {
         };
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
         let context_tau = model.config().sampling.context_tau;
+        let execute = model.config().sampling.replan_every.unwrap_or(CHUNK).clamp(1, CHUNK);
         let (action_samples, consensus) =
             (model.config().sampling.action_samples, model.config().sampling.action_consensus);
         Ok(Self {
@@ -90,7 +91,7 @@ impl ModelPolicy {
             label,
             seed: 0,
             calls: 0,
-            execute: CHUNK,
+            execute,
             context_tau,
             action_samples,
             consensus,
@@ -117,10 +118,16 @@ impl ModelPolicy {
     }
 
     /// Executes only the first `steps` actions (1 to [`CHUNK`]) of each predicted chunk
-    /// before replanning (default: the whole chunk).
+    /// before replanning (default: the checkpoint's `sampling.replan_every`, else the
+    /// whole chunk).
     pub fn replanning_every(mut self, steps: usize) -> Self {
         self.execute = steps.clamp(1, CHUNK);
         self
+    }
+
+    /// Actions executed from each chunk before the next inference.
+    pub fn replan_every(&self) -> usize {
+        self.execute
     }
 }
 

@@ -198,10 +198,12 @@ fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     assert!(default.contains("sampling defaults: 8 steps per stream, context tau 0.5 "), "{default}");
     assert!(twin.contains("context noise beta 0 "), "{twin}");
     assert!(twin.contains("sampling defaults: 8 steps per stream, context tau 1 "), "{twin}");
-    // in closed loop the default executes the medoid of 8 sampled action chunks, the twin
-    // one draw: what measured best for each (docs/results.md)
+    // in closed loop the default executes the medoid of 8 sampled action chunks and
+    // replans every 8 steps, the twin one draw of a whole chunk: what measured best for
+    // each (docs/results.md)
     assert!(default.contains("samples 8 action chunks per inference and executes their medoid"), "{default}");
-    assert!(!twin.contains("action chunks per inference"), "{twin}");
+    assert!(default.contains("replans every 8 control steps"), "{default}");
+    assert!(!twin.contains("action chunks per inference") && !twin.contains("replans every"), "{twin}");
     for out in [&default, &twin] {
         // Both fine-tuned from the 20,000-step pair alike, with the same proprio noise.
         assert!(out.contains("step 3000,") && out.contains("formulation: modar"), "{out}");

@@ -56,7 +56,7 @@ fn record_then_inspect_then_evaluate() {
     assert_eq!(rows[0]["successes"], 3);
     assert_eq!(rows[0]["failed_seeds"], serde_json::json!([]), "{}", rows[0]);
     assert!(rows[0]["context_tau"].is_null(), "the expert samples nothing: {}", rows[0]);
-    assert!(rows[0]["action_samples"].is_null(), "{}", rows[0]);
+    assert!(rows[0]["action_samples"].is_null() && rows[0]["replan_every"] == 16, "{}", rows[0]);
     let lo = rows[0]["wilson95"][0].as_f64().unwrap();
     assert!((lo - 0.4385).abs() < 1e-3, "{lo}");
     // Each episode's layout and grasp: the expert's grasps land on the cube; the buttons
@@ -158,7 +158,8 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("{tasks}"));
 
-    // the shipped default executes the medoid of 8 sampled chunks
+    // the shipped default executes the medoid of 8 sampled chunks (and replans every 8
+    // steps, which this run asked for explicitly)
     assert_eq!(
         (&row["action_samples"], &row["action_consensus"]),
         (&serde_json::json!(8), &serde_json::json!("medoid"))
@@ -191,6 +192,18 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     assert!(out.contains("mean of 3 samples") && row2["action_consensus"] == "mean", "{out}{row2}");
     let (out, row2) = eval_avg(&["--action-samples", "1"]);
     assert!(!out.contains("mean of") && row2["action_samples"] == 1, "{out}{row2}");
+    assert_eq!(row2["replan_every"], 8, "kept from the default it was exported from");
+    // a replanning period shipped with the checkpoint (export --replan-every), overridden per run
+    let (ok, out, err) = run_modar(&["export", "--checkpoint", ck, "--out", av, "--replan-every", "4"]);
+    assert!(ok && out.contains("replan every 4 steps"), "{out}{err}");
+    let (ok, out, _) = run_modar(&["info", "--checkpoint", av]);
+    assert!(ok && out.contains("replans every 4 control steps"), "{out}");
+    let (out, row2) = eval_avg(&[]);
+    assert!(out.contains("replan every 4") && row2["replan_every"] == 4, "{out}{row2}");
+    let (_, row2) = eval_avg(&["--replan-every", "16"]);
+    assert_eq!(row2["replan_every"], 16, "{row2}");
+    let (ok, _, err) = run_modar(&["export", "--checkpoint", ck, "--out", av, "--replan-every", "17"]);
+    assert!(!ok && err.contains("sampling.replan_every"), "{err}");
     for bad in ["0", "65"] {
         let (ok, _, err) = run_modar(&["sim", "eval", "--episodes", "1", "--action-samples", bad]);
         assert!(!ok && err.contains("--action-samples"), "{bad}: {err}");

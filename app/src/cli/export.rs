@@ -13,6 +13,7 @@ pub struct Sampling {
     pub steps_per_stream: Option<usize>,
     pub action_samples: Option<usize>,
     pub action_consensus: Option<modar_core::config::ActionConsensus>,
+    pub replan_every: Option<usize>,
 }
 
 pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampling) -> Result<()> {
@@ -30,11 +31,14 @@ pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampli
     if let Some(how) = sampling.action_consensus {
         slim.config.sampling.action_consensus = how;
     }
+    if let Some(n) = sampling.replan_every {
+        slim.config.sampling.replan_every = Some(n);
+    }
     slim.config.validate().context("the exported sampling defaults")?;
     slim.save(out)?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}; sampling: {} steps per stream, context tau {}, {} action sample(s) per chunk ({})",
+        "wrote {} ({:.1} MB): step {}, {} weights, tasks {}; sampling: {} steps per stream, context tau {}, {} action sample(s) per chunk ({}), replan every {} steps",
         out.display(),
         size as f64 / 1e6,
         slim.state.step,
@@ -43,7 +47,8 @@ pub fn run(checkpoint: &std::path::Path, out: &std::path::Path, sampling: Sampli
         slim.config.sampling.steps_per_stream,
         slim.config.sampling.context_tau,
         slim.config.sampling.action_samples,
-        slim.config.sampling.action_consensus.name()
+        slim.config.sampling.action_consensus.name(),
+        slim.config.sampling.replan_every.unwrap_or(slim.config.model.horizon)
     );
     Ok(())
 }

@@ -89,6 +89,9 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             cfg.sampling.action_consensus.name()
         );
     }
+    if let Some(n) = cfg.sampling.replan_every {
+        println!("closed-loop policy: replans every {n} control steps (sampling.replan_every)");
+    }
     println!(
         "observation: {}x{} px, patch {} -> {}x{} grid ({} patches); inputs: {}",
         m.image_height,

@@ -87,6 +87,10 @@ enum Command {
         /// Sampling default to ship with it (`sampling.action_consensus`: medoid or mean).
         #[arg(long, value_parser = action_consensus)]
         action_consensus: Option<modar_core::config::ActionConsensus>,
+        /// Sampling default to ship with it (`sampling.replan_every`: control steps a
+        /// closed-loop policy executes from each chunk before it replans).
+        #[arg(long)]
+        replan_every: Option<usize>,
     },
     /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
     #[command(subcommand)]
@@ -162,13 +166,19 @@ pub fn run() -> Result<()> {
         Command::Compare(args) => inspect::compare(&args),
         Command::Gui(args) => gui::run(&args),
         Command::Sim(cmd) => sim::run(cmd),
-        Command::Export { checkpoint, out, context_tau, steps_per_stream, action_samples, action_consensus } => {
-            export::run(
-                &checkpoint,
-                &out,
-                export::Sampling { context_tau, steps_per_stream, action_samples, action_consensus },
-            )
-        }
+        Command::Export {
+            checkpoint,
+            out,
+            context_tau,
+            steps_per_stream,
+            action_samples,
+            action_consensus,
+            replan_every,
+        } => export::run(
+            &checkpoint,
+            &out,
+            export::Sampling { context_tau, steps_per_stream, action_samples, action_consensus, replan_every },
+        ),
         Command::Data(cmd) => data::run(cmd),
     }
 }

@@ -102,9 +102,10 @@ pub enum SimCommand {
         #[arg(long)]
         checkpoint: Vec<PathBuf>,
         /// Control steps executed from each predicted chunk before the policy replans
-        /// (1 to 16; checkpoints only).
-        #[arg(long, default_value_t = modar_sim::rollout::CHUNK)]
-        replan_every: usize,
+        /// (1 to 16; checkpoints only; default: the checkpoint's sampling.replan_every, else
+        /// the whole chunk).
+        #[arg(long)]
+        replan_every: Option<usize>,
         /// Context noise at inference: re-embed each finished stream at this flow time,
         /// mixed with fresh noise as in training (1 = clean; default: the checkpoint's
         /// sampling.context_tau).
@@ -274,6 +275,8 @@ struct EvalRow {
     checkpoint: Option<PathBuf>,
     /// The context noise the policy sampled with (checkpoints only).
     context_tau: Option<f64>,
+    /// Control steps it executed from each chunk (the expert: a chunk's 16).
+    replan_every: usize,
     /// Action chunks it sampled per inference and how it chose among them (checkpoints only).
     action_samples: Option<(usize, &'static str)>,
     /// Seeds of the episodes it did not solve, for `--seed S --episodes 1 --record`.
@@ -413,7 +416,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let asked = camera.as_deref().map(HeadCamera::by_name).transpose()?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             anyhow::ensure!(
-                (1..=modar_sim::rollout::CHUNK).contains(&replan_every),
+                replan_every.is_none_or(|n| (1..=modar_sim::rollout::CHUNK).contains(&n)),
                 "--replan-every must be 1 to {}",
                 modar_sim::rollout::CHUNK
             );
@@ -452,6 +455,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 for &name in &tasks {
                     let mut view = asked.unwrap_or(modar_sim::scene::HEAD_CAMERA);
                     let (mut used_tau, mut used_samples) = (None, None);
+                    let mut used_replan = modar_sim::rollout::CHUNK;
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
@@ -466,12 +470,17 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             }
                             used_tau = Some(p.context_tau());
                             used_samples = Some((p.action_samples(), p.action_consensus().name()));
-                            Box::new(p.replanning_every(replan_every))
+                            let p = match replan_every {
+                                Some(n) => p.replanning_every(n),
+                                None => p,
+                            };
+                            used_replan = p.replan_every();
+                            Box::new(p)
                         }
                     };
                     let mut world = World::with_camera(name, &urdf, true, &view)?;
                     let mut recorder =
-                        record.as_ref().map(|d| RolloutRecorder::new(&d.join(&prefix), &grids, replan_every));
+                        record.as_ref().map(|d| RolloutRecorder::new(&d.join(&prefix), &grids, used_replan));
                     let mut logger = match (&rec, &robot) {
                         (Some(rec), Some(robot)) => Some(RolloutRerun { log: RolloutLog::new(rec, robot, &prefix) }),
                         _ => None,
@@ -516,6 +525,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         checkpoint: path.clone(),
                         context_tau: used_tau,
                         action_samples: used_samples,
+                        replan_every: used_replan,
                         failed_seeds,
                         grasp_xy_cm,
                         per_episode,
@@ -555,7 +565,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         "task": r.task,
                         "episodes": episodes,
                         "first_seed": seed,
-                        "replan_every": replan_every,
+                        "replan_every": r.replan_every,
                         "action_samples": r.action_samples.map(|a| a.0),
                         "action_consensus": r.action_samples.map(|a| a.1),
                         "context_tau": r.context_tau,
