@@ -142,7 +142,7 @@ pub struct SamplingConfig {
     /// Flow time a finished stream is re-embedded at as context (1 = clean).
     pub context_tau: f64,
     /// Action chunks a closed-loop policy samples per inference (independent initial
-    /// noises, one batch) and executes the mean of; 1 = one draw. Left out of the file
+    /// noises, one batch) and executes the consensus of; 1 = one draw. Left out of the file
     /// while 1, so such configs stay readable by builds from before the field.
     #[serde(skip_serializing_if = "is_one")]
     pub action_samples: usize,

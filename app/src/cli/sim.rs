@@ -112,10 +112,10 @@ pub enum SimCommand {
         #[arg(long, value_parser = super::context_tau)]
         context_tau: Option<f64>,
         /// Action chunks sampled per inference, each from its own initial noise (one batch,
-        /// every stream); the policy executes their mean instead of one draw (1 to 64;
+        /// every stream); the policy executes their consensus instead of one draw (1 to 64;
         /// default: the checkpoint's sampling.action_samples; inference costs about this
         /// many times more).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=64))]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=modar_core::config::MAX_ACTION_SAMPLES as u64))]
         action_samples: Option<u64>,
         /// How those chunks become the executed one: `medoid` (the most typical draw) or
         /// `mean` (default: the checkpoint's sampling.action_consensus, medoid).
@@ -190,15 +190,25 @@ fn parse_handovers(s: &str) -> Result<Vec<usize>> {
     Ok(steps)
 }
 
+/// Command-line overrides of a checkpoint's closed-loop sampling defaults; `None` keeps
+/// the checkpoint's.
+#[derive(Debug, Default, Clone, Copy)]
+struct PolicyOverrides {
+    context_tau: Option<f64>,
+    action_samples: Option<usize>,
+    action_consensus: Option<modar_core::config::ActionConsensus>,
+    replan_every: Option<usize>,
+}
+
 /// Loads checkpoint `path` as the policy for task `name`: through the camera its episodes
 /// were recorded with (`asked` must be that one), with live DINO features when it observes
-/// them, and context noise at `context_tau` when given.
+/// them, and the sampling `overrides` applied.
 fn model_policy(
     path: &std::path::Path,
     name: &str,
     asked: Option<HeadCamera>,
     live_dino: Option<&modar_sim::model_policy::LiveDino>,
-    context_tau: Option<f64>,
+    overrides: PolicyOverrides,
 ) -> Result<modar_sim::model_policy::ModelPolicy> {
     let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
     if let Some(a) = asked
@@ -220,8 +230,17 @@ fn model_policy(
         })?;
         p = p.with_dino(d);
     }
-    if let Some(tau) = context_tau {
+    if let Some(tau) = overrides.context_tau {
         p = p.with_context_tau(tau)?;
+    }
+    if let Some(k) = overrides.action_samples {
+        p = p.with_action_samples(k)?;
+    }
+    if let Some(how) = overrides.action_consensus {
+        p = p.with_action_consensus(how);
+    }
+    if let Some(n) = overrides.replan_every {
+        p = p.replanning_every(n);
     }
     Ok(p)
 }
@@ -332,7 +351,15 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 let mut world = World::with_camera(name, &urdf, true, &camera)?;
                 let mut policy = takeover
                     .as_deref()
-                    .map(|p| model_policy(p, name, Some(camera), live.as_ref(), context_tau))
+                    .map(|p| {
+                        model_policy(
+                            p,
+                            name,
+                            Some(camera),
+                            live.as_ref(),
+                            PolicyOverrides { context_tau, ..Default::default() },
+                        )
+                    })
                     .transpose()?;
                 let pb = bar(episodes as u64);
                 pb.set_message(name);
@@ -420,6 +447,12 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 "--replan-every must be 1 to {}",
                 modar_sim::rollout::CHUNK
             );
+            let overrides = PolicyOverrides {
+                context_tau,
+                action_samples: action_samples.map(|k| k as usize),
+                action_consensus,
+                replan_every,
+            };
             let urdf = urdf.unwrap_or_else(default_urdf);
             let policies: Vec<Option<PathBuf>> =
                 if checkpoint.is_empty() { vec![None] } else { checkpoint.into_iter().map(Some).collect() };
@@ -459,21 +492,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
-                            let p = model_policy(path, name, asked, live_dino.as_ref(), context_tau)?;
+                            let p = model_policy(path, name, asked, live_dino.as_ref(), overrides)?;
                             view = p.camera();
-                            let mut p = match action_samples {
-                                Some(k) => p.with_action_samples(k as usize)?,
-                                None => p,
-                            };
-                            if let Some(how) = action_consensus {
-                                p = p.with_action_consensus(how);
-                            }
                             used_tau = Some(p.context_tau());
                             used_samples = Some((p.action_samples(), p.action_consensus().name()));
-                            let p = match replan_every {
-                                Some(n) => p.replanning_every(n),
-                                None => p,
-                            };
                             used_replan = p.replan_every();
                             Box::new(p)
                         }

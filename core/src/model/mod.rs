@@ -60,7 +60,7 @@ impl Observation {
     /// sample 1, ...): one observation sampled with `k` independent noises in one pass.
     pub fn repeat_each(&self, k: usize) -> Result<Self> {
         if k == 0 {
-            return Err(crate::ModarError::config("action samples", "must be at least 1"));
+            return Err(crate::ModarError::config("sampling.action_samples", "must be at least 1"));
         }
         self.map(|t| {
             let mut times = vec![1; t.rank() + 1];
