@@ -130,7 +130,7 @@ pub struct ObjectiveConfig {
     pub tau: TauDistributions,
 }
 
-/// The most action chunks a policy may average per inference (`sampling.action_samples`).
+/// The most action chunks a policy may sample per inference (`sampling.action_samples`).
 pub const MAX_ACTION_SAMPLES: usize = 64;
 
 /// Sampling defaults.
