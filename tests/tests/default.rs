@@ -51,10 +51,10 @@ fn the_default_checkpoint_beats_the_data_mean_and_no_change_on_held_out_episodes
         let (ok, out, err) = run_modar(&["sample", "--checkpoint", &ckpt, "--episode", &ep, "--frame", "10"]);
         assert!(ok, "{err}");
         // Every stream it predicts, tracks included, by a margin: the default measured
-        // 0.14-0.24x the data mean on tracks, 0.06-0.10x on depth, 0.15-0.21x on rgb and
+        // 0.13-0.20x the data mean on tracks, 0.06-0.11x on depth, 0.15-0.18x on rgb and
         // 0.04-0.08x on actions on these episodes (the 6,311-step checkpoint of 2026-12-17:
-        // 0.26-0.43, 0.09-0.25, 0.25-0.34, 0.07-0.19), and 0.14-0.24x, 0.15-0.21x,
-        // 0.23-0.30x the no-change predictor on tracks, depth and rgb. A model that predicts
+        // 0.26-0.43, 0.09-0.25, 0.25-0.34, 0.07-0.19), and 0.13-0.20x, 0.16-0.22x,
+        // 0.20-0.30x the no-change predictor on tracks, depth and rgb. A model that predicts
         // no motion, the layout without the scene, or the mean itself fails this.
         assert_beats_baselines("default", task, &out, 0.4);
     }
@@ -83,7 +83,7 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     assert!(out.contains("3 episodes x 3 frames") && out.contains("with the ground-truth futures"), "{out}");
     let line = std::fs::read_to_string(&json).unwrap();
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
-    assert_eq!(v["step"], 3000, "{v}");
+    assert_eq!(v["step"], 4000, "{v}");
     let overall = &v["overall"];
     for stream in ["tracks", "depth", "rgb", "actions"] {
         let s = &overall["streams"][stream];
@@ -92,7 +92,7 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
         assert!(model.is_finite() && model < 0.7 * mean, "{stream}: model {model} vs data mean {mean}");
     }
     // The no-change predictor (futures copied from the observation, tracks still): the
-    // default measured 0.29x it on tracks, 0.34x on depth and 0.43x on rgb here, so its futures
+    // default measured 0.28x it on tracks, 0.29x on depth and 0.35x on rgb here, so its futures
     // predict what moves; a model that copied its input would score 1. Actions have none.
     for stream in ["tracks", "depth", "rgb"] {
         let s = &overall["streams"][stream];
@@ -205,9 +205,11 @@ fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     assert!(default.contains("replans every 8 control steps"), "{default}");
     assert!(!twin.contains("action chunks per inference") && !twin.contains("replans every"), "{twin}");
     for out in [&default, &twin] {
-        // Both fine-tuned from the 20,000-step pair alike, with the same proprio noise.
-        assert!(out.contains("step 3000,") && out.contains("formulation: modar"), "{out}");
-        assert!(out.contains("at step 20000 (320000 samples"), "{out}");
+        // Both fine-tuned alike from the earlier shipped pair (20,000 steps + 3,000
+        // annealed), 4,000 more annealed steps on more demonstrations, same proprio noise.
+        assert!(out.contains("step 4000,") && out.contains("formulation: modar"), "{out}");
+        assert!(out.contains("at step 3000 (48000 samples"), "{out}");
+        assert!(out.contains("which started from") && out.contains("at step 20000 (320000 samples"), "{out}");
         assert!(out.contains("training augmentation: proprio input + N(0, 0.2^2)"), "{out}");
     }
     // Everything but the objective line and the checkpoint's own header agrees.
@@ -219,9 +221,9 @@ fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     };
     assert_eq!(body(&default), body(&twin));
 
-    // The twin measured 0.10-0.23x the data mean on tracks, 0.07-0.10x on depth, 0.18-0.20x
-    // on rgb and 0.09-0.13x on actions on these episodes, 0.10-0.23x, 0.15-0.24x and
-    // 0.22-0.35x the no-change predictor on tracks, depth and rgb.
+    // The twin measured 0.10-0.22x the data mean on tracks, 0.07-0.10x on depth, 0.17-0.19x
+    // on rgb and 0.08-0.13x on actions on these episodes, 0.10-0.22x, 0.14-0.23x and
+    // 0.19-0.33x the no-change predictor on tracks, depth and rgb.
     for task in ["lift", "place_in_bin", "press_buttons"] {
         let ep = asset(&format!("{task}_00099.mcap"));
         let twin = asset("tiny-sim-beta0.safetensors");
@@ -313,7 +315,7 @@ fn an_exported_copy_samples_with_the_defaults_it_was_given() {
     let (ok, info, err) = run_modar(&["info", "--checkpoint", copy]);
     assert!(ok, "{err}");
     assert!(info.contains("sampling defaults: 4 steps per stream, context tau 0.3 "), "{info}");
-    assert!(info.contains("step 3000,"), "{info}");
+    assert!(info.contains("step 4000,"), "{info}");
 
     // compare's rows: root, label words..., tracks depth rgb actions secs.
     let rrd = dir.join("c.rrd");
