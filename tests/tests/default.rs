@@ -9,6 +9,10 @@ use std::path::PathBuf;
 
 use modar_tests::run_modar;
 
+/// The shipped checkpoints' step count (both were fine-tuned alike), as `modar info` and
+/// `modar heldout --json` report it.
+const DEFAULT_STEP: u64 = 4000;
+
 fn asset(name: &str) -> String {
     PathBuf::from(env!("MODAR_ROOT")).join("assets/default").join(name).display().to_string()
 }
@@ -83,7 +87,7 @@ fn heldout_averages_every_stream_over_frames_and_splits_the_action_error() {
     assert!(out.contains("3 episodes x 3 frames") && out.contains("with the ground-truth futures"), "{out}");
     let line = std::fs::read_to_string(&json).unwrap();
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
-    assert_eq!(v["step"], 4000, "{v}");
+    assert_eq!(v["step"], DEFAULT_STEP, "{v}");
     let overall = &v["overall"];
     for stream in ["tracks", "depth", "rgb", "actions"] {
         let s = &overall["streams"][stream];
@@ -199,15 +203,15 @@ fn the_context_noise_twin_differs_from_the_default_only_in_context_noise() {
     assert!(twin.contains("context noise beta 0 "), "{twin}");
     assert!(twin.contains("sampling defaults: 8 steps per stream, context tau 1 "), "{twin}");
     // in closed loop the default executes the medoid of 8 sampled action chunks and
-    // replans every 8 steps, the twin one draw of a whole chunk: what measured best for
-    // each (docs/results.md)
+    // replans every 8 steps, the twin one draw of a whole chunk (the medoid measured no
+    // better for it; docs/results.md)
     assert!(default.contains("samples 8 action chunks per inference and executes their medoid"), "{default}");
     assert!(default.contains("replans every 8 control steps"), "{default}");
     assert!(!twin.contains("action chunks per inference") && !twin.contains("replans every"), "{twin}");
     for out in [&default, &twin] {
         // Both fine-tuned alike from the earlier shipped pair (20,000 steps + 3,000
         // annealed), 4,000 more annealed steps on more demonstrations, same proprio noise.
-        assert!(out.contains("step 4000,") && out.contains("formulation: modar"), "{out}");
+        assert!(out.contains(&format!("step {DEFAULT_STEP},")) && out.contains("formulation: modar"), "{out}");
         assert!(out.contains("at step 3000 (48000 samples"), "{out}");
         assert!(out.contains("which started from") && out.contains("at step 20000 (320000 samples"), "{out}");
         assert!(out.contains("training augmentation: proprio input + N(0, 0.2^2)"), "{out}");
@@ -315,7 +319,7 @@ fn an_exported_copy_samples_with_the_defaults_it_was_given() {
     let (ok, info, err) = run_modar(&["info", "--checkpoint", copy]);
     assert!(ok, "{err}");
     assert!(info.contains("sampling defaults: 4 steps per stream, context tau 0.3 "), "{info}");
-    assert!(info.contains("step 4000,"), "{info}");
+    assert!(info.contains(&format!("step {DEFAULT_STEP},")), "{info}");
 
     // compare's rows: root, label words..., tracks depth rgb actions secs.
     let rrd = dir.join("c.rrd");
