@@ -219,6 +219,7 @@ impl Policy for ModelPolicy {
             rgb: &image.rgb,
             depth: &image.depth,
             size,
+            depth_size: size,
             dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
         };
         let mut obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;

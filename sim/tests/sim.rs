@@ -600,7 +600,7 @@ fn several_action_samples_execute_their_mean_or_their_medoid() {
     let model = ckpt.model(modar_core::checkpoint::WeightSet::Ema, &default, &candle_core::Device::Cpu).unwrap();
     let q: Vec<f32> = input.proprio.iter().map(|&v| v as f32).collect();
     let size = (modar_sim::scene::IMAGE_HEIGHT, modar_sim::scene::IMAGE_WIDTH);
-    let live = LiveFrame { rgb: &image.rgb, depth: &image.depth, size, dino: None };
+    let live = LiveFrame { rgb: &image.rgb, depth: &image.depth, size, depth_size: size, dino: None };
     let task = ckpt.tasks.iter().position(|t| t == "place_in_bin").unwrap() as u32;
     let obs = live_observation(&model.config().model, &live, Some(&q), task, &candle_core::Device::Cpu).unwrap();
     let obs8 = obs.repeat_each(8).unwrap();

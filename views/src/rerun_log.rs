@@ -28,6 +28,8 @@ use crate::robot::{Pose, RobotModel, Shape};
 pub const DENOISE_STEP: &str = "denoise_step";
 /// Timeline of episode control steps.
 pub const FRAME: &str = "frame";
+/// Timeline of `modar serve`'s log: the served request's number (from 0).
+pub const REQUEST: &str = "request";
 
 fn rr_err(e: impl std::fmt::Display) -> ViewError {
     ViewError::Rerun(e.to_string())
@@ -68,6 +70,9 @@ pub struct RerunObserver<'a> {
     obs_rgb: Option<Picture>,
     plot: ChunkPlot,
     failures: usize,
+    /// The observation (and the tracks' backdrop) logged static, as one inspection does;
+    /// false puts them on the timelines set (one per served request).
+    static_context: bool,
 }
 
 /// Colour of the predicted action chunk (the robot's predicted pose is untinted).
@@ -85,6 +90,29 @@ impl<'a> RerunObserver<'a> {
     /// `joints` names the action dimensions (the robot's actuated joints; missing names
     /// read `joint_N`, as in [`joint_name`]).
     pub fn new(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch, joints: &[String]) -> Result<Self> {
+        let mut obs = Self::prepared(rec, root, model, batch, joints, true)?;
+        obs.log_ground_truth(batch)?;
+        Ok(obs)
+    }
+
+    /// Prepares logging one inference on a live observation `batch` without ground truth
+    /// (a served request): the observation goes on the timelines the caller set (e.g.
+    /// `request`), so each request keeps its own; the model's mask and the chunk plot's
+    /// axes are static.
+    pub fn live(rec: &'a RecordingStream, root: &str, model: &Wam, batch: &Batch, joints: &[String]) -> Result<Self> {
+        Self::prepared(rec, root, model, batch, joints, false)
+    }
+
+    /// The observer with the observation, the chunk plot's axes and the mask logged;
+    /// `batch` is kept as ground truth where `static_context` (one inspection).
+    fn prepared(
+        rec: &'a RecordingStream,
+        root: &str,
+        model: &Wam,
+        batch: &Batch,
+        joints: &[String],
+        static_context: bool,
+    ) -> Result<Self> {
         let m = &model.config().model;
         let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
         let mut obs = Self {
@@ -92,19 +120,25 @@ impl<'a> RerunObserver<'a> {
             root,
             future_times: m.future_times.clone(),
             painter: Painter::new(model, batch)?,
-            ground_truth: Some(batch.clone()),
+            ground_truth: static_context.then(|| batch.clone()),
             log_x_tau: true,
             attention: AttentionSteps::Last,
             final_errors: BTreeMap::new(),
             obs_rgb: None,
             plot: ChunkPlot::of_model(model),
             failures: 0,
+            static_context,
         };
         obs.log_observation(batch)?;
-        obs.log_ground_truth(batch)?;
         obs.log_chunk_axes(batch, joints)?;
         obs.log_mask(model)?;
         Ok(obs)
+    }
+
+    /// Logs `a` at `path`: static, or on the current timelines (see `static_context`).
+    fn log_context(&self, path: impl Into<String>, a: &dyn rerun::AsComponents) -> Result<()> {
+        if self.static_context { self.rec.log_static(path.into(), a) } else { self.rec.log(path.into(), a) }
+            .map_err(rr_err)
     }
 
     /// The chunk plot's cells and joint names, and the demonstration's chunk over its
@@ -137,17 +171,17 @@ impl<'a> RerunObserver<'a> {
         let f = &batch.obs.frames;
         if let Some(rgb) = f.get(&Modality::Rgb) {
             let p = rgb_picture(&rgb.get(0)?)?;
-            self.rec.log_static(self.path("obs/rgb"), &image(&p)).map_err(rr_err)?;
+            self.log_context(self.path("obs/rgb"), &image(&p))?;
             self.obs_rgb = Some(p);
         }
         if let Some(d) = f.get(&Modality::Depth) {
             let depth = depth_image(&d.get(0)?, self.painter.depth_range)?;
-            self.rec.log_static(self.path("obs/depth"), &depth).map_err(rr_err)?;
+            self.log_context(self.path("obs/depth"), &depth)?;
         }
         if let Some(d) = f.get(&Modality::Dino)
             && let Some(p) = self.painter.picture(Modality::Dino, &d.get(0)?)?
         {
-            self.rec.log_static(self.path("obs/dino"), &image(&p)).map_err(rr_err)?;
+            self.log_context(self.path("obs/dino"), &image(&p))?;
         }
         Ok(())
     }
@@ -217,7 +251,7 @@ impl<'a> RerunObserver<'a> {
                 for j in 0..xh.dim(0)? {
                     let base = self.path(&format!("pred/{name}/{}", future_name(&self.future_times, j)));
                     if let (Modality::Tracks, Some(p)) = (m, &self.obs_rgb) {
-                        self.rec.log_static(format!("{base}/image"), &image(p)).map_err(rr_err)?;
+                        self.log_context(format!("{base}/image"), &image(p))?;
                     }
                     self.log_frame(&format!("{base}/x_hat"), m, &xh.get(j)?, false)?;
                     if self.log_x_tau {
@@ -414,15 +448,31 @@ pub fn log_robot_chunk(
 /// The default layout: observation and ground truth, per-modality predictions, robot and
 /// action curves, attention — one tab per run root.
 pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
+    inspection_layout(roots, modalities, future_times, DENOISE_STEP)
+}
+
+/// The layout of `modar serve`'s log: one inspection's views, opened on the `request`
+/// timeline (each served inference's final predictions, following the requests as they
+/// come; the `denoise_step` timeline shows the latest request's steps).
+pub fn serve_blueprint(modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
+    inspection_layout(&[String::new()], modalities, future_times, REQUEST)
+}
+
+fn inspection_layout(
+    roots: &[String],
+    modalities: &[Modality],
+    future_times: &[usize],
+    timeline: &str,
+) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{ContainerLike, Tabs};
     let runs: Vec<(String, String)> =
         roots.iter().map(|r| (r.clone(), if r.is_empty() { "run".to_string() } else { r.clone() })).collect();
     let mut tabs = inspection_tabs(&runs, modalities, future_times);
     let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
-    // Open on the denoising timeline at its last step (the final prediction of every
-    // stream, following the data as it streams in); the user scrubs back through the steps.
+    // Open on the timeline at its last step (the final prediction of every stream,
+    // following the data as it streams in); the user scrubs back through the steps.
     let time = rerun::blueprint::TimePanel::new()
-        .with_timeline(DENOISE_STEP)
+        .with_timeline(timeline)
         .with_fps(8.0)
         .with_play_state(rerun::blueprint::components::PlayState::Following);
     rerun::blueprint::Blueprint::new(root).with_time_panel(time)

@@ -24,18 +24,8 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             s.train_secs,
             s.best_val_loss.map_or("n/a".to_string(), |b| format!("{b:.4}"))
         );
-        for (i, src) in s.init_from.iter().enumerate() {
-            let observation = src
-                .observation
-                .map_or(String::new(), |[h, w, p]| format!("; its observation was {h}x{w} px in {p} px patches"));
-            println!(
-                "  {} {} at step {} ({} samples, {:.0} s of training){observation}",
-                if i == 0 { "fine-tuned from" } else { "  which started from" },
-                src.path,
-                src.step,
-                src.samples_seen,
-                src.train_secs
-            );
+        for line in crate::session::lineage(&ckpt) {
+            println!("  {line}");
         }
         println!("  tasks: {}", tasks.join(", "));
         println!(

@@ -10,6 +10,7 @@ mod info;
 mod inspect;
 mod loss;
 mod sample;
+mod serve;
 mod sim;
 mod train;
 
@@ -95,6 +96,9 @@ enum Command {
     /// The MuJoCo bimanual tasks: list them, record demonstrations, evaluate policies.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// Serve a checkpoint as a policy over openpi's websocket protocol (openpi-client's
+    /// WebsocketClientPolicy): observations in, action chunks out, one request at a time.
+    Serve(serve::ServeArgs),
     /// Demonstration episodes (MCAP files, see docs/data-format.md).
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -180,6 +184,7 @@ pub fn run() -> Result<()> {
             export::Sampling { context_tau, steps_per_stream, action_samples, action_consensus, replan_every },
         ),
         Command::Data(cmd) => data::run(cmd),
+        Command::Serve(args) => serve::run(&args),
     }
 }
 

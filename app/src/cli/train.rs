@@ -54,6 +54,11 @@ pub struct TrainArgs {
     /// A folder of `.mcap` episodes.
     #[arg(long)]
     data: PathBuf,
+    /// A folder of validation episodes, kept apart from --data (which is then all
+    /// training data): one validation set for runs on different training folders.
+    /// Default: the last train.val_fraction of each task's --data episodes by file name.
+    #[arg(long)]
+    val_data: Option<PathBuf>,
     /// Run folder: checkpoints/, metrics.jsonl, config.toml, stats.json.
     #[arg(long)]
     out: PathBuf,
@@ -243,9 +248,27 @@ struct Data {
     val_entries: Vec<EpisodeEntry>,
 }
 
-fn open_data(data: &Path, cfg: &Config, tasks: &[String]) -> Result<Data> {
+/// The training and validation episodes: --data and --val-data, or --data split.
+fn episodes(data: &Path, val_data: Option<&Path>, cfg: &Config) -> Result<(Vec<EpisodeEntry>, Vec<EpisodeEntry>)> {
     let entries = index_dir(data)?;
-    let (train, val) = split_validation(entries, cfg.train.val_fraction);
+    let Some(v) = val_data else { return Ok(split_validation(entries, cfg.train.val_fraction)) };
+    let val = index_dir(v)?;
+    anyhow::ensure!(!val.is_empty(), "--val-data {}: no episodes", v.display());
+    let canonical = |e: &EpisodeEntry| std::fs::canonicalize(&e.path).unwrap_or_else(|_| e.path.clone());
+    let held: std::collections::BTreeSet<PathBuf> = val.iter().map(canonical).collect();
+    if let Some(both) = entries.iter().find(|e| held.contains(&canonical(e))) {
+        anyhow::bail!(
+            "--val-data {}: {} is also a training episode in --data {}",
+            v.display(),
+            both.path.display(),
+            data.display()
+        );
+    }
+    Ok((entries, val))
+}
+
+fn open_data(data: &Path, val_data: Option<&Path>, cfg: &Config, tasks: &[String]) -> Result<Data> {
+    let (train, val) = episodes(data, val_data, cfg)?;
     anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
     let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
     let mut batches = Vec::new();
@@ -390,7 +413,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             );
         }
     }
-    let data = open_data(&args.data, &cfg, trainer.tasks())?;
+    let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks())?;
     let (train_ds, val, n_val) = (data.train, data.val_batches, data.val_entries.len());
     let (lab, act) = train_ds.pool_sizes();
     println!(
@@ -443,9 +466,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
 fn fresh(args: &TrainArgs, dev: &Device) -> Result<Trainer> {
     let mut cfg = base_config(args)?.context("give --preset or --config (or --resume, or --init)")?;
     apply_overrides(&mut cfg, args)?;
-    let entries = index_dir(&args.data)?;
-    let tasks = task_names(&entries);
-    let (train_entries, _) = split_validation(entries, cfg.train.val_fraction);
+    let (train_entries, _) = episodes(&args.data, args.val_data.as_deref(), &cfg)?;
+    let tasks = task_names(&train_entries);
     let files: Vec<PathBuf> = train_entries.iter().map(|e| e.path.clone()).collect();
     let stats = NormStats::compute(&files)?;
     stats.save(&args.out.join("stats.json"))?;

@@ -11,6 +11,7 @@
 pub mod dino;
 pub mod rerun;
 pub mod rollout;
+pub mod serve;
 pub mod synthetic;
 pub mod viser;
 
@@ -107,6 +108,29 @@ pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
             Ok((model.with_compute_dtype(spec.precision.dtype()), Vec::new()))
         }
     }
+}
+
+/// Where a checkpoint's weights came from, one line per earlier run it was fine-tuned
+/// from (newest first), as `modar info` prints it; empty for a run trained from scratch.
+pub fn lineage(ckpt: &Checkpoint) -> Vec<String> {
+    ckpt.state
+        .init_from
+        .iter()
+        .enumerate()
+        .map(|(i, src)| {
+            let observation = src
+                .observation
+                .map_or(String::new(), |[h, w, p]| format!("; its observation was {h}x{w} px in {p} px patches"));
+            format!(
+                "{} {} at step {} ({} samples, {:.0} s of training){observation}",
+                if i == 0 { "fine-tuned from" } else { "  which started from" },
+                src.path,
+                src.step,
+                src.samples_seen,
+                src.train_secs
+            )
+        })
+        .collect()
 }
 
 /// As [`load_model`] for a checkpoint already read from `path` (for callers that also

@@ -253,9 +253,13 @@ pub fn collate(windows: &[Window], cfg: &ModelConfig, device: &Device) -> Result
 /// their shape `[C, rows, cols]`, for models that observe DINO.
 #[derive(Debug, Clone, Copy)]
 pub struct LiveFrame<'a> {
+    /// `[H, W, 3]` sRGB bytes of `size`.
     pub rgb: &'a [u8],
+    /// Depth in metres, `[H, W]` of `depth_size`.
     pub depth: &'a [f32],
     pub size: (usize, usize),
+    /// `(H, W)` of `depth` (a depth camera may have its own resolution).
+    pub depth_size: (usize, usize),
     pub dino: Option<(&'a [f32], [usize; 3])>,
 }
 
@@ -275,7 +279,18 @@ pub fn live_observation(
     for &m in &cfg.observation {
         let (values, c, h, w) = match m {
             Modality::Rgb => (resize_rgb(live.rgb, size, (oh, ow)).ok_or_else(|| bad("rgb"))?, 3, oh, ow),
-            Modality::Depth => (resize_plane(live.depth, size, (oh, ow)).ok_or_else(|| bad("depth"))?, 1, oh, ow),
+            Modality::Depth => (
+                resize_plane(live.depth, live.depth_size, (oh, ow)).ok_or_else(|| {
+                    ModarError::Batch(format!(
+                        "live depth of size {:?} ({} values) cannot be resized to the model's",
+                        live.depth_size,
+                        live.depth.len()
+                    ))
+                })?,
+                1,
+                oh,
+                ow,
+            ),
             Modality::Dino => {
                 let (v, [c, r, cc]) = live.dino.ok_or_else(|| {
                     ModarError::Batch(

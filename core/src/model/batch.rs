@@ -31,6 +31,21 @@ impl Batch {
         self.obs.batch_size()
     }
 
+    /// An observation alone as a batch: no targets, no action labels (zero chunks of
+    /// `horizon x action_dim`, marked unlabeled), for views that take a batch where no
+    /// ground truth exists (a served request).
+    pub fn unlabeled(obs: Observation, horizon: usize, action_dim: usize) -> Result<Self> {
+        let b = obs.batch_size()?;
+        let dev = obs.proprio.device().clone();
+        Ok(Self {
+            actions: Tensor::zeros((b, horizon, action_dim), candle_core::DType::F32, &dev)?,
+            action_valid: Tensor::zeros((b, horizon), candle_core::DType::F32, &dev)?,
+            labeled: Tensor::zeros(b, candle_core::DType::F32, &dev)?,
+            targets: BTreeMap::new(),
+            obs,
+        })
+    }
+
     /// True where sample `i` carries an action chunk (its `labeled` entry is 1).
     pub fn is_labeled(&self, i: usize) -> Result<bool> {
         Ok(self.labeled.get(i)?.to_scalar::<f32>()? == 1.0)
