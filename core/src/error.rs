@@ -29,6 +29,9 @@ pub enum ModarError {
     /// A checkpoint file is unreadable, incomplete or does not fit the model.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
+    /// A folder another writer holds (`core::lock`), or its lock file is unusable.
+    #[error("{path}: {reason}")]
+    Lock { path: PathBuf, reason: String },
     /// A DINOv2 weights file is missing, unreadable or not a DINOv2 checkpoint.
     #[error("DINOv2 weights {path}: {reason}")]
     Weights { path: PathBuf, reason: String },

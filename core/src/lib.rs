@@ -37,6 +37,7 @@ pub mod error;
 pub mod eval;
 pub mod formulation;
 pub mod geometry;
+pub mod lock;
 pub mod model;
 pub mod nn;
 pub mod sampling;

@@ -101,3 +101,36 @@ fn larger_recordings_are_resized_to_the_model_and_track_pixels_rescaled() {
     let t = &w.targets[&Modality::Tracks];
     assert_eq!((t[0], t[1], t[2]), (2.0, 4.0, 1.0), "dx / 4 and dy / 2 into the model's pixels");
 }
+
+#[test]
+fn shapes_from_the_file_are_checked_against_the_config_naming_both() {
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    // DINO features of another encoder width (a 32-channel PCA for a 384-wide model)
+    let mut ep = episode(24, true, &cfg);
+    let [_, r, c] = ep.meta.dino_shape.unwrap();
+    ep.meta.dino_shape = Some([32, r, c]);
+    let model = modar_core::config::ModelConfig { dino_dim: 384, ..cfg.clone() };
+    let e = window(&ep, Path::new("annotated.mcap"), 0, &model, 0).unwrap_err().to_string();
+    for part in ["annotated.mcap", "/features/dino", "32 channels", "dino_shape [32", "model.dino_dim = 384"] {
+        assert!(e.contains(part), "`{part}` missing from: {e}");
+    }
+    // proprio and actions of another robot
+    let mut ep = episode(24, true, &cfg);
+    for f in &mut ep.frames {
+        f.proprio.as_mut().unwrap().truncate(6);
+    }
+    let e = window(&ep, Path::new("arm6.mcap"), 3, &cfg, 0).unwrap_err().to_string();
+    assert!(e.contains("arm6.mcap") && e.contains("6 joint positions") && e.contains("model.proprio_dim = 14"), "{e}");
+    let mut ep = episode(24, true, &cfg);
+    for f in &mut ep.frames {
+        f.action.as_mut().unwrap().truncate(7);
+    }
+    let e = window(&ep, Path::new("arm7.mcap"), 3, &cfg, 0).unwrap_err().to_string();
+    assert!(e.contains("/robot/action") && e.contains("7 action values") && e.contains("model.action_dim = 14"), "{e}");
+    // a camera the episode does not have
+    let mut ep = episode(24, true, &cfg);
+    ep.meta.has_depth = false;
+    let e = window(&ep, Path::new("rgb-only.mcap"), 3, &cfg, 0).unwrap_err().to_string();
+    assert!(e.contains("/camera/depth") && e.contains("no depth frames"), "{e}");
+}

@@ -367,3 +367,49 @@ fn the_paper_streams_run_on_simulated_episodes_with_dino_features() {
     assert!(!ok && err.contains("not a DINOv2 checkpoint") && err.contains("best.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Two recorders into one folder: the second is refused, naming the first; once the first
+/// is gone (killed), the folder's stale lock is taken over.
+#[test]
+fn a_second_recorder_into_a_folder_in_use_is_refused() {
+    use std::time::{Duration, Instant};
+    let dir = std::env::temp_dir().join(format!("modar-record-lock-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let d = dir.to_str().unwrap();
+    let mut first = std::process::Command::new(modar_tests::modar_bin())
+        .args(["sim", "record", "--task", "lift", "--episodes", "50", "--out", d])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while !dir.join(".modar.lock").exists() {
+        assert!(t.elapsed() < Duration::from_secs(60), "the recorder never locked its folder");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let (ok, _, err) = run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", d, "--seed", "7"]);
+    assert!(!ok, "a second recorder started on a folder in use");
+    assert!(err.contains(&format!("pid {}: modar sim record --out", first.id())), "{err}");
+    // killed (SIGKILL) while writing its second episode: every file that reads as an
+    // episode is a whole one
+    let mcaps = || {
+        std::fs::read_dir(&dir)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap"))
+            .count()
+    };
+    while mcaps() == 0 {
+        assert!(t.elapsed() < Duration::from_secs(120), "the recorder wrote no episode");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let (ok, _, err) = run_modar(&["data", "inspect", d]);
+    assert!(ok, "a killed recorder left a file that does not read as an episode: {err}");
+    let (ok, out, err) = run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--out", d, "--seed", "7"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("lift: wrote 1 episodes") && err.contains("took over a lock"), "{out}\n{err}");
+    assert!(!dir.join(".modar.lock").exists(), "a finished recorder leaves no lock");
+    std::fs::remove_dir_all(&dir).ok();
+}

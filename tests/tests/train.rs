@@ -354,6 +354,24 @@ fn kill_9_loses_at_most_one_interval_and_never_leaves_a_partial_checkpoint() {
             assert!(t.elapsed() < Duration::from_secs(120), "cycle {cycle}: no checkpoints appeared");
             std::thread::sleep(Duration::from_millis(5));
         }
+        if cycle == 0 {
+            // a second writer on the same run folder is refused, naming the first
+            let (ok, _, err) = run_modar(&[
+                "train",
+                "--data",
+                data.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--steps",
+                "1000",
+                "--resume",
+            ]);
+            assert!(!ok, "a second `modar train` on a folder in use started");
+            assert!(
+                err.contains(&format!("pid {}: modar train --out", child.id())) && err.contains("being written by"),
+                "{err}"
+            );
+        }
         std::thread::sleep(Duration::from_millis(delay_ms));
         child.kill().unwrap(); // SIGKILL
         child.wait().unwrap();
@@ -382,6 +400,7 @@ fn kill_9_loses_at_most_one_interval_and_never_leaves_a_partial_checkpoint() {
         "--resume",
     ]);
     assert!(ok, "{err}");
+    assert!(err.contains("took over a lock left by a process that is gone"), "the killed run's lock is stale: {err}");
     let steps: Vec<u64> = losses(&out).iter().map(|l| l.0).collect();
     assert_eq!(steps, (1..=newest + 2).collect::<Vec<_>>(), "one metrics line per step, none repeated");
     std::fs::remove_dir_all(&dir).ok();

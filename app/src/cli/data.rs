@@ -90,6 +90,13 @@ pub fn run(cmd: DataCommand) -> Result<()> {
         DataCommand::Inspect { path } => data_inspect(&path),
         DataCommand::Stats { path, out } => data_stats(&path, out),
         DataCommand::Dino { path, weights, grid, pca, force } => {
+            // It rewrites the folder's episodes: one writer at a time.
+            let dir = if path.is_dir() {
+                path.clone()
+            } else {
+                path.parent().filter(|p| !p.as_os_str().is_empty()).map_or_else(|| PathBuf::from("."), PathBuf::from)
+            };
+            let _lock = super::lock_folder(&dir, &format!("modar data dino {}", path.display()))?;
             data_dino(&path, weights.as_deref(), &grid, pca, force)
         }
         DataCommand::Synth { out, episodes, frames, preset, mixed } => {

@@ -188,6 +188,16 @@ pub fn run() -> Result<()> {
     }
 }
 
+/// Locks `dir` for this command (`what` names it to a second writer), saying so when it
+/// takes over a lock a killed process left.
+pub(crate) fn lock_folder(dir: &std::path::Path, what: &str) -> Result<modar_core::lock::DirLock> {
+    let lock = modar_core::lock::DirLock::acquire(dir, what)?;
+    if let Some(stale) = &lock.took_over {
+        eprintln!("note: {}: took over a lock left by a process that is gone ({stale})", dir.display());
+    }
+    Ok(lock)
+}
+
 /// `12x16,4x4` as grids `[rows, cols]`.
 pub(crate) fn parse_grids(text: &str) -> Result<Vec<[usize; 2]>> {
     text.split(',')

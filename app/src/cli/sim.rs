@@ -335,6 +335,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         } => {
             let camera = HeadCamera::by_name(&camera)?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            // One recorder per folder: a second `sim record --out` on it is refused.
+            let _lock = super::lock_folder(&out, &format!("modar sim record --out {}", out.display()))?;
             let handovers = parse_handovers(handover.as_deref().unwrap_or("16,32,48,64"))?;
             let live = match &takeover {
                 Some(_) => live_dino(dino_weights.as_deref(), dino_pca.as_deref())?,

@@ -339,6 +339,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let dev = args.device.open()?;
     let dir = RunDir::new(&args.out);
     std::fs::create_dir_all(dir.checkpoints()).with_context(|| format!("creating {}", dir.checkpoints().display()))?;
+    // One run per folder: a second `modar train --out` on it is refused, naming this one.
+    let _lock = super::lock_folder(&args.out, &format!("modar train --out {}", args.out.display()))?;
     let partials = dir.remove_partials()?;
     if partials > 0 {
         eprintln!("removed {partials} partial checkpoint file(s) left by an interrupted run");

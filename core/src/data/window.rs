@@ -119,12 +119,88 @@ fn area_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
         .collect()
 }
 
+/// The shapes episode `ep` carries against the model's `cfg`, each refusal naming the
+/// file, the episode's field and the model's config key with both values (rather than a
+/// tensor shape error deep in the model).
+pub fn check_shapes(ep: &Episode, path: &Path, cfg: &ModelConfig) -> Result<()> {
+    let m = &ep.meta;
+    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
+    if uses(Modality::Dino)
+        && let Some([c, r, cc]) = m.dino_shape
+        && c != cfg.dino_dim
+    {
+        return Err(err(
+            path,
+            "/features/dino",
+            0,
+            format!(
+                "the episode's DINO features have {c} channels (metadata dino_shape [{c}, {r}, {cc}]) but the model \
+                 expects model.dino_dim = {}: annotate the episodes with the encoder the model was configured for \
+                 (modar data dino --pca {} --force), or configure the model with dino_dim = {c}",
+                cfg.dino_dim, cfg.dino_dim
+            ),
+        ));
+    }
+    for (needed, has, channel) in
+        [(Modality::Rgb, m.has_rgb, "/camera/rgb"), (Modality::Depth, m.has_depth, "/camera/depth")]
+    {
+        if uses(needed) && !has {
+            return Err(err(
+                path,
+                channel,
+                0,
+                format!("the episode has no {needed} frames (metadata has_{needed} false) but the model uses {needed}"),
+            ));
+        }
+    }
+    let joints = || {
+        if m.joint_names.is_empty() {
+            String::new()
+        } else {
+            format!(" (the episode names {} joints)", m.joint_names.len())
+        }
+    };
+    if let Some((i, q)) = ep.frames.iter().enumerate().find_map(|(i, f)| f.proprio.as_ref().map(|q| (i, q)))
+        && q.len() != cfg.proprio_dim
+    {
+        return Err(err(
+            path,
+            "/robot/proprio",
+            i,
+            format!(
+                "{} joint positions per frame{}, the model expects model.proprio_dim = {}",
+                q.len(),
+                joints(),
+                cfg.proprio_dim
+            ),
+        ));
+    }
+    if m.labeled
+        && let Some((i, a)) = ep.frames.iter().enumerate().find_map(|(i, f)| f.action.as_ref().map(|a| (i, a)))
+        && a.len() != cfg.action_dim
+    {
+        return Err(err(
+            path,
+            "/robot/action",
+            i,
+            format!(
+                "{} action values per frame{}, the model expects model.action_dim = {}",
+                a.len(),
+                joints(),
+                cfg.action_dim
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The window at frame `t` of `ep` for a model of shape `cfg`; `path` names the episode in errors.
 pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32) -> Result<Window> {
     let n = ep.frames.len();
     if t >= n {
         return Err(err(path, "frames", t, format!("window start past the episode's {n} frames")));
     }
+    check_shapes(ep, path, cfg)?;
     let m = &ep.meta;
     let cam = m.image_size().unwrap_or((0, 0));
     let (oh, ow) = (cfg.image_height, cfg.image_width);
