@@ -211,7 +211,7 @@ impl Sums {
                 .iter()
                 .enumerate()
                 .map(|(j, sq)| JointError {
-                    name: self.joint_names.get(j).cloned().unwrap_or_else(|| format!("joint_{j}")),
+                    name: crate::data::episode::joint_name(&self.joint_names, j),
                     model: rms(sq[0]),
                     given_futures: (self.given.1 > 0).then(|| rms(sq[1])),
                     data_mean: (!self.mean.is_empty()).then(|| rms(sq[2])),

@@ -413,3 +413,22 @@ fn a_second_recorder_into_a_folder_in_use_is_refused() {
     assert!(!dir.join(".modar.lock").exists(), "a finished recorder leaves no lock");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `sim record --resume` keeps the episodes already written (byte for byte) and records
+/// only the seeds missing.
+#[test]
+fn an_interrupted_recording_resumes_where_it_stopped() {
+    let dir = std::env::temp_dir().join(format!("modar-record-resume-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let d = dir.to_str().unwrap();
+    let (ok, _, err) = run_modar(&["sim", "record", "--task", "lift", "--episodes", "1", "--seed", "40", "--out", d]);
+    assert!(ok, "{err}");
+    let first = std::fs::read(dir.join("lift_00040.mcap")).unwrap();
+    let (ok, out, err) =
+        run_modar(&["sim", "record", "--task", "lift", "--episodes", "2", "--seed", "40", "--out", d, "--resume"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("kept 1 episodes") && out.contains("lift: wrote 1 episodes"), "{out}");
+    assert_eq!(std::fs::read(dir.join("lift_00040.mcap")).unwrap(), first, "a kept episode is not rewritten");
+    assert!(dir.join("lift_00041.mcap").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -490,3 +490,34 @@ fn a_viewer_that_is_not_there_does_not_stall_training() {
     assert!(err.contains("warning") && err.contains("viewer"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--val-data`: every --data episode trains, the other folder validates, and a folder
+/// that shares an episode with the training data is refused.
+#[test]
+fn a_validation_folder_apart_from_the_training_data() {
+    let (dir, data, config) = setup("valdata");
+    let val = dir.join("val");
+    synth_episodes(&val, 2, 30, false);
+    let out = dir.join("run");
+    let (ok, stdout, err) =
+        train(&config, &data, &out, 2, &["--val-data", val.to_str().unwrap(), "--val-every-steps", "2"]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("4 training episodes") && stdout.contains("2 validation episodes"), "{stdout}");
+    let vals: Vec<serde_json::Value> = std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "val")
+        .collect();
+    assert!(!vals.is_empty() && vals.iter().all(|v| v["loss"].as_f64().is_some_and(f64::is_finite)), "{vals:?}");
+    // the validation folder may not hold a training episode (a link to one counts)
+    let first = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .unwrap();
+    std::os::unix::fs::symlink(&first, val.join("linked.mcap")).unwrap();
+    let (ok, _, err) = train(&config, &data, &dir.join("run2"), 2, &["--val-data", val.to_str().unwrap()]);
+    assert!(!ok && err.contains("is also a training episode"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -13,7 +13,7 @@
 use modar_core::Wam;
 use modar_core::model::Moments;
 
-use crate::rerun_log::joint_name;
+use modar_core::data::episode::joint_name;
 
 /// Width of a cell (the horizon spans it) in plot units.
 pub const CELL_W: f32 = 30.0;

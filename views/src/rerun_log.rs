@@ -23,6 +23,7 @@ use crate::chunk_plot::ChunkPlot;
 use crate::error::{Result, ViewError};
 use crate::pictures::{Painter, Picture, attention_picture, mask_picture, rgb_picture, stream_error};
 use crate::robot::{Pose, RobotModel, Shape};
+pub use modar_core::data::episode::joint_name;
 
 /// Timeline of the Euler steps of one inference.
 pub const DENOISE_STEP: &str = "denoise_step";
@@ -408,11 +409,6 @@ pub fn log_robot_pose(rec: &RecordingStream, base: &str, robot: &RobotModel, q: 
         rec.log(format!("{base}/{link}"), &transform(pose)).map_err(rr_err)?;
     }
     Ok(poses)
-}
-
-/// Name of action dimension `j`: the robot's joint, or `joint_{j}` past its list.
-pub fn joint_name(joints: &[String], j: usize) -> String {
-    joints.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"))
 }
 
 /// Logs `robot`'s geometry once under `{root}robot/{kind}/{link}` and its link poses for

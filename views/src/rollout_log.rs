@@ -12,10 +12,11 @@
 //! from the step it was predicted at); `gap_cm` (tool centre to object); `outcome` (a text
 //! document at the last step: success, closest approach, policy).
 
+use modar_core::data::episode::joint_name;
 use rerun::RecordingStream;
 
 use crate::error::{Result, ViewError};
-use crate::rerun_log::{joint_name, log_robot_geometry, log_robot_pose, log_shape};
+use crate::rerun_log::{log_robot_geometry, log_robot_pose, log_shape};
 use crate::robot::{Pose, RobotModel, Shape};
 
 /// Timeline of control steps within one rollout.

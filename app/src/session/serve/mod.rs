@@ -246,6 +246,10 @@ struct Job {
 
 /// The worker's answer to a job.
 struct Answer {
+    /// The request's number and the noise seed it was sampled with (echoed, so a client
+    /// can tell its replies apart).
+    id: u64,
+    seed: u64,
     /// `[horizon, action_dim]` row-major.
     actions: Vec<f32>,
     shape: [usize; 2],
@@ -282,7 +286,7 @@ fn work(
                     "request {} from {} ({task}, seed {seed}): {infer_ms:.1} ms inference, {queue_ms:.1} ms queued",
                     job.id, job.peer
                 );
-                Ok(Answer { actions, shape, infer_ms, queue_ms })
+                Ok(Answer { id: job.id, seed, actions, shape, infer_ms, queue_ms })
             }
             Err(e) => {
                 eprintln!("request {} from {} failed: {e:#}", job.id, job.peer);
@@ -344,6 +348,8 @@ fn reply(answer: &Answer, prev_total_ms: Option<f64>) -> Wire {
         ("actions", Wire::Array(NdArray::f32(&answer.shape, &answer.actions))),
         ("server_timing", Wire::Map(timing.into_iter().collect())),
         ("policy_timing", map([("infer_ms", Wire::Float(answer.infer_ms))])),
+        ("request", Wire::Int(answer.id as i64)),
+        ("seed", Wire::Int(answer.seed as i64)),
     ])
 }
 

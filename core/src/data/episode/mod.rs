@@ -30,6 +30,12 @@ pub const TOPIC_PLAN: &str = "/policy/chunk";
 /// Longest action chunk a `/policy/chunk` message may hold.
 pub const MAX_PLAN_LEN: usize = 256;
 
+/// Name of action dimension `j`: the episode's (or robot's) joint `joints[j]`, or
+/// `joint_{j}` past the list.
+pub fn joint_name(joints: &[String], j: usize) -> String {
+    joints.get(j).cloned().unwrap_or_else(|| format!("joint_{j}"))
+}
+
 /// Topic of the point tracks recorded for a `rows x cols` query grid.
 pub fn tracks_topic(grid: [usize; 2]) -> String {
     format!("/tracks/{}x{}", grid[0], grid[1])

@@ -1,5 +1,8 @@
 //! `modar sim`: list tasks, record demonstrations, evaluate policies in closed loop.
 
+mod eval_json;
+mod policy;
+
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -13,6 +16,8 @@ use modar_sim::scene::HeadCamera;
 use modar_sim::tasks::{TASKS, describe};
 use modar_views::rollout_log::{RolloutLog, rollout_blueprint, rollout_root};
 
+use self::eval_json::{EvalRow, episode_json};
+use self::policy::{PolicyOverrides, live_dino, model_policy, parse_handovers};
 use super::{bar, parse_grids};
 use crate::session::dino::DinoSetup;
 use crate::session::rerun::recording;
@@ -44,6 +49,10 @@ pub enum SimCommand {
         /// Record without actions and proprio (video-only demonstrations).
         #[arg(long)]
         actionless: bool,
+        /// Keep the episodes already in --out (one file per seed, written whole) and record
+        /// only the seeds missing: an interrupted recording continues where it stopped.
+        #[arg(long)]
+        resume: bool,
         /// The scene camera: head (the whole table, the default) or workspace (framing the
         /// objects, several times larger in a downscaled frame). Episodes record it, a
         /// checkpoint keeps its training episodes', and `sim eval` renders through that one.
@@ -161,90 +170,6 @@ pub enum SimCommand {
     },
 }
 
-/// The DINOv2 encoder (and PCA basis) for checkpoints that observe DINO: features of every
-/// live frame.
-fn live_dino(
-    weights: Option<&std::path::Path>,
-    pca: Option<&std::path::Path>,
-) -> Result<Option<modar_sim::model_policy::LiveDino>> {
-    let Some(w) = weights else { return Ok(None) };
-    let setup = DinoSetup::for_live(w, pca, "DINO features of live frames")?;
-    Ok(Some(modar_sim::model_policy::LiveDino {
-        encoder: std::sync::Arc::new(setup.encoder),
-        pca: setup.pca.map(std::sync::Arc::new),
-        grid: setup.grid,
-    }))
-}
-
-/// `--handover 16,32,48`: control steps, each at least 1.
-fn parse_handovers(s: &str) -> Result<Vec<usize>> {
-    let steps = s
-        .split(',')
-        .map(|x| {
-            let n: usize = x.trim().parse().with_context(|| format!("--handover: `{x}` is not a number of steps"))?;
-            anyhow::ensure!(n > 0, "--handover: steps must be at least 1 (0 is the expert's own demonstration)");
-            Ok(n)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    anyhow::ensure!(!steps.is_empty(), "--handover: no steps given");
-    Ok(steps)
-}
-
-/// Command-line overrides of a checkpoint's closed-loop sampling defaults; `None` keeps
-/// the checkpoint's.
-#[derive(Debug, Default, Clone, Copy)]
-struct PolicyOverrides {
-    context_tau: Option<f64>,
-    action_samples: Option<usize>,
-    action_consensus: Option<modar_core::config::ActionConsensus>,
-    replan_every: Option<usize>,
-}
-
-/// Loads checkpoint `path` as the policy for task `name`: through the camera its episodes
-/// were recorded with (`asked` must be that one), with live DINO features when it observes
-/// them, and the sampling `overrides` applied.
-fn model_policy(
-    path: &std::path::Path,
-    name: &str,
-    asked: Option<HeadCamera>,
-    live_dino: Option<&modar_sim::model_policy::LiveDino>,
-    overrides: PolicyOverrides,
-) -> Result<modar_sim::model_policy::ModelPolicy> {
-    let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
-    if let Some(a) = asked
-        && a != p.camera()
-    {
-        anyhow::bail!(
-            "{} was trained on `{}` camera episodes; --camera {} would show it another scene",
-            path.display(),
-            p.camera().name,
-            a.name
-        );
-    }
-    if p.observes_dino() {
-        let d = live_dino.cloned().with_context(|| {
-            format!(
-                "{} observes DINO features: pass the encoder its episodes were annotated with (--dino-weights W [--dino-pca F])",
-                path.display()
-            )
-        })?;
-        p = p.with_dino(d);
-    }
-    if let Some(tau) = overrides.context_tau {
-        p = p.with_context_tau(tau)?;
-    }
-    if let Some(k) = overrides.action_samples {
-        p = p.with_action_samples(k)?;
-    }
-    if let Some(how) = overrides.action_consensus {
-        p = p.with_action_consensus(how);
-    }
-    if let Some(n) = overrides.replan_every {
-        p = p.replanning_every(n);
-    }
-    Ok(p)
-}
-
 /// Track grids of recorded episodes: the paper preset's and the tiny preset's.
 const DEFAULT_GRIDS: &str = "12x16,4x4";
 
@@ -254,59 +179,6 @@ fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     }
     let t = modar_sim::tasks::Task::by_name(name)?;
     Ok(vec![t.name])
-}
-
-/// One episode of `modar sim eval` for its JSON line: what it started from (cube
-/// centre and yaw, bin and button centres, metres and radians) and where the grasp was
-/// aimed, so failures can be read against the layout.
-fn episode_json(o: &modar_sim::rollout::Outcome) -> serde_json::Value {
-    let mut e = serde_json::json!({
-        "seed": o.seed,
-        "success": o.success,
-        "closest_cm": 100.0 * o.closest_m,
-    });
-    if let Some(l) = &o.layout {
-        if let Some((c, yaw)) = l.cube {
-            e["cube"] = serde_json::json!(c);
-            e["cube_yaw"] = serde_json::json!(yaw);
-        }
-        if let Some(b) = l.bin {
-            e["bin"] = serde_json::json!(b);
-        }
-        if let Some(b) = l.buttons {
-            e["buttons"] = serde_json::json!(b);
-        }
-    }
-    if let Some(g) = &o.grasp {
-        e["grasp_step"] = serde_json::json!(g.step);
-        e["grasp_offset_cm"] = serde_json::json!(g.offset_m.map(|v| 100.0 * v));
-    }
-    e
-}
-
-/// One (policy, task) line of `modar sim eval`.
-struct EvalRow {
-    task: &'static str,
-    ok: usize,
-    median_cm: f64,
-    secs: f64,
-    policy: String,
-    checkpoint: Option<PathBuf>,
-    /// The context noise the policy sampled with (checkpoints only).
-    context_tau: Option<f64>,
-    /// Control steps it executed from each chunk (the expert: a chunk's 16).
-    replan_every: usize,
-    /// Action chunks it sampled per inference and how it chose among them (checkpoints only).
-    action_samples: Option<(usize, &'static str)>,
-    /// Seeds of the episodes it did not solve, for `--seed S --episodes 1 --record`.
-    failed_seeds: Vec<u64>,
-    /// Median over the episodes that closed their gripper of how far (horizontally) the
-    /// tool centre was from the cube at the close command, cm; `None` without a cube or a grasp.
-    grasp_xy_cm: Option<f64>,
-    /// One JSON object per episode: seed, success, closest approach, layout, grasp.
-    per_episode: Vec<serde_json::Value>,
-    /// 95 % Wilson interval of the success rate.
-    interval: (f64, f64),
 }
 
 pub fn run(cmd: SimCommand) -> Result<()> {
@@ -324,6 +196,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             out,
             seed,
             actionless,
+            resume,
             camera,
             grids,
             urdf,
@@ -367,8 +240,14 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 pb.set_message(name);
                 let (mut written, mut tried, mut s) = (0, 0, seed);
                 let (mut sim_ms, mut post_ms, mut frames) = (0.0, 0.0, 0usize);
-                let t = Instant::now();
+                let (t, mut kept) = (Instant::now(), 0usize);
                 while written < episodes {
+                    // Episodes are renamed into place whole, so one that exists is complete.
+                    if resume && out.join(format!("{name}_{s:05}.mcap")).exists() {
+                        (written, kept, s) = (written + 1, kept + 1, s + 1);
+                        pb.inc(1);
+                        continue;
+                    }
                     anyhow::ensure!(
                         tried < 3 * episodes + 10,
                         "{name}: the expert failed too often ({tried} attempts for {written} episodes)"
@@ -397,9 +276,13 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     }
                 }
                 pb.finish_and_clear();
+                if kept > 0 {
+                    println!("{name}: kept {kept} episodes already in {} (--resume)", out.display());
+                }
                 println!(
-                    "{name}: wrote {written} episodes ({frames} frames, {} failed attempts skipped) to {} in {:.1} s; per frame {:.1} ms simulate+render+rays, {:.1} ms tracks+write",
-                    tried - written,
+                    "{name}: wrote {} episodes ({frames} frames, {} failed attempts skipped) to {} in {:.1} s; per frame {:.1} ms simulate+render+rays, {:.1} ms tracks+write",
+                    written - kept,
+                    tried - (written - kept),
                     out.display(),
                     t.elapsed().as_secs_f64(),
                     sim_ms / frames.max(1) as f64,

@@ -1,9 +1,11 @@
 //! `modar train`: the training loop around `modar_core::train::Trainer` — data, progress,
 //! JSONL metrics, validation, checkpoints and resume.
 
-use std::fs::OpenOptions;
-use std::io::{IsTerminal, Write};
-use std::path::{Path, PathBuf};
+mod data;
+mod metrics;
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -13,18 +15,20 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::Batch;
 use modar_core::checkpoint::{Checkpoint, write_atomic};
-use modar_core::data::{Dataset, EpisodeEntry, Prefetcher, index_dir, task_names};
+use modar_core::data::{Dataset, Prefetcher, task_names};
 use modar_core::device::{DeviceChoice, Precision};
 use modar_core::model::NormStats;
 use modar_core::train::resample::ObservationChange;
-use modar_core::train::{RunDir, StepReport, Trainer, common_camera, evaluate, split_validation};
-use modar_core::{Config, Formulation, Modality, ModarError, Stream};
-use modar_views::rerun_log::AttentionSteps;
+use modar_core::train::{RunDir, Trainer, common_camera, evaluate};
+use modar_core::{Config, Formulation, Modality, ModarError};
 use modar_views::robot::RobotModel;
-use modar_views::train_log::{StepScalars, TrainLog, inspect_root, train_blueprint};
+use modar_views::train_log::{StepScalars, TrainLog, train_blueprint};
 use serde_json::json;
 
+use self::data::{episodes, inspected_frames, open_data};
+use self::metrics::{Metrics, log_step, streams_json, streams_text};
 use super::inspect::close;
+
 use crate::session::rerun::{ObservationSpec, SamplingSpec, log_inference, recording, robot};
 
 #[derive(Debug, Args)]
@@ -177,53 +181,6 @@ fn apply_overrides(cfg: &mut Config, args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// Appends one JSON object per line, flushed at once (a killed run keeps every line).
-struct Metrics {
-    file: std::fs::File,
-    path: PathBuf,
-}
-
-impl Metrics {
-    /// Opens `path` for appending, first dropping lines of steps after `keep_until` (the
-    /// steps a resumed run repeats).
-    fn open(path: &Path, keep_until: u64) -> Result<Self> {
-        if let Ok(text) = std::fs::read_to_string(path) {
-            let kept: Vec<&str> = text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
-                        .is_some_and(|s| s <= keep_until)
-                })
-                .collect();
-            let mut body = kept.join("\n");
-            if !body.is_empty() {
-                body.push('\n');
-            }
-            write_atomic(path, body.as_bytes())?;
-        }
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        Ok(Self { file, path: path.to_path_buf() })
-    }
-
-    fn write(&mut self, value: serde_json::Value) -> Result<()> {
-        writeln!(self.file, "{value}").with_context(|| format!("writing {}", self.path.display()))
-    }
-}
-
-fn streams_json(per_stream: &std::collections::BTreeMap<Stream, f32>) -> serde_json::Value {
-    per_stream.iter().map(|(s, v)| (s.name().to_string(), json!(v))).collect::<serde_json::Map<_, _>>().into()
-}
-
-fn streams_text(per_stream: &std::collections::BTreeMap<Stream, f32>) -> String {
-    per_stream.iter().map(|(s, v)| format!("{s} {v:.3}")).collect::<Vec<_>>().join(" ")
-}
-
 /// Held-out frames sampled every `every` steps into the Rerun log.
 struct Inspections {
     every: u64,
@@ -240,76 +197,6 @@ struct Run<'a> {
     /// Where the time series go, if anywhere.
     log: Option<TrainLog<'a>>,
     inspect: Option<Inspections>,
-}
-
-struct Data {
-    train: Arc<Dataset>,
-    val_batches: Vec<Batch>,
-    val_entries: Vec<EpisodeEntry>,
-}
-
-/// The training and validation episodes: --data and --val-data, or --data split.
-fn episodes(data: &Path, val_data: Option<&Path>, cfg: &Config) -> Result<(Vec<EpisodeEntry>, Vec<EpisodeEntry>)> {
-    let entries = index_dir(data)?;
-    let Some(v) = val_data else { return Ok(split_validation(entries, cfg.train.val_fraction)) };
-    let val = index_dir(v)?;
-    anyhow::ensure!(!val.is_empty(), "--val-data {}: no episodes", v.display());
-    let canonical = |e: &EpisodeEntry| std::fs::canonicalize(&e.path).unwrap_or_else(|_| e.path.clone());
-    let held: std::collections::BTreeSet<PathBuf> = val.iter().map(canonical).collect();
-    if let Some(both) = entries.iter().find(|e| held.contains(&canonical(e))) {
-        anyhow::bail!(
-            "--val-data {}: {} is also a training episode in --data {}",
-            v.display(),
-            both.path.display(),
-            data.display()
-        );
-    }
-    Ok((entries, val))
-}
-
-fn open_data(data: &Path, val_data: Option<&Path>, cfg: &Config, tasks: &[String]) -> Result<Data> {
-    let (train, val) = episodes(data, val_data, cfg)?;
-    anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
-    let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
-    let mut batches = Vec::new();
-    if !val.is_empty() {
-        let ds = Dataset::from_entries(val.clone(), tasks.to_vec(), &cfg.model)?;
-        for k in 0..cfg.train.val_batches as u64 {
-            batches.push(ds.batch(cfg.train.batch_size, cfg.train.seed ^ 0x7661_6c69_6400, k, &Device::Cpu)?);
-        }
-    }
-    Ok(Data { train, val_batches: batches, val_entries: val })
-}
-
-/// Frame inspected in each held-out episode (or its last frame).
-const INSPECT_FRAME: usize = 10;
-
-/// The first validation episode of each task (up to `max`, labeled ones first), at
-/// [`INSPECT_FRAME`].
-fn inspected_frames(val: &[EpisodeEntry], tasks: &[String], max: usize) -> Vec<(String, ObservationSpec)> {
-    let mut picked: Vec<&EpisodeEntry> = Vec::new();
-    for task in tasks {
-        let mut of_task: Vec<&EpisodeEntry> = val.iter().filter(|e| &e.task == task && e.frames > 0).collect();
-        of_task.sort_by_key(|e| !e.labeled);
-        picked.extend(of_task.first());
-    }
-    picked
-        .into_iter()
-        .take(max)
-        .map(|e| {
-            let frame = INSPECT_FRAME.min(e.frames - 1);
-            let stem = e.path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-            let obs = ObservationSpec {
-                episode: e.path.clone(),
-                frame,
-                x_tau: false,
-                attention: AttentionSteps::Last,
-                urdf: None,
-                given_futures: false,
-            };
-            (inspect_root(&stem, frame), obs)
-        })
-        .collect()
 }
 
 /// Replicates `trainer` (on cuda:0) onto cuda:1..gpus-1 with NCCL between them.
@@ -626,17 +513,4 @@ fn inspect_frames(log: &TrainLog, trainer: &Trainer, i: &Inspections) -> Result<
         log.inspection(step, root.trim_start_matches("inspect/"), &logged.errors)?;
     }
     Ok(log.inspect_secs(step, t0.elapsed().as_secs_f64())?)
-}
-
-fn log_step(metrics: &mut Metrics, r: &StepReport, samples_per_sec: f64, train_secs: f64) -> Result<()> {
-    metrics.write(json!({
-        "kind": "train",
-        "step": r.step,
-        "loss": r.loss,
-        "streams": streams_json(&r.per_stream),
-        "grad_norm": r.grad_norm,
-        "lr": r.lr,
-        "samples_per_sec": samples_per_sec,
-        "train_secs": train_secs,
-    }))
 }
