@@ -147,6 +147,26 @@ impl ModelArgs {
     }
 }
 
+/// Overrides of a checkpoint's closed-loop sampling defaults (`sim eval`, `serve`).
+#[derive(Debug, Clone, Args)]
+pub struct SamplingArgs {
+    /// Context noise at inference: re-embed each finished stream at this flow time, mixed
+    /// with fresh noise as in training (1 = clean; default: the checkpoint's
+    /// sampling.context_tau).
+    #[arg(long, value_parser = context_tau)]
+    pub context_tau: Option<f64>,
+    /// Action chunks sampled per inference, each from its own initial noise (one batch,
+    /// every stream); the policy executes their consensus instead of one draw (1 to 64;
+    /// default: the checkpoint's sampling.action_samples; inference costs about this many
+    /// times more).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=modar_core::config::MAX_ACTION_SAMPLES as u64))]
+    pub action_samples: Option<u64>,
+    /// How those chunks become the executed one: `medoid` (the most typical draw) or
+    /// `mean` (default: the checkpoint's sampling.action_consensus, medoid).
+    #[arg(long, value_parser = action_consensus)]
+    pub action_consensus: Option<modar_core::config::ActionConsensus>,
+}
+
 /// Parses a `--context-tau` value: a flow time in [0, 1] (clap reports the flag).
 pub(crate) fn context_tau(text: &str) -> std::result::Result<f64, String> {
     let tau: f64 = text.trim().parse().map_err(|e| format!("{e}"))?;

@@ -37,16 +37,8 @@ pub struct ServeArgs {
     /// Request n without a `seed` of its own samples its noise with seed + n.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Context noise at inference (default: the checkpoint's sampling.context_tau).
-    #[arg(long, value_parser = super::context_tau)]
-    context_tau: Option<f64>,
-    /// Action chunks sampled per request (one batch) whose consensus is returned
-    /// (default: the checkpoint's sampling.action_samples).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=modar_core::config::MAX_ACTION_SAMPLES as u64))]
-    action_samples: Option<u64>,
-    /// medoid or mean (default: the checkpoint's sampling.action_consensus).
-    #[arg(long, value_parser = super::action_consensus)]
-    action_consensus: Option<modar_core::config::ActionConsensus>,
+    #[command(flatten)]
+    sampling: super::SamplingArgs,
     /// The robot drawn in the log (default: assets/urdf/bimanual.urdf).
     #[arg(long)]
     urdf: Option<PathBuf>,
@@ -67,9 +59,9 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         depth_key: args.depth_key.clone(),
         state_key: args.state_key.clone(),
         seed: args.seed,
-        context_tau: args.context_tau,
-        action_samples: args.action_samples.map(|k| k as usize),
-        action_consensus: args.action_consensus,
+        context_tau: args.sampling.context_tau,
+        action_samples: args.sampling.action_samples.map(|k| k as usize),
+        action_consensus: args.sampling.action_consensus,
         sink: args.sink.optional(),
         urdf: args.urdf.clone(),
         device: args.device,

@@ -115,21 +115,8 @@ pub enum SimCommand {
         /// the whole chunk).
         #[arg(long)]
         replan_every: Option<usize>,
-        /// Context noise at inference: re-embed each finished stream at this flow time,
-        /// mixed with fresh noise as in training (1 = clean; default: the checkpoint's
-        /// sampling.context_tau).
-        #[arg(long, value_parser = super::context_tau)]
-        context_tau: Option<f64>,
-        /// Action chunks sampled per inference, each from its own initial noise (one batch,
-        /// every stream); the policy executes their consensus instead of one draw (1 to 64;
-        /// default: the checkpoint's sampling.action_samples; inference costs about this
-        /// many times more).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=modar_core::config::MAX_ACTION_SAMPLES as u64))]
-        action_samples: Option<u64>,
-        /// How those chunks become the executed one: `medoid` (the most typical draw) or
-        /// `mean` (default: the checkpoint's sampling.action_consensus, medoid).
-        #[arg(long, value_parser = super::action_consensus)]
-        action_consensus: Option<modar_core::config::ActionConsensus>,
+        #[command(flatten)]
+        sampling: super::SamplingArgs,
         /// Also write the results as JSON lines (one per checkpoint and task) to this file:
         /// successes, Wilson interval, closest approach, the context tau sampled with and
         /// the seeds of the failed episodes.
@@ -311,9 +298,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Eval {
             checkpoint,
             replan_every,
-            context_tau,
-            action_samples,
-            action_consensus,
+            sampling,
             json,
             task,
             episodes,
@@ -333,9 +318,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 modar_sim::rollout::CHUNK
             );
             let overrides = PolicyOverrides {
-                context_tau,
-                action_samples: action_samples.map(|k| k as usize),
-                action_consensus,
+                context_tau: sampling.context_tau,
+                action_samples: sampling.action_samples.map(|k| k as usize),
+                action_consensus: sampling.action_consensus,
                 replan_every,
             };
             let urdf = urdf.unwrap_or_else(default_urdf);
