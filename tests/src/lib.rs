@@ -39,3 +39,35 @@ pub fn synth_episodes(dir: &std::path::Path, episodes: usize, frames: usize, mix
     let (ok, _, err) = run_modar(&args);
     assert!(ok, "modar data synth failed: {err}");
 }
+
+/// A tmpfs of `size` mounted for one test, unmounted when dropped (even on a panic).
+#[derive(Debug)]
+pub struct SmallDisk(pub PathBuf);
+
+impl SmallDisk {
+    /// `None` where this process may not mount (not root, or no tmpfs).
+    pub fn mount(name: &str, size: &str) -> Option<Self> {
+        let dir = std::env::temp_dir().join(format!("modar-small-disk-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).ok()?;
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs", dir.to_str()?])
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then_some(Self(dir))
+    }
+
+    pub fn resize(&self, size: &str) {
+        let s = std::process::Command::new("mount")
+            .args(["-o", &format!("remount,size={size}"), &self.0.to_string_lossy()])
+            .status();
+        assert!(s.is_ok_and(|s| s.success()), "remounting {}", self.0.display());
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+        let _ = std::fs::remove_dir(&self.0);
+    }
+}

@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 
 mod rrd;
 
-use modar_tests::{run_modar, synth_episodes};
+use modar_tests::{SmallDisk, run_modar, synth_episodes};
 use rrd::times;
 
 #[test]
@@ -106,4 +106,30 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     ]);
     assert!(!ok && err.contains("/nonexistent/e.mcap"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A `.rrd` onto a disk that fills: an error naming the file and what is in it, not
+/// Rerun's bare "file-writer thread shut down".
+#[test]
+fn a_recording_onto_a_full_disk_names_the_file() {
+    let Some(disk) = SmallDisk::mount("rrd", "64K") else {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    };
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let rrd = disk.0.join("inspect.rrd");
+    let (ok, _, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        root.join("assets/default/tiny-sim.safetensors").to_str().unwrap(),
+        "--episode",
+        root.join("assets/default/lift_00099.mcap").to_str().unwrap(),
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(!ok, "writing a .rrd onto a full disk reported success");
+    assert!(
+        err.contains(&format!("{}: writing the recording failed", rrd.display())) && err.contains("disk full"),
+        "{err}"
+    );
 }

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 mod rrd;
 
 use modar_core::checkpoint::Checkpoint;
-use modar_tests::{modar_bin, run_modar, synth_episodes};
+use modar_tests::{SmallDisk, modar_bin, run_modar, synth_episodes};
 
 /// A scratch folder with synthetic tiny-size episodes and a one-block config.
 fn setup(name: &str) -> (PathBuf, PathBuf, PathBuf) {
@@ -519,5 +519,38 @@ fn a_validation_folder_apart_from_the_training_data() {
     std::os::unix::fs::symlink(&first, val.join("linked.mcap")).unwrap();
     let (ok, _, err) = train(&config, &data, &dir.join("run2"), 2, &["--val-data", val.to_str().unwrap()]);
     assert!(!ok && err.contains("is also a training episode"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Training onto a disk that fills: a clear error naming the checkpoint, no partial file
+/// left taking the space, the last good checkpoint loadable, and `--resume` (once there is
+/// room) continuing with one metrics line per step.
+#[test]
+fn a_full_disk_stops_training_with_the_path_and_resume_continues() {
+    let (dir, data, config) = setup("fulldisk");
+    // a micro checkpoint (weights, EMA, AdamW moments) is about 10.7 MB: two fit in 25 MB
+    let Some(disk) = SmallDisk::mount("train", "25M") else {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    };
+    let out = disk.0.join("run");
+    let (ok, _, err) = train(&config, &data, &out, 40, &["--checkpoint-every-steps", "1", "--val-every-steps", "0"]);
+    assert!(!ok, "training onto a full disk reported success");
+    assert!(err.contains("No space left on device") && err.contains("/checkpoints/step-"), "{err}");
+    let files: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(files.iter().all(|f| !f.ends_with(".tmp")), "a partial checkpoint was left taking the space: {files:?}");
+    let good = periodic(&out);
+    let (last, path) = good.last().cloned().expect("one checkpoint was written before the disk filled");
+    assert_eq!(Checkpoint::load(&path).unwrap().state.step, last);
+    disk.resize("200M");
+    let target = last + 3;
+    let (ok, _, err) = train(&config, &data, &out, target, &["--resume", "--checkpoint-every-steps", "1"]);
+    assert!(ok, "{err}");
+    let steps: Vec<u64> = losses(&out).iter().map(|l| l.0).collect();
+    assert_eq!(steps, (1..=target).collect::<Vec<_>>(), "one metrics line per step after the resume");
+    drop(disk);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -212,7 +212,19 @@ pub fn finish(rec: ::rerun::RecordingStream, sink: &Sink) -> Result<Option<u64>>
             VIEWER_FLUSH.as_secs(),
             if sink.save.is_some() { " (the .rrd file is complete)" } else { "" }
         ),
-        Err(e) => return Err(e).context("flushing the Rerun log"),
+        Err(e) => {
+            return Err(match &sink.save {
+                // Rerun's file writer stops at the first failed write (a full disk, a
+                // removed folder) and only says that it stopped: name the file.
+                Some(path) => anyhow::anyhow!(
+                    "{}: writing the recording failed ({e}): is the disk full or the folder gone? The \
+                     file holds only what was written before ({} bytes)",
+                    path.display(),
+                    std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
+                ),
+                None => anyhow::Error::new(e).context("flushing the Rerun log"),
+            });
+        }
     }
     drop(rec);
     Ok(sink.save.as_ref().map(|path| std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)))
