@@ -7,6 +7,7 @@
 //! - [`tracks`]: ground-truth point tracks; [`record`]: demonstrations to MCAP.
 //! - [`rollout`]: the policy interface and closed-loop evaluation.
 
+pub mod aloha;
 pub mod env;
 pub mod error;
 pub mod ik;
