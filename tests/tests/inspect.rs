@@ -53,6 +53,15 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     for e in ["/chunk/gt", "/chunk/frames", "/chunk/labels"] {
         assert!(t.contains_key(e), "no {e}");
     }
+    // the chunk through forward kinematics: each arm's tool path at every action step (the
+    // path straightening as it denoises), the demonstration's from the first step
+    for arm in ["left_tcp", "right_tcp"] {
+        for part in ["line", "steps"] {
+            let e = format!("/robot/paths/pred/{arm}/{part}");
+            assert_eq!(t.get(&e).map(|s| s.iter().copied().collect::<Vec<_>>()), Some((32..40).collect()), "{e}");
+            assert!(t.get(&format!("/robot/paths/gt/{arm}/{part}")).is_some_and(|s| s.contains(&0)), "gt {arm} {part}");
+        }
+    }
     assert_eq!(
         t["/pred/rgb/tau"].iter().copied().collect::<Vec<_>>(),
         (24..32).collect::<Vec<_>>(),

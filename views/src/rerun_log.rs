@@ -74,6 +74,8 @@ pub struct RerunObserver<'a> {
     /// The observation (and the tracks' backdrop) logged static, as one inspection does;
     /// false puts them on the timelines set (one per served request).
     static_context: bool,
+    /// The robot whose tool paths each denoising step of the actions is drawn as.
+    robot: Option<&'a RobotModel>,
 }
 
 /// Colour of the predicted action chunk (the robot's predicted pose is untinted).
@@ -129,11 +131,20 @@ impl<'a> RerunObserver<'a> {
             plot: ChunkPlot::of_model(model),
             failures: 0,
             static_context,
+            robot: None,
         };
         obs.log_observation(batch)?;
         obs.log_chunk_axes(batch, joints)?;
         obs.log_mask(model)?;
         Ok(obs)
+    }
+
+    /// Also draws each denoising step's action chunk as `robot`'s tool paths
+    /// (`robot/paths/pred/{tool}`, on the denoising timeline): the path straightening as it
+    /// denoises.
+    pub fn with_robot(mut self, robot: &'a RobotModel) -> Self {
+        self.robot = Some(robot);
+        self
     }
 
     /// Logs `a` at `path`: static, or on the current timelines (see `static_context`).
@@ -264,6 +275,9 @@ impl<'a> RerunObserver<'a> {
                 let strips = self.plot.strips(&s.x_hat.get(0)?.to_vec2::<f32>()?, usize::MAX);
                 let pred = rerun::LineStrips2D::new(strips).with_colors([rgb(PRED_RGB)]).with_radii([0.15f32]);
                 self.rec.log(self.path("chunk/pred"), &pred.with_draw_order(1.0)).map_err(rr_err)?;
+                if let Some(robot) = self.robot {
+                    log_tool_paths(self.rec, &self.root, "pred", robot, &s.x_hat.get(0)?, PRED_RGB)?;
+                }
             }
         }
         if let Some(gt) = &self.ground_truth
@@ -409,6 +423,36 @@ pub fn log_robot_pose(rec: &RecordingStream, base: &str, robot: &RobotModel, q: 
         rec.log(format!("{base}/{link}"), &transform(pose)).map_err(rr_err)?;
     }
     Ok(poses)
+}
+
+/// Logs where `robot`'s tool links go over the chunk `[H, A]` at `{root}robot/paths/{kind}/{tool}`
+/// (on the timelines set): one line strip per tool in `rgb` and its steps as points
+/// shading from white (step 0, the current pose) to `rgb` (the last step).
+pub fn log_tool_paths(
+    rec: &RecordingStream,
+    root: &str,
+    kind: &str,
+    robot: &RobotModel,
+    chunk: &Tensor,
+    rgb: [u8; 3],
+) -> Result<()> {
+    let rows = chunk.to_vec2::<f32>()?;
+    let root = if root.is_empty() { String::new() } else { format!("{}/", root.trim_end_matches('/')) };
+    for (tool, path) in robot.tool_paths(&rows) {
+        let n = path.len().max(2) - 1;
+        let shade = |i: usize| {
+            let t = i as f32 / n as f32;
+            let mix = |c: u8| (255.0 * (1.0 - t) + c as f32 * t) as u8;
+            rerun::Color::from_rgb(mix(rgb[0]), mix(rgb[1]), mix(rgb[2]))
+        };
+        let base = format!("{root}robot/paths/{kind}/{tool}");
+        let strip =
+            rerun::LineStrips3D::new([path.clone()]).with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])]);
+        rec.log(format!("{base}/line"), &strip.with_radii([0.002f32])).map_err(rr_err)?;
+        let steps = rerun::Points3D::new(path.clone()).with_colors((0..path.len()).map(shade)).with_radii([0.004f32]);
+        rec.log(format!("{base}/steps"), &steps).map_err(rr_err)?;
+    }
+    Ok(())
 }
 
 /// Logs `robot`'s geometry once under `{root}robot/{kind}/{link}` and its link poses for

@@ -159,6 +159,32 @@ impl RobotModel {
         Ok(Self { urdf, root, actuated, parts })
     }
 
+    /// The tool links whose paths the views draw: the leaf links named `*tcp*` (the
+    /// bundled robot's `left_tcp`, `right_tcp`), else every leaf link.
+    pub fn tool_links(&self) -> Vec<String> {
+        let parents: Vec<&str> = self.urdf.joints.iter().map(|j| j.parent.link.as_str()).collect();
+        let leaves: Vec<String> =
+            self.urdf.links.iter().filter(|l| !parents.contains(&l.name.as_str())).map(|l| l.name.clone()).collect();
+        let tcp: Vec<String> = leaves.iter().filter(|l| l.contains("tcp")).cloned().collect();
+        if tcp.is_empty() { leaves } else { tcp }
+    }
+
+    /// Where each tool link goes over the chunk `rows` (one joint vector per step):
+    /// `(link, one position per step)`, world frame, metres.
+    pub fn tool_paths(&self, rows: &[Vec<f32>]) -> Vec<(String, Vec<[f32; 3]>)> {
+        let tools = self.tool_links();
+        let mut paths: Vec<(String, Vec<[f32; 3]>)> = tools.iter().map(|t| (t.clone(), Vec::new())).collect();
+        for q in rows {
+            let poses = self.link_poses(q);
+            for (tool, path) in &mut paths {
+                if let Some((_, p)) = poses.iter().find(|(n, _)| n == tool) {
+                    path.push([p.pos[0] as f32, p.pos[1] as f32, p.pos[2] as f32]);
+                }
+            }
+        }
+        paths
+    }
+
     /// World pose of every link for actuated joint positions `q` (action order).
     pub fn link_poses(&self, q: &[f32]) -> Vec<(String, Pose)> {
         let value =
@@ -189,6 +215,29 @@ impl RobotModel {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tool_paths_follow_the_tcps_through_the_chunk() {
+        let path = Path::new(env!("MODAR_ROOT")).join("assets/urdf/bimanual.urdf");
+        let robot = RobotModel::load(&path).unwrap();
+        assert_eq!(robot.tool_links(), ["left_tcp", "right_tcp"]);
+        // the left shoulder pan swept over 16 steps: the left tool moves, the right stays
+        let rows: Vec<Vec<f32>> = (0..16)
+            .map(|h| {
+                let mut q = vec![0.0; 14];
+                q[0] = h as f32 * 0.05;
+                q
+            })
+            .collect();
+        let paths = robot.tool_paths(&rows);
+        assert_eq!(paths.len(), 2);
+        assert!(paths.iter().all(|(_, p)| p.len() == 16));
+        let moved = |p: &[[f32; 3]]| (0..3).map(|k| (p[15][k] - p[0][k]).abs()).sum::<f32>();
+        assert!(moved(&paths[0].1) > 0.05, "{:?}", paths[0]);
+        assert!(moved(&paths[1].1) < 1e-6, "{:?}", paths[1]);
+        let tcp = robot.link_poses(&rows[0]).into_iter().find(|(n, _)| n == "left_tcp").unwrap().1.pos;
+        assert!((paths[0].1[0][0] - tcp[0] as f32).abs() < 1e-6, "the path starts at the current tool centre");
+    }
 
     #[test]
     fn the_project_robot_loads_and_a_shoulder_turn_moves_the_hand() {

@@ -14,7 +14,9 @@ use modar_core::data::episode_batch;
 use modar_core::eval::{ground_truth_futures, stream_errors};
 use modar_core::sampling::{SampleOptions, sample_given};
 use modar_core::{Stream, Wam};
-use modar_views::rerun_log::{AttentionSteps, RerunObserver, blueprint, log_action_chunk, log_robot_chunk};
+use modar_views::rerun_log::{
+    AttentionSteps, DENOISE_STEP, FRAME, RerunObserver, blueprint, log_action_chunk, log_robot_chunk, log_tool_paths,
+};
 use modar_views::robot::RobotModel;
 
 use super::{ModelSpec, load_model};
@@ -260,7 +262,7 @@ pub fn log_inference(
     let cfg = model.config();
     let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
     let opts = sampling.options(model);
-    let mut observer = RerunObserver::new(rec, root, model, &batch, &robot.actuated)?;
+    let mut observer = RerunObserver::new(rec, root, model, &batch, &robot.actuated)?.with_robot(robot);
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
     let given = if obs.given_futures { ground_truth_futures(model, &batch)? } else { BTreeMap::new() };
@@ -275,6 +277,11 @@ pub fn log_inference(
         let gt = batch.actions.get(0)?;
         log_action_chunk(rec, root, "gt", &gt, &robot.actuated, obs.frame)?;
         log_robot_chunk(rec, root, "actual", robot, &gt, obs.frame, Some([120, 200, 255, 110]))?;
+        // The demonstration's tool paths from the first denoising step on, beside the
+        // prediction's as it denoises.
+        rec.set_time_sequence(DENOISE_STEP, 0);
+        rec.set_time_sequence(FRAME, obs.frame as i64);
+        log_tool_paths(rec, root, "gt", robot, &gt, [120, 200, 255])?;
     }
     let errors = stream_errors(&out.streams, &batch)?.into_iter().map(|(s, e)| (s, e.value)).collect();
     Ok(Logged { errors, secs })

@@ -314,7 +314,7 @@ fn infer(
             rec.set_time_sequence(REQUEST, job.id as i64);
             rec.set_time_sequence(DENOISE_STEP, 0);
             let batch = Batch::unlabeled(obs.clone(), m.horizon, m.action_dim)?;
-            let mut observer = RerunObserver::live(rec, "", &policy.model, &batch, &robot.actuated)?;
+            let mut observer = RerunObserver::live(rec, "", &policy.model, &batch, &robot.actuated)?.with_robot(robot);
             let chunk = policy.act(&obs, seed, &mut observer)?;
             anyhow::ensure!(observer.failures() == 0, "{} events could not be logged", observer.failures());
             let task = policy.tasks.get(job.request.task as usize).map_or("?", |s| s.as_str());
