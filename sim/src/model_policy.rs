@@ -11,8 +11,7 @@ use modar_core::config::ActionConsensus;
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::dino::Dinov2;
 use modar_core::dino::pca::DinoPca;
-use modar_core::sampling::{NoObserver, SampleOptions, action_consensus, sample};
-use modar_core::stream::Stream;
+use modar_core::sampling::{NoObserver, SampleOptions, sample_action_chunk};
 
 use crate::env::Action;
 use crate::error::{Result, SimError};
@@ -222,19 +221,14 @@ impl Policy for ModelPolicy {
             depth_size: size,
             dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
         };
-        let mut obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
-        if self.action_samples > 1 {
-            obs = obs.repeat_each(self.action_samples)?;
-        }
+        let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
         let opts = SampleOptions {
             context_tau: self.context_tau,
             ..SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls))
         };
         self.calls += 1;
-        let out = sample(&self.model, &obs, opts, &mut NoObserver)?;
-        let a = out.streams.get(&Stream::Actions).ok_or_else(|| SimError::Policy("no action chunk sampled".into()))?;
-        // [k, T, D] -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
-        let chunk = action_consensus(a, self.consensus)?;
+        // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
+        let chunk = sample_action_chunk(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
         let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
         self.last = rows
             .iter()

@@ -160,38 +160,41 @@ pub fn check_shapes(ep: &Episode, path: &Path, cfg: &ModelConfig) -> Result<()> 
             format!(" (the episode names {} joints)", m.joint_names.len())
         }
     };
-    if let Some((i, q)) = ep.frames.iter().enumerate().find_map(|(i, f)| f.proprio.as_ref().map(|q| (i, q)))
-        && q.len() != cfg.proprio_dim
-    {
-        return Err(err(
-            path,
+    // The first frame carrying each vector: its width against the config's.
+    let widths = [
+        (
             "/robot/proprio",
-            i,
-            format!(
-                "{} joint positions per frame{}, the model expects model.proprio_dim = {}",
-                q.len(),
-                joints(),
-                cfg.proprio_dim
-            ),
-        ));
-    }
-    if m.labeled
-        && let Some((i, a)) = ep.frames.iter().enumerate().find_map(|(i, f)| f.action.as_ref().map(|a| (i, a)))
-        && a.len() != cfg.action_dim
-    {
-        return Err(err(
-            path,
+            "joint positions",
+            "model.proprio_dim",
+            cfg.proprio_dim,
+            first_len(ep, |f| f.proprio.as_ref()),
+        ),
+        (
             "/robot/action",
-            i,
-            format!(
-                "{} action values per frame{}, the model expects model.action_dim = {}",
-                a.len(),
-                joints(),
-                cfg.action_dim
-            ),
-        ));
+            "action values",
+            "model.action_dim",
+            cfg.action_dim,
+            if m.labeled { first_len(ep, |f| f.action.as_ref()) } else { None },
+        ),
+    ];
+    for (channel, what, key, want, found) in widths {
+        if let Some((i, n)) = found
+            && n != want
+        {
+            return Err(err(
+                path,
+                channel,
+                i,
+                format!("{n} {what} per frame{}, the model expects {key} = {want}", joints()),
+            ));
+        }
     }
     Ok(())
+}
+
+/// (frame, length) of the first frame where `get` finds a vector.
+fn first_len(ep: &Episode, get: impl Fn(&crate::data::episode::Frame) -> Option<&Vec<f32>>) -> Option<(usize, usize)> {
+    ep.frames.iter().enumerate().find_map(|(i, f)| get(f).map(|v| (i, v.len())))
 }
 
 /// The window at frame `t` of `ep` for a model of shape `cfg`; `path` names the episode in errors.

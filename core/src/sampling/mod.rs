@@ -170,6 +170,26 @@ pub fn sample(
     sample_given(model, obs, &BTreeMap::new(), opts, observer)
 }
 
+/// One closed-loop policy inference: the whole pipeline for `samples` independent
+/// initial noises of the one observation `obs` in one batch, then their action chunks'
+/// consensus. `[horizon, action_dim]` (`samples` = 1: that draw).
+pub fn sample_action_chunk(
+    model: &Wam,
+    obs: &Observation,
+    samples: usize,
+    consensus: crate::config::ActionConsensus,
+    opts: SampleOptions,
+    observer: &mut dyn DenoiseObserver,
+) -> Result<Tensor> {
+    let batch = if samples > 1 { obs.repeat_each(samples)? } else { obs.clone() };
+    let out = sample(model, &batch, opts, observer)?;
+    let chunks = out
+        .streams
+        .get(&Stream::Actions)
+        .ok_or_else(|| ModarError::Batch("the model sampled no action chunk".into()))?;
+    action_consensus(chunks, consensus)
+}
+
 /// [`sample`] with some modalities given instead of generated: each given modality
 /// (modality space, shaped like a batch's targets) enters as clean context where its
 /// phase would have generated it, and the later phases condition on it. With ground

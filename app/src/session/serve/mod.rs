@@ -31,8 +31,8 @@ use modar_core::checkpoint::Checkpoint;
 use modar_core::config::{ActionConsensus, MAX_ACTION_SAMPLES};
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::device::DeviceChoice;
-use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, action_consensus, sample};
-use modar_core::{Batch, Modality, Observation, Stream, Wam};
+use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, sample_action_chunk};
+use modar_core::{Batch, Modality, Observation, Wam};
 use modar_views::rerun_log::{
     DENOISE_STEP, REQUEST, RerunObserver, log_action_chunk, log_robot_chunk, serve_blueprint,
 };
@@ -149,11 +149,8 @@ impl ServedPolicy {
     /// One inference: every stream of the formulation, then `action_samples` chunks in one
     /// batch and their consensus. `[horizon, action_dim]` in the robot's joint units.
     pub fn act(&self, obs: &Observation, seed: u64, observer: &mut dyn DenoiseObserver) -> Result<Tensor> {
-        let obs = if self.action_samples > 1 { obs.repeat_each(self.action_samples)? } else { obs.clone() };
         let opts = SampleOptions { context_tau: self.context_tau, ..SampleOptions::from_config(&self.model, seed) };
-        let out = sample(&self.model, &obs, opts, observer)?;
-        let chunks = out.streams.get(&Stream::Actions).context("the model sampled no action chunk")?;
-        Ok(action_consensus(chunks, self.consensus)?)
+        Ok(sample_action_chunk(&self.model, obs, self.action_samples, self.consensus, opts, observer)?)
     }
 }
 
