@@ -255,6 +255,70 @@ fn attention_weights_are_distributions_over_visible_keys_only() {
     }
 }
 
+/// Per-stream summaries of every attention event (phase, summaries).
+#[derive(Default)]
+struct Summaries {
+    cfg: Option<modar_core::config::ModelConfig>,
+    seen: Vec<(usize, Vec<modar_core::sampling::StreamAttention>)>,
+}
+
+impl DenoiseObserver for Summaries {
+    fn wants_attention(&self, _phase: usize, _step: usize, _steps: usize) -> bool {
+        true
+    }
+    fn on_attention(&mut self, a: &modar_core::sampling::AttentionEvent) {
+        let cfg = self.cfg.as_ref().unwrap();
+        self.seen.push((a.phase, a.per_stream(cfg, 0).unwrap()));
+    }
+}
+
+/// The summary a view draws over the camera frame: each stream's mass per key group sums
+/// to 1, each observed modality's patches sum to its group, and what the mask hides gets
+/// nothing (ModAR's tracks never see depth or rgb; its actions see every context).
+#[test]
+fn per_stream_attention_sums_to_one_and_respects_the_mask() {
+    fast_alloc();
+    use modar_core::sampling::KeyGroup;
+    for f in [Formulation::ModAr, Formulation::Unified] {
+        let m = model(f);
+        let cfg = m.config().clone();
+        let obs = synthetic::batch(&cfg, 1, 2, &Device::Cpu).unwrap().obs;
+        let mut rec = Summaries { cfg: Some(cfg.model.clone()), seen: Vec::new() };
+        let opts = SampleOptions { steps_per_stream: 1, ..SampleOptions::from_config(&m, 3) };
+        sample(&m, &obs, opts, &mut rec).unwrap();
+        let phases: std::collections::BTreeSet<usize> = rec.seen.iter().map(|s| s.0).collect();
+        assert_eq!(rec.seen.len(), phases.len() * cfg.model.depth, "{f:?}: one event per layer per phase");
+        let mut streams_seen = std::collections::BTreeSet::new();
+        for (_, per) in &rec.seen {
+            for a in per {
+                streams_seen.insert(a.stream);
+                let total: f32 = a.groups.iter().map(|g| g.1).sum();
+                assert!((total - 1.0).abs() < 1e-3, "{f:?} {}: groups sum to {total}", a.stream);
+                assert_eq!(a.patches.len(), cfg.model.observation.len());
+                for (modality, p) in &a.patches {
+                    assert_eq!(p.len(), cfg.model.patches());
+                    let sum: f32 = p.iter().sum();
+                    assert!((sum - a.mass(KeyGroup::Patches(*modality))).abs() < 1e-5);
+                    assert!(p.iter().all(|v| *v >= 0.0));
+                }
+                assert!(a.mass(KeyGroup::TrackQueries) > 0.0, "the track queries are observation keys");
+            }
+        }
+        assert_eq!(streams_seen.len(), cfg.streams().len(), "{f:?}: every stream summarised");
+        if f == Formulation::ModAr {
+            let of = |s: Stream| rec.seen.iter().flat_map(|p| &p.1).find(|a| a.stream == s).unwrap().clone();
+            let tracks = of(Stream::Modality(Modality::Tracks));
+            assert_eq!(tracks.mass(KeyGroup::Context(Modality::Depth)), 0.0);
+            assert!(!tracks.groups.iter().any(|g| matches!(g.0, KeyGroup::Context(_))), "tracks come first");
+            let actions = of(Stream::Actions);
+            for &s in cfg.streams().iter().filter(|s| **s != Stream::Actions) {
+                let Stream::Modality(m) = s else { continue };
+                assert!(actions.mass(KeyGroup::Context(m)) > 0.0, "actions read the {m} context");
+            }
+        }
+    }
+}
+
 /// Records every stream's x_tau at every step.
 #[derive(Default)]
 struct States(BTreeMap<Stream, Vec<(f64, candle_core::Tensor)>>);

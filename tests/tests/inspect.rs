@@ -70,6 +70,39 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
     for e in ["/obs/rgb", "/obs/depth", "/obs/dino", "/attention/mask", "/attention/layer_0", "/attention/layer_2"] {
         assert!(t.contains_key(e), "no {e}");
     }
+    // where each stream looked, at its phase's last step (the default): over the camera and
+    // depth frames per layer and averaged, the masses beside the mean, a bar per key group
+    for (stream, last) in [("tracks", 7), ("dino", 15), ("depth", 23), ("rgb", 31), ("actions", 39)] {
+        for e in [
+            format!("/attention/on_rgb/{stream}/mean"),
+            format!("/attention/on_rgb/{stream}/layer_0"),
+            format!("/attention/on_depth/{stream}/layer_2"),
+            format!("/attention/on_rgb/{stream}/mean/mass"),
+            format!("/attention/keys/{stream}"),
+        ] {
+            assert_eq!(t.get(&e).map(|s| s.iter().copied().collect::<Vec<_>>()), Some(vec![last]), "{e}");
+        }
+    }
+    // the overlay's masses sum to what the bars claim: the observation's rgb patches are the
+    // first key group (the preset observes rgb, depth, dino), and the groups sum to 1
+    let tensor_data = rerun::Tensor::descriptor_data().component;
+    let bar_values = rerun::BarChart::descriptor_values().component;
+    for stream in ["tracks", "actions"] {
+        let mass = rrd::tensors(&rrd, &format!("/attention/on_rgb/{stream}/mean/mass"), tensor_data, "denoise_step");
+        let bars = rrd::tensors(&rrd, &format!("/attention/keys/{stream}"), bar_values, "denoise_step");
+        assert_eq!(mass.len(), 1, "{stream}: one mean at the phase's last step");
+        let (_, shape, patches) = &mass[0];
+        assert_eq!(shape, &vec![4, 4], "the tiny preset's patch grid");
+        let (_, _, groups) = &bars[0];
+        let sum: f64 = patches.iter().sum();
+        assert!((sum - groups[0]).abs() < 1e-4, "{stream}: patches sum to {sum}, the bar says {}", groups[0]);
+        let total: f64 = groups.iter().sum();
+        assert!((total - 1.0).abs() < 1e-3, "{stream}: key groups sum to {total}");
+        assert!(patches.iter().all(|v| *v >= 0.0) && sum > 0.0, "{stream}: {patches:?}");
+    }
+    // ModAR's tracks come first: their keys hold no context, the actions' every earlier stream
+    let groups_of = |s: &str| rrd::tensors(&rrd, &format!("/attention/keys/{s}"), bar_values, "denoise_step")[0].2.len();
+    assert!(groups_of("actions") > groups_of("tracks") + 3, "the actions also see 4 contexts");
     let frames = times(&rrd, "frame");
     assert_eq!(frames["/actions/pred/left_shoulder_pan"].len(), 16);
     assert_eq!(frames["/actions/gt/right_gripper"].len(), 16);

@@ -311,7 +311,15 @@ fn check_log(rrd: &Path, answered: u64) {
     let at = |e: &str| times.get(e).unwrap_or_else(|| panic!("no {e} in {}: {:?}", rrd.display(), times.keys()));
     let obs = at("/obs/rgb");
     assert!(obs.len() as u64 >= answered - 1, "{obs:?}");
-    for e in ["/pred/depth/t+8/x_hat", "/pred/rgb/t+16/x_hat", "/chunk/pred", "/request/summary"] {
+    // ... and where each request's actions looked, over its own camera frame
+    for e in [
+        "/pred/depth/t+8/x_hat",
+        "/pred/rgb/t+16/x_hat",
+        "/chunk/pred",
+        "/request/summary",
+        "/attention/on_rgb/actions/mean",
+        "/attention/keys/actions",
+    ] {
         assert_eq!(at(e), obs, "{e} on the same requests as the observation");
     }
     let steps = rrd::times(rrd, "denoise_step");

@@ -72,6 +72,56 @@ pub fn depth_picture(frame: &Tensor, near: f32, far: f32) -> Result<Picture> {
     Ok(Picture { width: w, height: h, rgb })
 }
 
+/// Attention mass per patch (`rows x cols`, row-major) over `base`, the frame it was paid
+/// to: the frame greyed, and the mass relative to `top` (the largest patch's over every
+/// frame the stream observes, so a frame it barely reads stays faint; 0 = this frame's
+/// largest) in turbo colours whose opacity grows with it, interpolated bilinearly between
+/// patch centres. The picture
+/// is `base` upscaled by the smallest integer factor that makes its shorter side at least
+/// `min_side` pixels (the tiny preset's frames are 56 px).
+pub fn attention_overlay(
+    base: &Picture,
+    mass: &[f32],
+    (rows, cols): (usize, usize),
+    top: f32,
+    min_side: usize,
+) -> Result<Picture> {
+    if rows == 0 || cols == 0 || mass.len() != rows * cols {
+        return Err(ViewError::Shape(format!("attention on patches: {} values for a {rows}x{cols} grid", mass.len())));
+    }
+    if base.rgb.len() != base.width * base.height * 3 || base.width == 0 || base.height == 0 {
+        return Err(ViewError::Shape(format!("overlay base: {} bytes for {}x{} px", base.rgb.len(), base.width, base.height)));
+    }
+    let scale = min_side.div_ceil(base.width.min(base.height)).max(1);
+    let (w, h) = (base.width * scale, base.height * scale);
+    let top = if top > 0.0 { top } else { mass.iter().copied().fold(0.0f32, f32::max) };
+    let rel = |r: usize, c: usize| if top > 0.0 { (mass[r * cols + c] / top).min(1.0) } else { 0.0 };
+    let mut rgb = vec![0u8; w * h * 3];
+    for y in 0..h {
+        // patch coordinates of this pixel's centre, clamped to the outer patch centres
+        let gy = ((y as f32 + 0.5) / h as f32 * rows as f32 - 0.5).clamp(0.0, (rows - 1) as f32);
+        let (r0, fy) = (gy.floor() as usize, gy.fract());
+        let r1 = (r0 + 1).min(rows - 1);
+        for x in 0..w {
+            let gx = ((x as f32 + 0.5) / w as f32 * cols as f32 - 0.5).clamp(0.0, (cols - 1) as f32);
+            let (c0, fx) = (gx.floor() as usize, gx.fract());
+            let c1 = (c0 + 1).min(cols - 1);
+            let v = (rel(r0, c0) * (1.0 - fx) + rel(r0, c1) * fx) * (1.0 - fy)
+                + (rel(r1, c0) * (1.0 - fx) + rel(r1, c1) * fx) * fy;
+            let src = ((y / scale) * base.width + x / scale) * 3;
+            let px = &base.rgb[src..src + 3];
+            let grey = 0.3 * px[0] as f32 + 0.59 * px[1] as f32 + 0.11 * px[2] as f32;
+            let heat = turbo(v);
+            let alpha = 0.15 + 0.7 * v;
+            for ch in 0..3 {
+                let under = 0.5 * grey + 0.5 * px[ch] as f32;
+                rgb[(y * w + x) * 3 + ch] = (under * (1.0 - alpha) + heat[ch] as f32 * alpha).round() as u8;
+            }
+        }
+    }
+    Ok(Picture { width: w, height: h, rgb })
+}
+
 /// A 3-component PCA basis of DINO features, fit once per run (on the observation's
 /// features) so every step's and every stream's picture uses the same colours.
 #[derive(Debug, Clone)]
@@ -403,6 +453,26 @@ mod tests {
         let first = |x: usize| a.rgb[x * 3] as i32;
         assert!((first(0) - first(3)).abs() > 200, "{} vs {}", first(0), first(3));
         assert!((first(0) - first(1)).abs() < 20);
+    }
+
+    #[test]
+    fn an_attention_overlay_is_hottest_over_the_patch_with_the_most_mass() {
+        let base = Picture { width: 4, height: 4, rgb: vec![128; 4 * 4 * 3] };
+        // 2x2 grid: all mass on the bottom-right patch
+        let p = attention_overlay(&base, &[0.0, 0.0, 0.0, 0.8], (2, 2), 0.0, 16).unwrap();
+        assert_eq!((p.width, p.height), (16, 16), "upscaled by 4 to reach 16 px");
+        let px = |x: usize, y: usize| [p.rgb[(y * 16 + x) * 3], p.rgb[(y * 16 + x) * 3 + 1], p.rgb[(y * 16 + x) * 3 + 2]];
+        let hot = turbo(1.0);
+        let corner = px(15, 15);
+        assert!(corner.iter().zip(hot).all(|(a, b)| (*a as i32 - b as i32).abs() < 40), "{corner:?} vs {hot:?}");
+        // the opposite corner keeps the (grey) frame under a faint cold tint
+        let cold = px(0, 0);
+        assert!(cold.iter().all(|v| (*v as i32 - 128).abs() < 60), "{cold:?}");
+        // against a larger top (another frame's patch) the same mass is drawn fainter
+        let faint = attention_overlay(&base, &[0.0, 0.0, 0.0, 0.8], (2, 2), 8.0, 16).unwrap();
+        let d = |q: &Picture| (0..3).map(|c| (q.rgb[(15 * 16 + 15) * 3 + c] as i32 - 128).abs()).sum::<i32>();
+        assert!(d(&faint) < d(&p) / 2, "{} vs {}", d(&faint), d(&p));
+        assert!(attention_overlay(&base, &[1.0; 3], (2, 2), 0.0, 16).is_err(), "3 values for 4 patches");
     }
 
     #[test]

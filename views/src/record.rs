@@ -11,12 +11,15 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use candle_core::Tensor;
 use modar_core::Batch;
 use modar_core::Wam;
-use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep};
+use modar_core::config::ModelConfig;
+use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep, StreamAttention};
 use modar_core::stream::{Modality, Stream};
 
 use crate::chunk_plot::ChunkPlot;
 use crate::error::Result;
-use crate::pictures::{Painter, Picture, TrackSegment, attention_picture, mask_picture, role_name, stream_error};
+use crate::pictures::{
+    Painter, Picture, TrackSegment, attention_picture, depth_picture, mask_picture, role_name, stream_error,
+};
 use crate::rerun_log::AttentionSteps;
 
 /// One future copy of a stream, drawable.
@@ -62,6 +65,8 @@ pub struct AttentionRecord {
     pub picture: Picture,
     /// Key segments (name, tokens) along the picture's columns.
     pub keys: Vec<(String, usize)>,
+    /// Per stream of the phase: its mass on each observed patch and each key group.
+    pub streams: Vec<StreamAttention>,
 }
 
 /// Shared between the sampling thread and the UI: progress and the cancel flag.
@@ -80,6 +85,10 @@ pub struct RunControl {
 pub struct RunRecord {
     /// The observation's RGB (the tracks are drawn over it).
     pub observation: Option<Picture>,
+    /// The observation's depth as drawn (under the depth attention overlay).
+    pub observation_depth: Option<Picture>,
+    /// (rows, cols) of the patch grid.
+    pub grid: (usize, usize),
     pub future_times: Vec<usize>,
     /// Streams in sampling order.
     pub order: Vec<Stream>,
@@ -113,6 +122,7 @@ pub struct StepRecorder {
     pub attention: AttentionSteps,
     control: Arc<RunControl>,
     failures: usize,
+    model: ModelConfig,
 }
 
 impl StepRecorder {
@@ -146,8 +156,13 @@ impl StepRecorder {
         }
         let (mask, mask_segments) = mask_picture(model);
         control.total.store(phases * steps, Ordering::Relaxed);
+        let (near, far) = painter.depth_range;
+        let observation_depth =
+            batch.obs.frames.get(&Modality::Depth).map(|f| depth_picture(&f.get(0)?, near, far)).transpose()?;
         let record = RunRecord {
             observation,
+            observation_depth,
+            grid: (cfg.model.grid_rows(), cfg.model.grid_cols()),
             future_times: cfg.model.future_times.clone(),
             order,
             streams,
@@ -174,6 +189,7 @@ impl StepRecorder {
             attention: AttentionSteps::Last,
             control,
             failures: 0,
+            model: cfg.model.clone(),
         })
     }
 
@@ -237,13 +253,15 @@ impl DenoiseObserver for StepRecorder {
         }
     }
     fn on_attention(&mut self, a: &AttentionEvent) {
-        match a.weights.get(0).map_err(Into::into).and_then(|w| attention_picture(&w, a.keys)) {
-            Ok(picture) => self.record.attention.push(AttentionRecord {
+        let picture = a.weights.get(0).map_err(Into::into).and_then(|w| attention_picture(&w, a.keys));
+        match picture.and_then(|p| Ok((p, a.per_stream(&self.model, 0)?))) {
+            Ok((picture, streams)) => self.record.attention.push(AttentionRecord {
                 phase: a.phase,
                 global_step: a.global_step,
                 layer: a.layer,
                 picture,
                 keys: a.keys.iter().map(|(r, n)| (role_name(r), *n)).collect(),
+                streams,
             }),
             Err(_) => self.failures += 1,
         }
@@ -268,6 +286,26 @@ impl RunRecord {
     pub fn attention_at(&self, phase: usize, global_step: usize, layer: usize) -> Option<&AttentionRecord> {
         let of_phase = || self.attention.iter().filter(move |a| a.phase == phase && a.layer == layer);
         of_phase().filter(|a| a.global_step <= global_step).max_by_key(|a| a.global_step).or_else(|| of_phase().next())
+    }
+
+    /// `stream`'s attention summary at the recorded step of its phase that
+    /// [`Self::attention_at`] picks for `global_step`: at `layer`, or (None) the mean over
+    /// the layers recorded at that step.
+    pub fn stream_attention(
+        &self,
+        phase: usize,
+        global_step: usize,
+        layer: Option<usize>,
+        stream: Stream,
+    ) -> Option<StreamAttention> {
+        let at = self.attention_at(phase, global_step, layer.unwrap_or(0))?.global_step;
+        let of: Vec<StreamAttention> = self
+            .attention
+            .iter()
+            .filter(|a| a.phase == phase && a.global_step == at && layer.is_none_or(|l| a.layer == l))
+            .filter_map(|a| a.streams.iter().find(|s| s.stream == stream).cloned())
+            .collect();
+        StreamAttention::mean(&of)
     }
 
     /// Trunk layers with attention recorded.

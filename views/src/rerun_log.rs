@@ -15,13 +15,16 @@ use std::collections::BTreeMap;
 use candle_core::Tensor;
 use modar_core::Batch;
 use modar_core::Wam;
-use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep};
+use modar_core::config::ModelConfig;
+use modar_core::sampling::{AttentionEvent, DenoiseObserver, DenoiseStep, KeyGroup, StreamAttention};
 use modar_core::stream::{Modality, Stream};
 use rerun::RecordingStream;
 
 use crate::chunk_plot::ChunkPlot;
 use crate::error::{Result, ViewError};
-use crate::pictures::{Painter, Picture, attention_picture, mask_picture, rgb_picture, stream_error};
+use crate::pictures::{
+    Painter, Picture, attention_overlay, attention_picture, depth_picture, mask_picture, rgb_picture, stream_error,
+};
 use crate::robot::{Pose, RobotModel, Shape};
 pub use modar_core::data::episode::joint_name;
 
@@ -69,6 +72,12 @@ pub struct RerunObserver<'a> {
     /// Errors of the final sample per stream (filled by `on_stream_done`).
     pub final_errors: BTreeMap<Stream, f64>,
     obs_rgb: Option<Picture>,
+    /// The observed depth frame as drawn, under the depth attention overlays.
+    obs_depth: Option<Picture>,
+    model: ModelConfig,
+    /// The per-stream attention summaries of the layers seen so far at the current step
+    /// (their mean is logged with the last layer's).
+    layer_summaries: Vec<StreamAttention>,
     plot: ChunkPlot,
     failures: usize,
     /// The observation (and the tracks' backdrop) logged static, as one inspection does;
@@ -77,6 +86,11 @@ pub struct RerunObserver<'a> {
     /// The robot whose tool paths each denoising step of the actions is drawn as.
     robot: Option<&'a RobotModel>,
 }
+
+/// Shorter side of the attention overlays in pixels at least (the tiny preset's 56 px
+/// frames twice over; the paper's 168 px ones as they are): the viewer scales them, and
+/// each inference logs one per stream, layer and observed frame.
+const OVERLAY_MIN_SIDE: usize = 112;
 
 /// Colour of the predicted action chunk (the robot's predicted pose is untinted).
 const PRED_RGB: [u8; 3] = [255, 150, 40];
@@ -128,6 +142,9 @@ impl<'a> RerunObserver<'a> {
             attention: AttentionSteps::Last,
             final_errors: BTreeMap::new(),
             obs_rgb: None,
+            obs_depth: None,
+            model: m.clone(),
+            layer_summaries: Vec::new(),
             plot: ChunkPlot::of_model(model),
             failures: 0,
             static_context,
@@ -189,6 +206,8 @@ impl<'a> RerunObserver<'a> {
         if let Some(d) = f.get(&Modality::Depth) {
             let depth = depth_image(&d.get(0)?, self.painter.depth_range)?;
             self.log_context(self.path("obs/depth"), &depth)?;
+            let (near, far) = self.painter.depth_range;
+            self.obs_depth = Some(depth_picture(&d.get(0)?, near, far)?);
         }
         if let Some(d) = f.get(&Modality::Dino)
             && let Some(p) = self.painter.picture(Modality::Dino, &d.get(0)?)?
@@ -291,7 +310,80 @@ impl<'a> RerunObserver<'a> {
     fn attention(&mut self, a: &AttentionEvent) -> Result<()> {
         self.rec.set_time_sequence(DENOISE_STEP, a.global_step as i64);
         let p = attention_picture(&a.weights.get(0)?, a.keys)?;
-        self.rec.log(self.path(&format!("attention/layer_{}", a.layer)), &image(&p)).map_err(rr_err)
+        self.rec.log(self.path(&format!("attention/layer_{}", a.layer)), &image(&p)).map_err(rr_err)?;
+        let per = a.per_stream(&self.model, 0)?;
+        for s in &per {
+            self.log_stream_attention(s, &format!("layer_{}", a.layer))?;
+        }
+        if a.layer == 0 {
+            self.layer_summaries.clear();
+        }
+        self.layer_summaries.extend(per);
+        if a.layer + 1 == self.model.depth {
+            let layers = std::mem::take(&mut self.layer_summaries);
+            let mut streams: Vec<Stream> = layers.iter().map(|s| s.stream).collect();
+            streams.dedup();
+            for stream in streams {
+                let of: Vec<StreamAttention> = layers.iter().filter(|s| s.stream == stream).cloned().collect();
+                if let Some(mean) = StreamAttention::mean(&of) {
+                    self.log_stream_attention(&mean, "mean")?;
+                    self.log_key_masses(&mean)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// One stream's attention on the observed frames at one layer (or the layers' mean):
+    /// `attention/on_{rgb|depth|dino}/{stream}/{label}` over the frame, and beside the
+    /// mean the masses themselves, `.../mean/mass` `[rows, cols]`.
+    fn log_stream_attention(&self, s: &StreamAttention, label: &str) -> Result<()> {
+        let grid = (self.model.grid_rows(), self.model.grid_cols());
+        let top = s.top_patch();
+        for (modality, mass) in &s.patches {
+            let base = match modality {
+                Modality::Rgb => self.obs_rgb.as_ref(),
+                Modality::Depth => self.obs_depth.as_ref(),
+                _ => None,
+            };
+            let path = self.path(&format!("attention/on_{modality}/{}/{label}", s.stream.name()));
+            if let Some(base) = base {
+                let overlay = attention_overlay(base, mass, grid, top, OVERLAY_MIN_SIDE)?;
+                self.rec.log(path.clone(), &image(&overlay)).map_err(rr_err)?;
+            }
+            if label == "mean" {
+                let data = rerun::TensorData::new(
+                    vec![grid.0 as u64, grid.1 as u64],
+                    rerun::datatypes::TensorBuffer::F32(mass.clone().into()),
+                );
+                let t = rerun::Tensor::new(data).with_dim_names(["row", "col"]);
+                self.rec.log(format!("{path}/mass"), &t).map_err(rr_err)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The layers' mean mass on each key group (the observation's patches per modality,
+    /// the track queries, each earlier stream's context, the phase's own predictions) as a
+    /// bar chart, `attention/keys/{stream}`, and as a table beside it.
+    fn log_key_masses(&self, s: &StreamAttention) -> Result<()> {
+        let path = self.path(&format!("attention/keys/{}", s.stream.name()));
+        let values: Vec<f64> = s.groups.iter().map(|g| g.1 as f64).collect();
+        let bars = rerun::BarChart::new(values.as_slice()).with_color(rgb(PRED_RGB));
+        self.rec.log(path.clone(), &bars).map_err(rr_err)?;
+        let mut text = format!(
+            "Where the `{}` tokens attend (mean over the {} layers, bars left to right):\n\n| keys | mass |\n|---|---|\n",
+            s.stream.name(),
+            self.model.depth
+        );
+        for (g, m) in &s.groups {
+            text.push_str(&format!("| {} | {m:.3} |\n", g.name()));
+        }
+        let ctx: f32 = s.groups.iter().filter(|g| matches!(g.0, KeyGroup::Context(_))).map(|g| g.1).sum();
+        text.push_str(&format!("\nOn earlier streams' context: **{ctx:.3}**\n"));
+        self.rec
+            .log(format!("{path}/table"), &rerun::TextDocument::from_markdown(text))
+            .map_err(rr_err)
     }
 
     fn done(&mut self, stream: Stream, clean: &Tensor) -> Result<()> {
@@ -583,6 +675,11 @@ pub fn compare_blueprint(
         .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
 }
 
+/// The predicted streams' names in sampling order (the modalities, then the actions).
+fn streams_of(modalities: &[Modality]) -> impl Iterator<Item = &'static str> + '_ {
+    modalities.iter().map(|m| Stream::Modality(*m)).chain([Stream::Actions]).map(Stream::name)
+}
+
 /// The inspection layout of [`blueprint`] as one container per run; `runs` are (root,
 /// the container's name) pairs.
 pub fn inspection_tabs(
@@ -591,7 +688,8 @@ pub fn inspection_tabs(
     future_times: &[usize],
 ) -> Vec<rerun::blueprint::ContainerLike> {
     use rerun::blueprint::{
-        ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView, TimeSeriesView, Vertical,
+        BarChartView, ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView,
+        TimeSeriesView, Vertical,
     };
     let mut tabs: Vec<ContainerLike> = Vec::new();
     for (root, name) in runs {
@@ -629,18 +727,50 @@ pub fn inspection_tabs(
             .with_origin(format!("{r}chunk"));
         let errors = TimeSeriesView::new("error vs ground truth per step").with_origin(format!("{r}error"));
         // every stream's flow time (entity filters match whole subtrees, not one level)
-        let streams = modalities.iter().map(|m| Stream::Modality(*m)).chain([Stream::Actions]).map(Stream::name);
+        let streams = streams_of(modalities);
         let taus = TimeSeriesView::new("tau")
             .with_origin(format!("{r}pred"))
             .with_contents(streams.map(|n| format!("{r}pred/{n}/tau")).collect::<Vec<_>>());
+        // where the actions look, first: over the camera and depth frames (the mean over
+        // layers; each layer under `layer_{l}`), and their mass on each key group
+        let a = format!("{r}attention");
+        let over = |modality: &str, stream: &str| {
+            let o = format!("{a}/on_{modality}/{stream}/mean");
+            Spatial2DView::new(format!("{stream} attention on the {modality}"))
+                .with_origin(o.clone())
+                .with_contents([format!("+ {o}"), format!("- {o}/mass")])
+        };
+        let actions_look = Horizontal::new([
+            ContainerLike::from(over("rgb", "actions")),
+            over("depth", "actions").into(),
+            Vertical::new([
+                ContainerLike::from(BarChartView::new("actions: mass per key group").with_origin(format!("{a}/keys/actions"))),
+                TextDocumentView::new("key groups").with_origin(format!("{a}/keys/actions/table")).into(),
+            ])
+            .into(),
+        ]);
+        let every_stream: Vec<ContainerLike> = streams_of(modalities).map(|n| over("rgb", n).into()).collect();
         let attention = Tabs::new([
-            ContainerLike::from(Spatial2DView::new("attention mask").with_origin(format!("{r}attention/mask"))),
-            Spatial2DView::new("attention weights").with_origin(format!("{r}attention")).into(),
-            TextDocumentView::new("segments").with_origin(format!("{r}attention/segments")).into(),
+            ContainerLike::from(actions_look.with_name("actions look at")),
+            Grid::new(every_stream).with_name("every stream on the camera").into(),
+            Spatial2DView::new("attention mask").with_origin(format!("{a}/mask")).into(),
+            Spatial2DView::new("attention weights")
+                .with_origin(a.clone())
+                .with_contents([
+                    format!("+ {a}/**"),
+                    format!("- {a}/mask"),
+                    format!("- {a}/segments"),
+                    format!("- {a}/on_rgb/**"),
+                    format!("- {a}/on_depth/**"),
+                    format!("- {a}/on_dino/**"),
+                    format!("- {a}/keys/**"),
+                ])
+                .into(),
+            TextDocumentView::new("segments").with_origin(format!("{a}/segments")).into(),
         ]);
         let left = Vertical::new([ContainerLike::from(Vertical::new(obs)), errors.into(), taus.into()]);
         let right = Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()])
-            .with_row_shares([0.8, 2.0, 0.8]);
+            .with_row_shares([0.8, 1.5, 1.3]);
         let body =
             Horizontal::new([ContainerLike::from(left), Grid::new(preds).with_grid_columns(6).into(), right.into()])
                 .with_column_shares([1.0, 2.5, 1.5]);

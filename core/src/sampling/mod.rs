@@ -26,7 +26,7 @@ use crate::stream::{Modality, Stream};
 
 mod observer;
 
-pub use observer::{AttentionEvent, DenoiseObserver, DenoiseStep, NoObserver};
+pub use observer::{AttentionEvent, DenoiseObserver, DenoiseStep, KeyGroup, NoObserver, StreamAttention};
 
 /// Sampling settings.
 #[derive(Debug, Clone, Copy)]

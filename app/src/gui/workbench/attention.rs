@@ -1,8 +1,14 @@
-//! The Attention tab: the training mask with its segments, and the recorded attention
-//! weights of one trunk layer while one stream's phase was denoised.
+//! The Attention tab: the training mask with its segments, the recorded attention
+//! weights of one trunk layer while one stream's phase was denoised, and where that
+//! stream's tokens looked: their mass on the observed camera and depth patches drawn over
+//! the frames, and on each key group (the observation, each earlier stream's context).
 
 use eframe::egui::{self, RichText, Vec2};
 use modar_core::Stream;
+use modar_core::sampling::{KeyGroup, StreamAttention};
+use modar_core::stream::Modality;
+use modar_views::pictures::attention_overlay;
+use modar_views::record::RunRecord;
 
 use super::runs::FinishedRun;
 use super::widgets::{Textures, View, fit};
@@ -44,10 +50,20 @@ pub(super) fn show(
                 ui.label("No attention weights recorded: choose `Attention weights` last, ends or all, and run again.");
                 return;
             }
-            *layer = (*layer).min(layers - 1);
-            ui.add(egui::Slider::new(layer, 0..=layers - 1).text("Layer"));
+            // `layers` itself stands for the mean over the layers
+            *layer = (*layer).min(layers);
+            ui.add(
+                egui::Slider::new(layer, 0..=layers)
+                    .text("Layer")
+                    .custom_formatter(move |v, _| if v as usize == layers { "mean".into() } else { format!("{v}") }),
+            );
             let Some(st) = record.streams.get(&stream).and_then(|r| r.steps.get(view.step)) else { return };
-            match record.attention_at(st.phase, st.global_step, *layer) {
+            let chosen_layer = (*layer < layers).then_some(*layer);
+            if let Some(summary) = record.stream_attention(st.phase, st.global_step, chosen_layer, stream) {
+                on_observation(ui, tex, &ctx, id, record, &summary, chosen_layer, st.global_step);
+                ui.separator();
+            }
+            match record.attention_at(st.phase, st.global_step, (*layer).min(layers - 1)) {
                 Some(a) => {
                     ui.label(format!(
                         "{} phase, layer {} at denoising step {} (shown: step {}); rows: the phase's tokens",
@@ -76,4 +92,53 @@ pub(super) fn show(
             }
         });
     });
+}
+
+/// `summary`'s mass drawn over the observed rgb and depth frames, and a bar per key group.
+#[allow(clippy::too_many_arguments)]
+fn on_observation(
+    ui: &mut egui::Ui,
+    tex: &mut Textures,
+    ctx: &egui::Context,
+    id: usize,
+    record: &RunRecord,
+    summary: &StreamAttention,
+    layer: Option<usize>,
+    global_step: usize,
+) {
+    let which = layer.map_or("mean over layers".to_string(), |l| format!("layer {l}"));
+    ui.label(RichText::new(format!("Where the {} tokens look ({which})", summary.stream.name())).strong());
+    let top = summary.top_patch();
+    ui.horizontal_top(|ui| {
+        for (modality, mass) in &summary.patches {
+            let base = match modality {
+                Modality::Rgb => record.observation.as_ref(),
+                Modality::Depth => record.observation_depth.as_ref(),
+                _ => None,
+            };
+            let Some(base) = base else { continue };
+            let Ok(overlay) = attention_overlay(base, mass, record.grid, top, 224) else { continue };
+            let key = format!("{id}/onobs/{}/{global_step}/{layer:?}/{modality}", summary.stream.name());
+            let t = tex.get(ctx, key, &overlay);
+            ui.vertical(|ui| {
+                ui.add(
+                    egui::Image::new(&t)
+                        .fit_to_exact_size(fit(overlay.width, overlay.height, 180.0))
+                        .alt_text(format!("attention on the observed {modality}")),
+                );
+                let total: f32 = mass.iter().sum();
+                ui.small(format!("on the {modality} patches: {total:.3}"));
+            });
+        }
+    });
+    ui.small("mass per key group (each token's weights sum to 1):");
+    egui::Grid::new(("key groups", id)).num_columns(2).spacing([8.0, 2.0]).show(ui, |ui| {
+        for (g, m) in &summary.groups {
+            ui.small(g.name());
+            ui.add(egui::ProgressBar::new(*m).desired_width(200.0).text(format!("{m:.3}")));
+            ui.end_row();
+        }
+    });
+    let ctx_mass: f32 = summary.groups.iter().filter(|g| matches!(g.0, KeyGroup::Context(_))).map(|g| g.1).sum();
+    ui.small(format!("on earlier streams' context: {ctx_mass:.3}"));
 }
