@@ -11,8 +11,15 @@ extern crate intel_mkl_src;
 // candle allocates a fresh buffer per op; glibc hands large ones back to the kernel and
 // every reuse page-faults (measured: a third of a tiny-preset training step in
 // clear_page). mimalloc keeps them.
+#[cfg(not(test))]
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+/// The unit tests' allocator: the same, bounded while a fuzzed input is read (the serve
+/// request fuzz target, `session::serve::tests`).
+#[cfg(test)]
+#[global_allocator]
+static GLOBAL: modar_tests::fuzz::BoundedAlloc<mimalloc::MiMalloc> =
+    modar_tests::fuzz::BoundedAlloc(mimalloc::MiMalloc);
 
 /// `mi_option_purge_delay`: its index in the mimalloc header of the pinned libmimalloc-sys.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;

@@ -128,6 +128,12 @@ fn every_full_size_layout_is_accepted_and_broken_ones_are_named() {
         let mut extra = tensors.clone();
         extra.push(("decoder.head.weight".into(), vec![3]));
         assert!(check_layout(&extra, None).unwrap_err().contains("`decoder.head.weight`"));
+        // a layer numbered far past the others (found by fuzzing: it made the check expect
+        // that many layers) names the first missing one
+        let mut far = tensors.clone();
+        far.push(("encoder.layer.99999999999.norm1.weight".into(), vec![hidden]));
+        let e = check_layout(&far, None).unwrap_err();
+        assert!(e.contains("`encoder.layer.12`") && e.contains("99999999999"), "{e}");
     }
 }
 

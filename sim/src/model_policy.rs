@@ -11,12 +11,13 @@ use modar_core::config::ActionConsensus;
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::dino::Dinov2;
 use modar_core::dino::pca::DinoPca;
-use modar_core::sampling::{NoObserver, SampleOptions, sample_action_chunk};
+use modar_core::sampling::{NoObserver, Sample, SampleOptions, sample_policy};
+use modar_core::stream::{Modality, Stream};
 
 use crate::env::Action;
 use crate::error::{Result, SimError};
 use crate::robot::ACTION_DIM;
-use crate::rollout::{CHUNK, Policy, PolicyInput};
+use crate::rollout::{CHUNK, Policy, PolicyInput, PredictedFrame};
 use crate::world::World;
 
 /// DINO features of the live frames, for a model that observes DINO: the encoder (and
@@ -48,6 +49,8 @@ pub struct ModelPolicy {
     consensus: ActionConsensus,
     /// The last predicted chunk, whole.
     last: Vec<Action>,
+    /// The rgb futures of the last inference's first draw (when the model predicts rgb).
+    futures: Vec<PredictedFrame>,
     /// The scene camera the checkpoint's training episodes were recorded with.
     camera: crate::scene::HeadCamera,
 }
@@ -95,6 +98,7 @@ impl ModelPolicy {
             action_samples,
             consensus,
             last: Vec::new(),
+            futures: Vec::new(),
             camera,
         })
     }
@@ -228,7 +232,9 @@ impl Policy for ModelPolicy {
         };
         self.calls += 1;
         // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
-        let chunk = sample_action_chunk(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
+        let (chunk, sample) =
+            sample_policy(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
+        self.futures = rgb_futures(&sample, &cfg.future_times)?;
         let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
         self.last = rows
             .iter()
@@ -248,4 +254,31 @@ impl Policy for ModelPolicy {
     fn plan(&self) -> Option<&[Action]> {
         Some(&self.last)
     }
+    fn predicted_frames(&self) -> &[PredictedFrame] {
+        &self.futures
+    }
+}
+
+/// The first draw's rgb futures `[J, 3, H, W]` (values in [0, 1]) as 8-bit frames, one per
+/// future time; none when the model predicts no rgb.
+fn rgb_futures(sample: &Sample, future_times: &[usize]) -> Result<Vec<PredictedFrame>> {
+    let Some(rgb) = sample.streams.get(&Stream::Modality(Modality::Rgb)) else {
+        return Ok(Vec::new());
+    };
+    let first = rgb.get(0).map_err(modar_core::ModarError::from)?;
+    let (j, c, h, w) = first.dims4().map_err(modar_core::ModarError::from)?;
+    let v = first.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(modar_core::ModarError::from)?;
+    let plane = h * w;
+    let mut frames = Vec::new();
+    for (f, &ahead) in future_times.iter().enumerate().take(j) {
+        let at = f * c * plane;
+        let mut rgb = Vec::with_capacity(plane * 3);
+        for i in 0..plane {
+            for ch in 0..3 {
+                rgb.push((v[at + ch.min(c - 1) * plane + i].clamp(0.0, 1.0) * 255.0).round() as u8);
+            }
+        }
+        frames.push(PredictedFrame { ahead, height: h, width: w, rgb });
+    }
+    Ok(frames)
 }

@@ -36,6 +36,21 @@ pub trait Policy {
     fn plan(&self) -> Option<&[Action]> {
         None
     }
+    /// The camera frames the last `act` predicted (a world-action model's rgb futures);
+    /// empty for a policy that predicts none.
+    fn predicted_frames(&self) -> &[PredictedFrame] {
+        &[]
+    }
+}
+
+/// A future camera frame a policy predicted when it planned: `ahead` control steps after
+/// the observation, 8-bit RGB, row-major `[height, width, 3]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictedFrame {
+    pub ahead: usize,
+    pub height: usize,
+    pub width: usize,
+    pub rgb: Vec<u8>,
 }
 
 /// One control step as an observer sees it, before `action` is executed.
@@ -64,6 +79,11 @@ pub trait RolloutObserver {
     }
     /// The policy replanned at control step `step`: its whole predicted chunk.
     fn on_plan(&mut self, _world: &mut World, _step: usize, _plan: &[Action]) -> Result<()> {
+        Ok(())
+    }
+    /// The frames the policy predicted when it replanned at `step` (after `on_plan`; only
+    /// for policies that predict any).
+    fn on_predicted_frames(&mut self, _step: usize, _frames: &[PredictedFrame]) -> Result<()> {
         Ok(())
     }
     /// Before every control step.
@@ -151,8 +171,12 @@ pub fn rollout_observed(
         let chunk = ask(world, policy, step, image.as_ref())?;
         if !observers.is_empty() {
             let plan = policy.plan().map(<[Action]>::to_vec).unwrap_or_else(|| chunk.clone());
+            let frames = policy.predicted_frames();
             for o in observers.iter_mut() {
                 o.on_plan(world, step, &plan)?;
+                if !frames.is_empty() {
+                    o.on_predicted_frames(step, frames)?;
+                }
             }
         }
         for (k, a) in chunk.iter().take(max - step).enumerate() {

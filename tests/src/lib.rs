@@ -1,5 +1,7 @@
 //! Helpers for the end-to-end tests: locate and run the `modar` binary.
 
+pub mod fuzz;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -70,4 +72,17 @@ impl Drop for SmallDisk {
         let _ = std::process::Command::new("umount").arg(&self.0).status();
         let _ = std::fs::remove_dir(&self.0);
     }
+}
+
+/// Frame `index` of an MP4 decoded by FFmpeg to RGB.
+pub fn decode_video_frame(path: &std::path::Path, index: usize, width: usize, height: usize) -> Vec<u8> {
+    let out = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-i"])
+        .arg(path)
+        .args(["-vf", &format!("select=eq(n\\,{index})"), "-frames:v", "1", "-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .output()
+        .unwrap_or_else(|e| panic!("running ffmpeg on {}: {e}", path.display()));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.stdout.len(), width * height * 3, "frame {index} of {}", path.display());
+    out.stdout
 }

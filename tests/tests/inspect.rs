@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 
 mod rrd;
 
-use modar_tests::{SmallDisk, run_modar, synth_episodes};
+use modar_tests::{SmallDisk, decode_video_frame, run_modar, synth_episodes};
 use rrd::times;
 
 #[test]
@@ -101,7 +101,8 @@ fn a_saved_inspection_holds_every_stream_step_by_step() {
         assert!(patches.iter().all(|v| *v >= 0.0) && sum > 0.0, "{stream}: {patches:?}");
     }
     // ModAR's tracks come first: their keys hold no context, the actions' every earlier stream
-    let groups_of = |s: &str| rrd::tensors(&rrd, &format!("/attention/keys/{s}"), bar_values, "denoise_step")[0].2.len();
+    let groups_of =
+        |s: &str| rrd::tensors(&rrd, &format!("/attention/keys/{s}"), bar_values, "denoise_step")[0].2.len();
     assert!(groups_of("actions") > groups_of("tracks") + 3, "the actions also see 4 contexts");
     let frames = times(&rrd, "frame");
     assert_eq!(frames["/actions/pred/left_shoulder_pan"].len(), 16);
@@ -174,4 +175,58 @@ fn a_recording_onto_a_full_disk_names_the_file() {
         err.contains(&format!("{}: writing the recording failed", rrd.display())) && err.contains("disk full"),
         "{err}"
     );
+}
+
+#[test]
+fn an_inspection_video_has_a_frame_per_denoising_step_and_fills_in_as_it_denoises() {
+    let dir = std::env::temp_dir().join(format!("modar-cli-inspect-video-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let root = std::path::Path::new(env!("MODAR_ROOT"));
+    let ckpt = root.join("assets/default/tiny-sim.safetensors");
+    let episode = root.join("assets/default/lift_00099.mcap");
+    let mp4 = dir.join("denoise.mp4");
+    let (ok, out, err) = run_modar(&[
+        "inspect",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episode",
+        episode.to_str().unwrap(),
+        "--frame",
+        "10",
+        "--video",
+        mp4.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    // only the video: no --save, so no Rerun recording
+    assert!(out.contains("40 frames") && !out.contains("rerun "), "{out}");
+    // tracks, depth, rgb, actions x 8 steps, then 2 s at 4 fps on the last
+    let (frames, width, height) = modar_views::video::probe(&mp4).unwrap();
+    // the layout: 56 px frames drawn 3x (168 px panels), a 144 px label column, 8 px
+    // gaps, a 44 px header, a row of 196 px per stream
+    assert_eq!((frames, width, height), (40, 856, 836));
+    let panel = |frame: &[u8], x0: usize, y0: usize| -> Vec<f64> {
+        let mut v = Vec::new();
+        for y in y0 + 10..y0 + 158 {
+            for x in x0 + 10..x0 + 158 {
+                v.extend(frame[(y * width + x) * 3..(y * width + x) * 3 + 3].iter().map(|&b| b as f64));
+            }
+        }
+        v
+    };
+    let mean_diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>() / a.len() as f64;
+    let rgb_row = 44 + 2 * 196;
+    let (pred_x, truth_x) = (152, 152 + 2 * 176);
+    let first = decode_video_frame(&mp4, 0, width, height);
+    let last = decode_video_frame(&mp4, frames - 1, width, height);
+    // at step 1 the rgb stream has not begun: its prediction panel is the background
+    let background = vec![26.0; 148 * 148 * 3];
+    assert!(mean_diff(&panel(&first, pred_x, rgb_row), &background) < 6.0);
+    // at the end it is the model's prediction, close to the ground truth beside it (the
+    // default's rgb error is about 0.04 of full scale), which is the same in every frame
+    let (pred, truth) = (panel(&last, pred_x, rgb_row), panel(&last, truth_x, rgb_row));
+    assert!(mean_diff(&truth, &background) > 60.0, "the ground truth is a picture");
+    let err = mean_diff(&pred, &truth);
+    assert!(err < 25.0, "the final rgb prediction is {err:.1} levels off the ground truth on average");
+    assert!(mean_diff(&panel(&first, truth_x, rgb_row), &truth) < 3.0);
+    std::fs::remove_dir_all(&dir).ok();
 }

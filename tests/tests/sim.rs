@@ -5,7 +5,7 @@
 
 use std::collections::BTreeSet;
 
-use modar_tests::run_modar;
+use modar_tests::{decode_video_frame, run_modar};
 
 mod rrd;
 
@@ -122,6 +122,7 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     std::fs::remove_dir_all(&dir).ok();
     let ckpt = std::path::Path::new(env!("MODAR_ROOT")).join("assets/default/tiny-sim.safetensors");
     let (rrd_path, rec_dir, json) = (dir.join("eval.rrd"), dir.join("rollouts"), dir.join("eval.jsonl"));
+    let video_dir = dir.join("videos");
     let args = [
         "sim",
         "eval",
@@ -139,10 +140,13 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
         rec_dir.to_str().unwrap(),
         "--json",
         json.to_str().unwrap(),
+        "--video",
+        video_dir.to_str().unwrap(),
     ];
     let (ok, out, err) = run_modar(&args);
     assert!(ok, "{err}");
     assert!(out.contains("recorded 1 rollouts") && out.contains("eval.rrd"), "{out}");
+    assert!(out.contains("wrote 1 rollout videos"), "{out}");
     // The JSON line names the context noise the policy sampled with (the default ships
     // 0.5) and the seeds it failed, which agree with its count.
     let row: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
@@ -229,6 +233,33 @@ fn a_checkpoints_rollout_is_logged_and_recorded_and_opens_in_inspect() {
     let planned = &t[&format!("{root}/joints/plan/right_elbow")];
     assert_eq!(planned.iter().max(), Some(&(max_steps - 8 + 15)));
     assert_eq!(t.get(&format!("{root}/outcome")), Some(&BTreeSet::from([max_steps])));
+
+    // The video: one frame per control step plus 1.5 s of outcome at 10 Hz, the camera
+    // (2x) beside the predicted rgb at t+8 and t+16; its first frame's camera panel is the
+    // recorded rollout's first frame, the banner at the end says the outcome in its colour.
+    let mp4 = video_dir.join("lift_1000000.mp4");
+    let (frames, width, height) = modar_views::video::probe(&mp4).unwrap();
+    assert_eq!((frames, width, height), (max_steps as usize + 15, 3 * 448 + 4 * 8, 32 + 336 + 24 + 8));
+    assert!(!video_dir.join("lift_1000000.mp4.partial").exists());
+    let first = decode_video_frame(&mp4, 0, width, height);
+    let last = decode_video_frame(&mp4, frames - 1, width, height);
+    let recorded = modar_core::data::episode::read_episode(&rec_dir.join("lift_1000000.mcap")).unwrap();
+    let cam = recorded.frames[0].rgb.as_ref().unwrap();
+    let (cw, ch) = (224, 168);
+    let mut diff = 0.0;
+    for y in 0..ch {
+        for x in 0..cw {
+            for k in 0..3 {
+                let v = first[((32 + 2 * y) * width + 8 + 2 * x) * 3 + k] as f64;
+                diff += (v - cam[(y * cw + x) * 3 + k] as f64).abs();
+            }
+        }
+    }
+    let mean = diff / (cw * ch * 3) as f64;
+    assert!(mean < 6.0, "the camera panel differs from the recorded frame by {mean:.1} levels on average");
+    let banner = &last[(4 * width + 2) * 3..(4 * width + 2) * 3 + 3];
+    let want: [u8; 3] = if row["successes"] == 1 { [30, 140, 60] } else { [170, 40, 40] };
+    assert!(banner.iter().zip(want).all(|(a, b)| (*a as i32 - b as i32).abs() < 24), "{banner:?} vs {want:?}");
 
     // The recorded episode: a rollout with a chunk on every 8th frame, and inspect opens it.
     let (ok, out, err) = run_modar(&["data", "inspect", rec_dir.to_str().unwrap()]);
@@ -430,5 +461,49 @@ fn an_interrupted_recording_resumes_where_it_stopped() {
     assert!(out.contains("kept 1 episodes") && out.contains("lift: wrote 1 episodes"), "{out}");
     assert_eq!(std::fs::read(dir.join("lift_00040.mcap")).unwrap(), first, "a kept episode is not rewritten");
     assert!(dir.join("lift_00041.mcap").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `kill -9` during `modar data dino`: every file that reads as an episode is whole (each
+/// is rewritten under a temporary name and renamed over the original), and the next run
+/// takes the stale lock over and finishes the folder.
+#[test]
+fn a_killed_dino_annotation_leaves_only_whole_episodes() {
+    use std::time::{Duration, Instant};
+    let dir = std::env::temp_dir().join(format!("modar-dino-kill-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    modar_tests::synth_episodes(&dir, 40, 60, false);
+    let d = dir.to_str().unwrap();
+    let weights = dino_fixture();
+    let mut first = std::process::Command::new(modar_tests::modar_bin())
+        .args(["data", "dino", d, "--weights", &weights, "--force"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // killed while it rewrites an episode (its temporary file is there)
+    let partial =
+        || std::fs::read_dir(&dir).unwrap().flatten().any(|e| e.path().to_string_lossy().ends_with(".partial"));
+    let t = Instant::now();
+    while !partial() {
+        assert!(t.elapsed() < Duration::from_secs(120), "data dino never began an episode");
+        assert!(first.try_wait().unwrap().is_none(), "data dino finished before it could be killed");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let running = first.try_wait().unwrap().is_none();
+    first.kill().unwrap();
+    first.wait().unwrap();
+    assert!(running, "data dino finished within 0.3 s of its first episode: the test needs more episodes");
+    let (ok, out, err) = run_modar(&["data", "inspect", d]);
+    assert!(ok, "a killed annotation left a file that does not read as an episode: {err}");
+    assert!(out.contains("episodes: 40"), "every original is still there: {out}");
+    let (ok, out, err) = run_modar(&["data", "dino", d, "--weights", &weights]);
+    assert!(ok, "{err}");
+    assert!(err.contains("took over a lock"), "{err}");
+    // the killed run's episodes kept (already 32 channels) or rewritten now: all annotated
+    let (ok, out2, _) = run_modar(&["data", "inspect", d]);
+    assert!(ok && out2.contains("episodes: 40"), "{out}\n{out2}");
+    assert!(!partial(), "a finished run leaves no temporary file");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -12,6 +12,9 @@ pub enum ViewError {
     /// The viser subprocess failed to start, answered with an error or went away.
     #[error("viser: {0}")]
     Viser(String),
+    /// A video could not be written (FFmpeg missing or failing, a bad frame).
+    #[error("video {path}: {reason}")]
+    Video { path: std::path::PathBuf, reason: String },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]

@@ -90,7 +90,12 @@ pub fn attention_overlay(
         return Err(ViewError::Shape(format!("attention on patches: {} values for a {rows}x{cols} grid", mass.len())));
     }
     if base.rgb.len() != base.width * base.height * 3 || base.width == 0 || base.height == 0 {
-        return Err(ViewError::Shape(format!("overlay base: {} bytes for {}x{} px", base.rgb.len(), base.width, base.height)));
+        return Err(ViewError::Shape(format!(
+            "overlay base: {} bytes for {}x{} px",
+            base.rgb.len(),
+            base.width,
+            base.height
+        )));
     }
     let scale = min_side.div_ceil(base.width.min(base.height)).max(1);
     let (w, h) = (base.width * scale, base.height * scale);
@@ -461,7 +466,8 @@ mod tests {
         // 2x2 grid: all mass on the bottom-right patch
         let p = attention_overlay(&base, &[0.0, 0.0, 0.0, 0.8], (2, 2), 0.0, 16).unwrap();
         assert_eq!((p.width, p.height), (16, 16), "upscaled by 4 to reach 16 px");
-        let px = |x: usize, y: usize| [p.rgb[(y * 16 + x) * 3], p.rgb[(y * 16 + x) * 3 + 1], p.rgb[(y * 16 + x) * 3 + 2]];
+        let px =
+            |x: usize, y: usize| [p.rgb[(y * 16 + x) * 3], p.rgb[(y * 16 + x) * 3 + 1], p.rgb[(y * 16 + x) * 3 + 2]];
         let hot = turbo(1.0);
         let corner = px(15, 15);
         assert!(corner.iter().zip(hot).all(|(a, b)| (*a as i32 - b as i32).abs() < 40), "{corner:?} vs {hot:?}");

@@ -381,9 +381,7 @@ impl<'a> RerunObserver<'a> {
         }
         let ctx: f32 = s.groups.iter().filter(|g| matches!(g.0, KeyGroup::Context(_))).map(|g| g.1).sum();
         text.push_str(&format!("\nOn earlier streams' context: **{ctx:.3}**\n"));
-        self.rec
-            .log(format!("{path}/table"), &rerun::TextDocument::from_markdown(text))
-            .map_err(rr_err)
+        self.rec.log(format!("{path}/table"), &rerun::TextDocument::from_markdown(text)).map_err(rr_err)
     }
 
     fn done(&mut self, stream: Stream, clean: &Tensor) -> Result<()> {
@@ -744,7 +742,9 @@ pub fn inspection_tabs(
             ContainerLike::from(over("rgb", "actions")),
             over("depth", "actions").into(),
             Vertical::new([
-                ContainerLike::from(BarChartView::new("actions: mass per key group").with_origin(format!("{a}/keys/actions"))),
+                ContainerLike::from(
+                    BarChartView::new("actions: mass per key group").with_origin(format!("{a}/keys/actions")),
+                ),
                 TextDocumentView::new("key groups").with_origin(format!("{a}/keys/actions/table")).into(),
             ])
             .into(),

@@ -8,9 +8,11 @@ use anyhow::{Context, Result};
 use clap::Args;
 use modar_core::data::episode_batch;
 use modar_core::eval::metric;
-use modar_core::sampling::{NoObserver, sample};
+use modar_core::sampling::{NoObserver, sample, sample_given};
 use modar_core::{Formulation, Stream};
+use modar_views::record::StepRecorder;
 use modar_views::rerun_log::{AttentionSteps, compare_blueprint};
+use modar_views::video::denoising_video;
 
 use super::ModelArgs;
 use crate::session::rerun::{finish, inspection, log_inference, recording, robot};
@@ -76,6 +78,11 @@ pub struct InspectArgs {
     time_baseline: bool,
     #[command(flatten)]
     sink: SinkArgs,
+    /// Also write the inference as an MP4 (FFmpeg, H.264): one frame per denoising step,
+    /// every stream's prediction beside its ground truth, the flow time and error.
+    /// Without --save/--spawn/--connect only the video is written.
+    #[arg(long)]
+    video: Option<PathBuf>,
     /// Also show the run in the 3D browser view (viser, in a subprocess; installed into
     /// .viser-venv on first use): robot, depth point clouds, 3D tracks, gripper paths, a
     /// denoising-step slider. Serves until Enter (or --viser-hold seconds).
@@ -197,7 +204,36 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
         anyhow::ensure!(v.alive(), "the viser subprocess exited while serving");
         return Ok(v.shutdown()?);
     }
+    if let Some(path) = &args.video {
+        let frames = inspect_video(&model, &tasks, &obs, args.sampling(), &robot, path)?;
+        println!("wrote {} ({frames} frames, one per denoising step)", path.display());
+        if args.sink.optional().is_none() {
+            return Ok(());
+        }
+    }
     inspect_rerun(args, &model, &tasks, &obs, &robot, &cfg)
+}
+
+/// The inference recorded step by step as pictures (the workbench's recorder), written
+/// out as a video.
+fn inspect_video(
+    model: &modar_core::Wam,
+    tasks: &[String],
+    obs: &ObservationSpec,
+    sampling: SamplingSpec,
+    robot: &modar_views::robot::RobotModel,
+    path: &std::path::Path,
+) -> Result<usize> {
+    let batch = episode_batch(&obs.episode, obs.frame, &model.config().model, tasks, model.device())?;
+    let opts = sampling.options(model);
+    let mut rec = StepRecorder::new(model, &batch, opts.steps_per_stream, Default::default())?;
+    rec.set_action_names(robot.actuated.clone());
+    rec.keep_x_tau = false;
+    let given =
+        if obs.given_futures { modar_core::eval::ground_truth_futures(model, &batch)? } else { Default::default() };
+    sample_given(model, &batch.obs, &given, opts, &mut rec)?;
+    anyhow::ensure!(rec.failures() == 0, "{} denoising events could not be drawn", rec.failures());
+    Ok(denoising_video(&rec.finish(), path)?)
 }
 
 fn inspect_rerun(

@@ -13,6 +13,7 @@ pub mod rerun;
 pub mod rollout;
 pub mod serve;
 pub mod synthetic;
+pub mod video;
 pub mod viser;
 
 use std::path::PathBuf;

@@ -6,7 +6,7 @@
 //! `attention.o_proj`), optionally under a `dinov2.` prefix (classification checkpoints,
 //! whose `classifier.*` head is ignored, as is the pre-training `mask_token`).
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use serde::Serialize;
 
@@ -161,8 +161,15 @@ pub fn check_layout(
         Some(s) => return Err(format!("the patch embedding has shape {s:?}, expected [{hidden}, 3, P, P]")),
         None => return Err("no `embeddings.patch_embeddings.projection.weight`".into()),
     };
-    let layers = by_key.keys().filter_map(|k| k.strip_prefix("layer.")?.split('.').next()?.parse::<usize>().ok()).max();
-    let layers = layers.map(|l| l + 1).ok_or("no `encoder.layer.*` tensors")?;
+    let indices: BTreeSet<usize> =
+        by_key.keys().filter_map(|k| k.strip_prefix("layer.")?.split('.').next()?.parse::<usize>().ok()).collect();
+    let highest = *indices.last().ok_or("no `encoder.layer.*` tensors")?;
+    // the layers are numbered 0.. without a gap (a name with a huge index is an error here,
+    // not a loop over that many expected layers)
+    if let Some(gap) = (0..=highest).find(|i| !indices.contains(i)) {
+        return Err(format!("no tensors for `encoder.layer.{gap}` although `encoder.layer.{highest}` has some"));
+    }
+    let layers = highest + 1;
     let mlp_hidden = match shape("layer.0.fc1.weight") {
         Some([m, c]) if *c == hidden => *m,
         Some(s) => return Err(format!("`encoder.layer.0.mlp.fc1.weight` has shape {s:?}, expected [M, {hidden}]")),

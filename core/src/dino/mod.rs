@@ -86,8 +86,6 @@ impl Dinov2 {
             return Err(weights_err(path, format!("no such file; {WEIGHTS_HINT}")));
         }
         let bytes = std::fs::read(path).map_err(|e| weights_err(path, e))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
-            .map_err(|e| weights_err(path, format!("not a safetensors file: {e}")))?;
         let config_file = path.with_file_name("config.json");
         let config_json = if config_file.is_file() {
             let text = std::fs::read_to_string(&config_file).map_err(|e| weights_err(&config_file, e))?;
@@ -95,9 +93,22 @@ impl Dinov2 {
         } else {
             None
         };
+        Self::from_bytes(&bytes, config_json.as_ref(), path, device)
+    }
+
+    /// [`Dinov2::load`] on the bytes of `model.safetensors` and its parsed `config.json`
+    /// (if any); `path` names the file in errors.
+    pub fn from_bytes(
+        bytes: &[u8],
+        config_json: Option<&serde_json::Value>,
+        path: &Path,
+        device: &Device,
+    ) -> Result<Self> {
+        let st = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| weights_err(path, format!("not a safetensors file: {e}")))?;
         let shapes: Vec<(String, Vec<usize>)> =
             st.tensors().into_iter().map(|(name, view)| (name, view.shape().to_vec())).collect();
-        let (cfg, names) = check_layout(&shapes, config_json.as_ref()).map_err(|e| weights_err(path, e))?;
+        let (cfg, names) = check_layout(&shapes, config_json).map_err(|e| weights_err(path, e))?;
         let get = |key: &str| -> Result<Tensor> {
             let name = names.get(key).ok_or_else(|| weights_err(path, format!("no tensor for `{key}`")))?;
             let view = st.tensor(name).map_err(|e| weights_err(path, e))?;

@@ -181,13 +181,26 @@ pub fn sample_action_chunk(
     opts: SampleOptions,
     observer: &mut dyn DenoiseObserver,
 ) -> Result<Tensor> {
+    Ok(sample_policy(model, obs, samples, consensus, opts, observer)?.0)
+}
+
+/// [`sample_action_chunk`], with the batch's whole [`Sample`] beside the executed chunk:
+/// every draw's predicted futures (draw 0 first), for views of what a policy foresaw.
+pub fn sample_policy(
+    model: &Wam,
+    obs: &Observation,
+    samples: usize,
+    consensus: crate::config::ActionConsensus,
+    opts: SampleOptions,
+    observer: &mut dyn DenoiseObserver,
+) -> Result<(Tensor, Sample)> {
     let batch = if samples > 1 { obs.repeat_each(samples)? } else { obs.clone() };
     let out = sample(model, &batch, opts, observer)?;
     let chunks = out
         .streams
         .get(&Stream::Actions)
         .ok_or_else(|| ModarError::Batch("the model sampled no action chunk".into()))?;
-    action_consensus(chunks, consensus)
+    Ok((action_consensus(chunks, consensus)?, out))
 }
 
 /// [`sample`] with some modalities given instead of generated: each given modality

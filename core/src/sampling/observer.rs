@@ -157,7 +157,11 @@ impl AttentionEvent<'_> {
                         return Err(ModarError::Shape {
                             name: "observation keys".into(),
                             got: vec![n],
-                            expected: format!("at least {} ({} patch grids)", cfg.observation.len() * p, cfg.observation.len()),
+                            expected: format!(
+                                "at least {} ({} patch grids)",
+                                cfg.observation.len() * p,
+                                cfg.observation.len()
+                            ),
                         });
                     }
                     for (i, &m) in cfg.observation.iter().enumerate() {

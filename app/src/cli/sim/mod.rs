@@ -22,6 +22,7 @@ use super::{bar, parse_grids};
 use crate::session::dino::DinoSetup;
 use crate::session::rerun::recording;
 use crate::session::rollout::RolloutRerun;
+use crate::session::video::RolloutVideo;
 
 /// First seed of `modar sim eval` by default: far from the recording seeds, so evaluation
 /// runs on held-out initial conditions.
@@ -143,6 +144,12 @@ pub enum SimCommand {
         /// inspect` and the workbench; one subfolder per checkpoint when there are several.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Write every rollout as an MP4 into this folder (`{task}_{seed}.mp4`, one
+        /// subfolder per checkpoint when there are several), at the control rate: the
+        /// camera, the rgb futures the policy predicted at its last replanning beside it,
+        /// the outcome over the last frames. Encoded by FFmpeg (H.264).
+        #[arg(long)]
+        video: Option<PathBuf>,
         /// DINOv2 weights for checkpoints that observe DINO (the encoder their training
         /// episodes were annotated with, `modar data dino`): features of every live frame.
         #[arg(long)]
@@ -306,6 +313,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             camera,
             urdf,
             record,
+            video,
             dino_weights,
             dino_pca,
             sink,
@@ -352,7 +360,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let live_dino = live_dino(dino_weights.as_deref(), dino_pca.as_deref())?;
             let grids = parse_grids(DEFAULT_GRIDS)?;
             let mut rows = Vec::new();
-            let mut written = 0usize;
+            let (mut written, mut filmed) = (0usize, 0usize);
             for (k, path) in policies.iter().enumerate() {
                 let prefix = prefix(k, path);
                 for &name in &tasks {
@@ -373,6 +381,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let mut world = World::with_camera(name, &urdf, true, &view)?;
                     let mut recorder =
                         record.as_ref().map(|d| RolloutRecorder::new(&d.join(&prefix), &grids, used_replan));
+                    let mut filmer =
+                        video.as_ref().map(|d| RolloutVideo::new(d, &prefix, modar_sim::scene::CONTROL_HZ));
                     let mut logger = match (&rec, &robot) {
                         (Some(rec), Some(robot)) => Some(RolloutRerun { log: RolloutLog::new(rec, robot, &prefix) }),
                         _ => None,
@@ -390,6 +400,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         if let Some(l) = logger.as_mut() {
                             observers.push(l);
                         }
+                        if let Some(v) = filmer.as_mut() {
+                            observers.push(v);
+                        }
                         let o = rollout_observed(&mut world, policy.as_mut(), seed + i, &mut observers)?;
                         ok += usize::from(o.success);
                         if !o.success {
@@ -404,6 +417,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     }
                     pb.finish_and_clear();
                     written += recorder.map_or(0, |r| r.written.len());
+                    filmed += filmer.map_or(0, |v| v.written.len());
                     closest.sort_by(f64::total_cmp);
                     let median_cm = 100.0 * closest[closest.len() / 2];
                     grasp_xy.sort_by(f64::total_cmp);
@@ -475,6 +489,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 }
                 std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
                 println!("wrote {}", out.display());
+            }
+            if let Some(dir) = &video {
+                println!("wrote {filmed} rollout videos (MP4) in {}", dir.display());
             }
             if let Some(dir) = &record {
                 println!(

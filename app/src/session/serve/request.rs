@@ -298,6 +298,70 @@ mod tests {
         ])
     }
 
+    /// Fuzzing the server's reader of outside bytes (see `modar_tests::fuzz`): msgpack
+    /// messages as openpi-client packs them, mutated as bytes and as trees (a value
+    /// swapped for another kind, a shape or dtype changed, a key renamed), through
+    /// `decode` and `parse` as a connection's thread runs them; under the allocation bound
+    /// of the unit tests' allocator. `MODAR_FUZZ_SECONDS` (default 1 s).
+    #[test]
+    fn fuzz_serve_requests() {
+        use modar_tests::fuzz::{budget, mutate, run};
+        let seeds: Vec<Wire> = vec![
+            request(NdArray::u8(&[2, 2, 3], &[7; 12])),
+            request(NdArray::f32(&[3, 2, 2], &[0.5; 12])),
+            map([
+                ("observation", map([("state", Wire::Array(NdArray::f32(&[3], &[0.0; 3])))])),
+                ("image", Wire::Array(NdArray::u8(&[1, 1, 3], &[1, 2, 3]))),
+                ("depth", Wire::Array(NdArray::f32(&[1, 1], &[1.0]))),
+                ("seed", Wire::Int(3)),
+            ]),
+        ];
+        let bytes: Vec<Vec<u8>> = seeds.iter().map(super::super::wire::encode).collect();
+        let dict: [&[u8]; 10] = [
+            b"\xc4",
+            b"\xc5\xff\xff",
+            b"\xc6\xff\xff\xff\xff",
+            b"\xdd\xff\xff\xff\xff",
+            b"\xdf\xff\xff\xff\xff",
+            b"__ndarray__",
+            b"shape",
+            b"dtype",
+            b"<f8",
+            b"|b1",
+        ];
+        let e = expect();
+        run(
+            "serve-request",
+            budget(1.0),
+            6,
+            |r| {
+                let i = r.below(seeds.len());
+                if r.chance(3) {
+                    // a tree mutation, packed again
+                    let Wire::Map(mut m) = seeds[i].clone() else { unreachable!() };
+                    let keys: Vec<String> = m.keys().cloned().collect();
+                    let k = &keys[r.below(keys.len())];
+                    let v = match r.below(5) {
+                        0 => Wire::Nil,
+                        1 => Wire::Int(r.next_u64() as i64),
+                        2 => Wire::Array(NdArray::u8(&[r.below(5), r.below(5), r.below(5)], &[0; 4])),
+                        3 => Wire::Array(NdArray::f32(&[r.below(3)], &[f32::NAN; 2])),
+                        _ => Wire::List(vec![Wire::Str(k.clone()); r.below(4)]),
+                    };
+                    m.insert(k.clone(), v);
+                    super::super::wire::encode(&Wire::Map(m))
+                } else {
+                    mutate(r, &bytes[i], &dict, &bytes[(i + 1) % bytes.len()])
+                }
+            },
+            |b| {
+                if let Ok(msg) = super::super::wire::decode(b) {
+                    let _ = parse(&msg, &e);
+                }
+            },
+        );
+    }
+
     #[test]
     fn chw_and_hwc_images_read_the_same_pixels() {
         // 2x2 image: pixel (y, x) has channels (10y + x, 100 + ..., 200 + ...)

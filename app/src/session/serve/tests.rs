@@ -4,9 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
+use modar_core::Stream;
 use modar_core::data::episode::read_episode;
 use modar_core::data::episode_batch;
-use modar_core::Stream;
 use modar_core::sampling::{NoObserver, SampleOptions, sample};
 
 use super::request::parse;

@@ -1,0 +1,140 @@
+//! `modar sim eval --video DIR`: one MP4 per rollout, at the control rate. Each frame: the
+//! camera the policy saw, scaled 2x, and beside it the rgb futures the policy predicted at
+//! its last replanning (t+8, t+16 for the shipped models), captioned with the step they
+//! were predicted at; the outcome is written over the last 1.5 s.
+
+use std::path::{Path, PathBuf};
+
+use modar_sim::SimError;
+use modar_sim::rollout::{Outcome, PredictedFrame, RolloutObserver, StepView};
+use modar_sim::world::World;
+use modar_views::pictures::Picture;
+use modar_views::video::{Canvas, VideoWriter};
+
+/// How much larger than the camera each panel is drawn.
+const SCALE: usize = 2;
+const GAP: usize = 8;
+const HEADER: usize = 32;
+const CAPTION: usize = 24;
+const BACKGROUND: [u8; 3] = [24, 24, 28];
+const TEXT: [u8; 3] = [235, 235, 235];
+/// Seconds the outcome is shown for at the end.
+const OUTCOME_SECS: f64 = 1.5;
+
+fn obs_err(e: impl std::fmt::Display) -> SimError {
+    SimError::Observer(format!("writing the video: {e}"))
+}
+
+/// Writes the rollouts it watches as videos into a folder.
+#[derive(Debug)]
+pub struct RolloutVideo {
+    dir: PathBuf,
+    /// "" or `k_name/` (several checkpoints: one subfolder each).
+    prefix: String,
+    fps: f64,
+    writer: Option<VideoWriter>,
+    /// The task, seed and step limit of the episode being written.
+    episode: (String, u64, usize),
+    futures: Vec<PredictedFrame>,
+    planned_at: usize,
+    last: Option<Canvas>,
+    /// Every video finished so far.
+    pub written: Vec<PathBuf>,
+}
+
+impl RolloutVideo {
+    pub fn new(dir: &Path, prefix: &str, fps: f64) -> Self {
+        Self {
+            dir: dir.to_path_buf(),
+            prefix: prefix.to_string(),
+            fps,
+            writer: None,
+            episode: (String::new(), 0, 0),
+            futures: Vec::new(),
+            planned_at: 0,
+            last: None,
+            written: Vec::new(),
+        }
+    }
+
+    fn compose(&self, image: Option<&Picture>, cam: (usize, usize), step: usize) -> Canvas {
+        let (pw, ph) = (cam.0 * SCALE, cam.1 * SCALE);
+        let panels = 1 + self.futures.len();
+        let width = panels * pw + (panels + 1) * GAP;
+        let height = HEADER + ph + CAPTION + GAP;
+        let mut c = Canvas::new(width, height, BACKGROUND);
+        let (task, seed, max) = &self.episode;
+        c.text(GAP, 8, &format!("{task}  seed {seed}  step {step}/{max}"), 2, TEXT);
+        let y = HEADER;
+        match image {
+            Some(p) => c.blit(p, GAP, y, pw, ph),
+            None => c.fill(GAP, y, pw, ph, [0, 0, 0]),
+        }
+        c.text(GAP, y + ph + 8, "camera", 1, TEXT);
+        for (k, f) in self.futures.iter().enumerate() {
+            let x = GAP + (k + 1) * (pw + GAP);
+            let p = Picture { width: f.width, height: f.height, rgb: f.rgb.clone() };
+            c.blit(&p, x, y, pw, ph);
+            c.text(x, y + ph + 8, &format!("predicted t+{} at step {}", f.ahead, self.planned_at), 1, TEXT);
+        }
+        c
+    }
+}
+
+impl RolloutObserver for RolloutVideo {
+    fn needs_images(&self) -> bool {
+        true
+    }
+    fn on_start(&mut self, world: &mut World) -> modar_sim::Result<()> {
+        self.episode = (world.task.name.to_string(), world.seed, world.task.max_steps());
+        self.writer = None;
+        self.futures.clear();
+        self.last = None;
+        Ok(())
+    }
+    fn on_predicted_frames(&mut self, step: usize, frames: &[PredictedFrame]) -> modar_sim::Result<()> {
+        self.futures = frames.to_vec();
+        self.planned_at = step;
+        Ok(())
+    }
+    fn on_step(&mut self, world: &mut World, s: &StepView) -> modar_sim::Result<()> {
+        let cam = (world.env.camera.width, world.env.camera.height);
+        let image = s.image.map(|i| Picture { width: cam.0, height: cam.1, rgb: i.rgb.clone() });
+        let frame = self.compose(image.as_ref(), cam, s.step);
+        if self.writer.is_none() {
+            let (task, seed, _) = &self.episode;
+            let path = self.dir.join(format!("{}{task}_{seed:07}.mp4", self.prefix));
+            self.writer = Some(VideoWriter::create(&path, frame.width, frame.height, self.fps).map_err(obs_err)?);
+        }
+        let w = self.writer.as_mut().ok_or_else(|| obs_err("no writer"))?;
+        if w.size() != (frame.width, frame.height) {
+            // the policy's futures appeared or went: keep the first size, camera only
+            return Err(obs_err(format!("{}: the frame size changed mid-episode", w.path().display())));
+        }
+        w.write(&frame.as_picture()).map_err(obs_err)?;
+        self.last = Some(frame);
+        Ok(())
+    }
+    fn on_end(&mut self, _world: &mut World, policy: &str, o: &Outcome) -> modar_sim::Result<()> {
+        let (Some(mut w), Some(mut last)) = (self.writer.take(), self.last.take()) else {
+            return Ok(());
+        };
+        let (banner, color) = if o.success {
+            (format!("SUCCESS in {} steps", o.steps), [30, 140, 60])
+        } else {
+            (format!("FAILED: closest {:.1} cm", 100.0 * o.closest_m), [170, 40, 40])
+        };
+        last.fill(0, 0, last.width, HEADER, color);
+        let used = last.text(GAP, 8, &banner, 2, TEXT);
+        last.text(GAP + used + 16, 12, policy, 1, TEXT);
+        let hold = (OUTCOME_SECS * self.fps).round().max(1.0) as usize;
+        let frame = last.into_picture();
+        for _ in 0..hold {
+            w.write(&frame).map_err(obs_err)?;
+        }
+        let path = w.path().to_path_buf();
+        w.finish().map_err(obs_err)?;
+        self.written.push(path);
+        Ok(())
+    }
+}
