@@ -94,6 +94,9 @@ fn check(size: usize) {
     }
 }
 
+/// The first panic messages of fuzzed inputs (any target), for the failure report.
+static PANICS: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
 /// splitmix64: small, fast, reproducible from its seed.
 #[derive(Debug, Clone)]
 pub struct Rng(u64);
@@ -225,9 +228,16 @@ pub fn run(
     let mut executions = 0u64;
     let mut crashes = Vec::new();
     LARGEST.with(|l| l.set(0));
-    // a panicking input is reported once below, not with a backtrace per case
+    // a panicking input is reported once below (with the first panics' messages), not
+    // with a backtrace per case
     let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
+    std::panic::set_hook(Box::new(|info| {
+        if let Ok(mut m) = PANICS.lock()
+            && m.len() < 3
+        {
+            m.push(info.to_string());
+        }
+    }));
     while executions == 0 || start.elapsed() < budget {
         let input = make(&mut rng);
         CURRENT.with(|c| c.set((input.as_ptr(), input.len())));
@@ -272,7 +282,8 @@ pub fn run(
             let _ = f.write_all(line.as_bytes());
         }
     }
-    assert!(report.crashes.is_empty(), "fuzz {target}: inputs that panicked: {:?}", report.crashes);
+    let messages = PANICS.lock().map(|m| m.join("\n")).unwrap_or_default();
+    assert!(report.crashes.is_empty(), "fuzz {target}: inputs that panicked: {:?}\n{messages}", report.crashes);
     report
 }
 

@@ -230,3 +230,63 @@ fn an_inspection_video_has_a_frame_per_denoising_step_and_fills_in_as_it_denoise
     assert!(mean_diff(&panel(&first, truth_x, rgb_row), &truth) < 3.0);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// One HTTP/1.0 GET on the loopback: (status line, headers, body).
+fn http_get(port: u16, path: &str) -> Option<(String, String, Vec<u8>)> {
+    use std::io::{Read as _, Write as _};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(20))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: localhost\r\n\r\n").ok()?;
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).ok()?;
+    let split = raw.windows(4).position(|w| w == b"\r\n\r\n")?;
+    let head = String::from_utf8_lossy(&raw[..split]).to_string();
+    let status = head.lines().next().unwrap_or("").to_string();
+    Some((status, head, raw[split + 4..].to_vec()))
+}
+
+#[test]
+fn serve_web_serves_the_web_viewer_and_the_log_then_stops() {
+    let root = std::path::Path::new(env!("MODAR_ROOT"));
+    let ckpt = root.join("assets/default/tiny-sim.safetensors");
+    let episode = root.join("assets/default/lift_00099.mcap");
+    // a port of this process's own (two test runs side by side do not collide)
+    let port = 20_000 + (std::process::id() % 20_000) as u16 * 2;
+    let started = std::time::Instant::now();
+    let child = std::process::Command::new(modar_tests::modar_bin())
+        .args(["inspect", "--checkpoint", ckpt.to_str().unwrap(), "--episode", episode.to_str().unwrap()])
+        .args(["--frame", "10", "--serve-web", &port.to_string(), "--serve-web-hold", "12"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // the page, once the server is up
+    let mut page = None;
+    for _ in 0..100 {
+        page = http_get(port, "/");
+        if page.is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let (status, _, body) = page.expect("the web viewer answers on its port");
+    assert!(status.contains("200"), "{status}");
+    let html = String::from_utf8_lossy(&body);
+    assert!(html.contains("re_viewer"), "the page loads the viewer: {}", &html[..html.len().min(400)]);
+    // the viewer itself (Wasm), served from the binary
+    let (status, head, wasm) = http_get(port, "/re_viewer_bg.wasm").unwrap();
+    assert!(status.contains("200") && head.to_lowercase().contains("application/wasm"), "{head}");
+    // (the Wasm magic first, or after a chunk-size line if it came chunked)
+    let magic = wasm.windows(4).take(32).any(|w| w == b"\0asm");
+    assert!(wasm.len() > 10 << 20 && magic, "{} bytes", wasm.len());
+    // the log's gRPC server on the next port
+    assert!(std::net::TcpStream::connect(("127.0.0.1", port + 1)).is_ok(), "the log is served on {}", port + 1);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let url = format!("http://localhost:{port}/?url=rerun%2Bhttp://localhost:{}/proxy", port + 1);
+    assert!(stdout.contains(&url) && stdout.contains("for 12 s"), "{stdout}");
+    assert!(started.elapsed().as_secs() < 60, "it stops after the hold");
+    // the servers are gone with it
+    assert!(http_get(port, "/").is_none());
+}

@@ -91,7 +91,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     out
                 }
                 Feed::Rerun(attention) => {
-                    let sink = crate::session::Sink { save: Some(rrd.clone()), spawn: false, connect: None };
+                    let sink = crate::session::Sink { save: Some(rrd.clone()), ..Default::default() };
                     let rec = crate::session::rerun::recording(&sink, "modar_bench")?;
                     let mut observer = modar_views::rerun_log::RerunObserver::new(&rec, "", &model, &batch, &[])?;
                     observer.attention = attention;

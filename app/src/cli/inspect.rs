@@ -30,6 +30,14 @@ pub struct SinkArgs {
     /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
     #[arg(long)]
     connect: Option<String>,
+    /// Serve Rerun's web viewer from this process on PORT (default 9090; the log itself on
+    /// PORT + 1) and print its URL: for a run on a machine without a display, opened in a
+    /// browser elsewhere. It stays up after the run until Enter (or --serve-web-hold).
+    #[arg(long, value_name = "PORT", num_args = 0..=1, default_missing_value = "9090")]
+    serve_web: Option<u16>,
+    /// Keep the web viewer up this many seconds after the log is complete, then exit.
+    #[arg(long, value_name = "SECS", requires = "serve_web")]
+    serve_web_hold: Option<f64>,
 }
 
 /// What to sample and how.
@@ -133,16 +141,21 @@ pub struct CompareArgs {
 impl SinkArgs {
     /// The service layer's sink, or `None` when no destination is given.
     pub(super) fn optional(&self) -> Option<Sink> {
-        (self.save.is_some() || self.spawn || self.connect.is_some()).then(|| Sink {
+        let sink = Sink {
             save: self.save.clone(),
             spawn: self.spawn,
             connect: self.connect.clone(),
-        })
+            serve_web: self.serve_web,
+            serve_web_hold: self.serve_web_hold,
+        };
+        sink.any().then_some(sink)
     }
 
     /// The service layer's sink; at least one destination must be given.
     fn sink(&self) -> Result<Sink> {
-        self.optional().context("choose where the log goes: --save FILE.rrd (headless), --spawn, or --connect URL")
+        self.optional().context(
+            "choose where the log goes: --save FILE.rrd (headless), --spawn, --connect URL or --serve-web [PORT]",
+        )
     }
 }
 

@@ -30,6 +30,41 @@ pub struct Sink {
     pub spawn: bool,
     /// A running viewer's URL, e.g. rerun+http://127.0.0.1:9876/proxy.
     pub connect: Option<String>,
+    /// Serve Rerun's web viewer over HTTP on this port (and the log over gRPC on the next
+    /// one), for a browser on another machine.
+    pub serve_web: Option<u16>,
+    /// How long the web viewer stays up after the log is complete (`None`: until Enter or
+    /// end of input).
+    pub serve_web_hold: Option<f64>,
+}
+
+impl Sink {
+    /// Whether the log goes anywhere.
+    pub fn any(&self) -> bool {
+        self.save.is_some() || self.spawn || self.connect.is_some() || self.serve_web.is_some()
+    }
+}
+
+/// The browser's address of the web viewer on `port`, connected to the gRPC server on
+/// `port + 1` (the log's history is kept there for viewers that open the page later).
+pub fn web_viewer_url(port: u16) -> String {
+    format!("http://localhost:{port}/?url=rerun%2Bhttp://localhost:{}/proxy", port.saturating_add(1))
+}
+
+/// The web viewer and gRPC server of `--serve-web`, as one sink of the recording.
+#[cfg(feature = "web")]
+fn web_sink(port: u16) -> Result<Box<dyn ::rerun::sink::LogSink>> {
+    let grpc = port.checked_add(1).context("--serve-web: the port must be below 65535 (the log is served on the next one)")?;
+    // the history a late browser replays: the default's 1 GiB, the oldest dropped first
+    let sink = ::rerun::web_viewer::new_sink(false, "0.0.0.0", port.into(), None, grpc, ::rerun::ServerOptions::default())
+        .with_context(|| format!("--serve-web: serving the web viewer on port {port} and the log on {grpc}"))?;
+    println!("web viewer: {} (open it in a browser; from another machine, use its address)", web_viewer_url(port));
+    Ok(sink)
+}
+
+#[cfg(not(feature = "web"))]
+fn web_sink(_port: u16) -> Result<Box<dyn ::rerun::sink::LogSink>> {
+    bail!("--serve-web: this build has no web viewer (build the app with its default `web` feature)")
 }
 
 /// The observation to sample and what to log of it.
@@ -179,8 +214,8 @@ impl ::rerun::sink::LogSink for ViewerSink {
 /// A recording named `app` that logs to every destination of `sink`.
 pub fn recording(sink: &Sink, app: &'static str) -> Result<::rerun::RecordingStream> {
     use ::rerun::sink::{FileSink, GrpcSink, LogSink};
-    if sink.save.is_none() && !sink.spawn && sink.connect.is_none() {
-        bail!("nowhere to log to: give a .rrd file, a viewer to spawn or a viewer URL");
+    if !sink.any() {
+        bail!("nowhere to log to: give a .rrd file, a viewer to spawn, a viewer URL or a port to serve the web viewer on");
     }
     let rec = ::rerun::RecordingStreamBuilder::new(app).buffered().context("creating the Rerun recording")?;
     let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
@@ -198,6 +233,9 @@ pub fn recording(sink: &Sink, app: &'static str) -> Result<::rerun::RecordingStr
     if let Some(url) = &sink.connect {
         let uri = ::rerun::external::re_uri::ProxyUri::from_str(url).with_context(|| format!("--connect {url}"))?;
         sinks.push(Box::new(ViewerSink::new(GrpcSink::new(uri), url.clone())));
+    }
+    if let Some(port) = sink.serve_web {
+        sinks.push(web_sink(port)?);
     }
     rec.set_sinks(sinks);
     Ok(rec)
@@ -226,6 +264,21 @@ pub fn finish(rec: ::rerun::RecordingStream, sink: &Sink) -> Result<Option<u64>>
                 ),
                 None => anyhow::Error::new(e).context("flushing the Rerun log"),
             });
+        }
+    }
+    if let Some(port) = sink.serve_web {
+        // the servers stop with the recording: keep them up for the browser
+        let url = web_viewer_url(port);
+        match sink.serve_web_hold {
+            Some(secs) => {
+                println!("the log is complete; serving it at {url} for {secs} s");
+                std::thread::sleep(Duration::from_secs_f64(secs.max(0.0)));
+            }
+            None => {
+                println!("the log is complete; serving it at {url} until Enter (or end of input)");
+                let mut line = String::new();
+                let _ = std::io::stdin().read_line(&mut line);
+            }
         }
     }
     drop(rec);

@@ -317,7 +317,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     );
     let sink = args.sink.optional();
     if args.inspect_every > 0 && sink.is_none() {
-        bail!("--inspect-every logs to Rerun: add --save FILE.rrd, --spawn or --connect URL");
+        bail!("--inspect-every logs to Rerun: add --save FILE.rrd, --spawn, --connect URL or --serve-web [PORT]");
     }
     let inspect = if args.inspect_every > 0 {
         let frames = inspected_frames(&data.val_entries, trainer.tasks(), args.inspect_frames);

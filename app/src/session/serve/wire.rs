@@ -30,8 +30,12 @@ pub enum Dtype {
 impl Dtype {
     /// Parses numpy's `dtype.str` (little-endian or byte-order-free types only).
     pub fn parse(s: &str) -> Result<Self, String> {
-        let (order, code) = s.split_at(s.len().min(1));
-        if !matches!(order, "<" | "|" | "=") {
+        // the byte-order character, split off as a char: a multi-byte first character
+        // (found by the fuzzer) would panic a byte split
+        let mut chars = s.chars();
+        let order = chars.next();
+        let code = chars.as_str();
+        if !matches!(order, Some('<' | '|' | '=')) {
             return Err(format!("dtype `{s}`: only little-endian arrays are read (numpy's `<` or `|`)"));
         }
         Ok(match code {
@@ -332,6 +336,10 @@ mod tests {
         assert!(Dtype::parse(">f4").unwrap_err().contains("little-endian"));
         assert!(Dtype::parse("<c8").unwrap_err().contains("not one of"));
         assert_eq!(Dtype::parse("<f8").unwrap(), Dtype::F64);
+        // a multi-byte first character (found by the fuzzer: `Σ<f4` panicked a byte split)
+        for s in ["Σ<f4", "\u{fffd}<f4", "", "<"] {
+            assert!(Dtype::parse(s).is_err(), "{s}");
+        }
         assert!(
             decode(&[0x85, 0xa3, b'a', b'b', b'c']).unwrap_err().contains("not a MessagePack message"),
             "a truncated map"
