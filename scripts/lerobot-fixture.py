@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""Makes a small LeRobot dataset with the real `lerobot` library, for the importer's tests.
+
+    .lerobot-venv/bin/python scripts/lerobot-fixture.py OUT [--episodes 2] [--frames 12]
+        [--fps 10] [--vcodec libsvtav1] [--no-actions] [--depth]
+
+Synthetic frames whose pixels encode (episode, frame) as smooth gradients (so a decoded
+frame can be checked within codec tolerance), 6-D states and actions that are known
+functions of (episode, frame), one task string per episode. Writes OUT (LeRobot's own
+layout: meta/info.json, Parquet tables, one MP4 per camera) and OUT/expected.json: what was
+written, for the Rust test to compare against after import.
+"""
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+H, W = 48, 64
+JOINTS = ["waist", "shoulder", "elbow", "wrist_pitch", "wrist_roll", "gripper"]
+
+
+def image(ep, t, n):
+    """A frame: red ramps with x, green with y, blue with time; offset per episode."""
+    y, x = np.mgrid[0:H, 0:W]
+    r = 40 + 160 * x / (W - 1)
+    g = 40 + 160 * y / (H - 1)
+    b = np.full((H, W), 30 + 180 * t / max(n - 1, 1))
+    img = np.stack([r, g, b], -1) + 10 * ep
+    return img.clip(0, 255).astype(np.uint8)
+
+
+def depth(ep, t):
+    y, _ = np.mgrid[0:H, 0:W]
+    return (0.5 + 0.01 * ep + 0.5 * y / (H - 1) + 0.001 * t).astype(np.float32)[..., None]
+
+
+def state(ep, t):
+    return np.array([0.1 * ep + 0.01 * t * (j + 1) for j in range(len(JOINTS))], dtype=np.float32)
+
+
+def action(ep, t):
+    return state(ep, t + 1)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--fps", type=int, default=10)
+    ap.add_argument("--vcodec", default="libsvtav1")
+    ap.add_argument("--no-actions", action="store_true")
+    ap.add_argument("--depth", action="store_true")
+    args = ap.parse_args()
+
+    import lerobot
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = Path(args.out)
+    shutil.rmtree(out, ignore_errors=True)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (len(JOINTS),), "names": JOINTS},
+        "observation.images.top": {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+    }
+    if not args.no_actions:
+        features["action"] = {"dtype": "float32", "shape": (len(JOINTS),), "names": JOINTS}
+    if args.depth:
+        features["observation.images.depth"] = {
+            "dtype": "image", "shape": (H, W, 1), "names": ["height", "width", "channels"]}
+    ds = LeRobotDataset.create(
+        repo_id="modar/fixture", fps=args.fps, features=features, root=out, robot_type="synthetic_arm",
+        use_videos=True, vcodec=args.vcodec)
+    tasks = [f"move the arm, episode {ep}" for ep in range(args.episodes)]
+    for ep in range(args.episodes):
+        for t in range(args.frames):
+            frame = {"observation.state": state(ep, t), "observation.images.top": image(ep, t, args.frames),
+                     "task": tasks[ep]}
+            if not args.no_actions:
+                frame["action"] = action(ep, t)
+            if args.depth:
+                frame["observation.images.depth"] = depth(ep, t)
+            ds.add_frame(frame)
+        ds.save_episode()
+    if hasattr(ds, "finalize"):
+        ds.finalize()
+
+    # what a reader must find
+    expected = {
+        "lerobot": lerobot.__version__,
+        "fps": args.fps,
+        "vcodec": args.vcodec,
+        "height": H,
+        "width": W,
+        "joints": JOINTS,
+        "episodes": [
+            {
+                "task": tasks[ep],
+                "frames": args.frames,
+                "state": [state(ep, t).tolist() for t in range(args.frames)],
+                "action": None if args.no_actions else [action(ep, t).tolist() for t in range(args.frames)],
+                "first_pixel": image(ep, 0, args.frames)[0, 0].tolist(),
+                "mean_rgb": [image(ep, t, args.frames).reshape(-1, 3).mean(0).tolist() for t in range(args.frames)],
+            }
+            for ep in range(args.episodes)
+        ],
+    }
+    (out / "expected.json").write_text(json.dumps(expected, indent=1))
+
+    # read back through the library itself
+    back = LeRobotDataset("modar/fixture", root=out)
+    assert back.num_episodes == args.episodes and back.num_frames == args.episodes * args.frames
+    print(f"wrote {out}: {back.num_episodes} episodes, {back.num_frames} frames, lerobot {lerobot.__version__}, "
+          f"codec {args.vcodec}")
+
+
+if __name__ == "__main__":
+    main()
