@@ -54,10 +54,12 @@ pub fn web_viewer_url(port: u16) -> String {
 /// The web viewer and gRPC server of `--serve-web`, as one sink of the recording.
 #[cfg(feature = "web")]
 fn web_sink(port: u16) -> Result<Box<dyn ::rerun::sink::LogSink>> {
-    let grpc = port.checked_add(1).context("--serve-web: the port must be below 65535 (the log is served on the next one)")?;
+    let grpc =
+        port.checked_add(1).context("--serve-web: the port must be below 65535 (the log is served on the next one)")?;
     // the history a late browser replays: the default's 1 GiB, the oldest dropped first
-    let sink = ::rerun::web_viewer::new_sink(false, "0.0.0.0", port.into(), None, grpc, ::rerun::ServerOptions::default())
-        .with_context(|| format!("--serve-web: serving the web viewer on port {port} and the log on {grpc}"))?;
+    let sink =
+        ::rerun::web_viewer::new_sink(false, "0.0.0.0", port.into(), None, grpc, ::rerun::ServerOptions::default())
+            .with_context(|| format!("--serve-web: serving the web viewer on port {port} and the log on {grpc}"))?;
     println!("web viewer: {} (open it in a browser; from another machine, use its address)", web_viewer_url(port));
     Ok(sink)
 }
@@ -215,7 +217,9 @@ impl ::rerun::sink::LogSink for ViewerSink {
 pub fn recording(sink: &Sink, app: &'static str) -> Result<::rerun::RecordingStream> {
     use ::rerun::sink::{FileSink, GrpcSink, LogSink};
     if !sink.any() {
-        bail!("nowhere to log to: give a .rrd file, a viewer to spawn, a viewer URL or a port to serve the web viewer on");
+        bail!(
+            "nowhere to log to: give a .rrd file, a viewer to spawn, a viewer URL or a port to serve the web viewer on"
+        );
     }
     let rec = ::rerun::RecordingStreamBuilder::new(app).buffered().context("creating the Rerun recording")?;
     let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
