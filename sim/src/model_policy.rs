@@ -11,7 +11,7 @@ use modar_core::config::ActionConsensus;
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::dino::Dinov2;
 use modar_core::dino::pca::DinoPca;
-use modar_core::sampling::{NoObserver, Sample, SampleOptions, sample_policy};
+use modar_core::sampling::{NoObserver, SampleOptions, sample_policy};
 use modar_core::stream::{Modality, Stream};
 
 use crate::env::Action;
@@ -49,8 +49,9 @@ pub struct ModelPolicy {
     consensus: ActionConsensus,
     /// The last predicted chunk, whole.
     last: Vec<Action>,
-    /// The rgb futures of the last inference's first draw (when the model predicts rgb).
-    futures: Vec<PredictedFrame>,
+    /// The rgb futures `[J, 3, H, W]` of the last inference's first draw (when the model
+    /// predicts rgb), turned into frames only when asked.
+    futures: Option<candle_core::Tensor>,
     /// The scene camera the checkpoint's training episodes were recorded with.
     camera: crate::scene::HeadCamera,
 }
@@ -98,7 +99,7 @@ impl ModelPolicy {
             action_samples,
             consensus,
             last: Vec::new(),
-            futures: Vec::new(),
+            futures: None,
             camera,
         })
     }
@@ -234,7 +235,12 @@ impl Policy for ModelPolicy {
         // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
         let (chunk, sample) =
             sample_policy(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
-        self.futures = rgb_futures(&sample, &cfg.future_times)?;
+        self.futures = sample
+            .streams
+            .get(&Stream::Modality(Modality::Rgb))
+            .map(|rgb| rgb.get(0))
+            .transpose()
+            .map_err(modar_core::ModarError::from)?;
         let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
         self.last = rows
             .iter()
@@ -254,20 +260,18 @@ impl Policy for ModelPolicy {
     fn plan(&self) -> Option<&[Action]> {
         Some(&self.last)
     }
-    fn predicted_frames(&self) -> &[PredictedFrame] {
-        &self.futures
+    fn predicted_frames(&self) -> Result<Vec<PredictedFrame>> {
+        match &self.futures {
+            Some(rgb) => rgb_frames(rgb, &self.model.config().model.future_times),
+            None => Ok(Vec::new()),
+        }
     }
 }
 
-/// The first draw's rgb futures `[J, 3, H, W]` (values in [0, 1]) as 8-bit frames, one per
-/// future time; none when the model predicts no rgb.
-fn rgb_futures(sample: &Sample, future_times: &[usize]) -> Result<Vec<PredictedFrame>> {
-    let Some(rgb) = sample.streams.get(&Stream::Modality(Modality::Rgb)) else {
-        return Ok(Vec::new());
-    };
-    let first = rgb.get(0).map_err(modar_core::ModarError::from)?;
-    let (j, c, h, w) = first.dims4().map_err(modar_core::ModarError::from)?;
-    let v = first.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(modar_core::ModarError::from)?;
+/// rgb futures `[J, 3, H, W]` (values in [0, 1]) as 8-bit frames, one per future time.
+fn rgb_frames(rgb: &candle_core::Tensor, future_times: &[usize]) -> Result<Vec<PredictedFrame>> {
+    let (j, c, h, w) = rgb.dims4().map_err(modar_core::ModarError::from)?;
+    let v = rgb.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(modar_core::ModarError::from)?;
     let plane = h * w;
     let mut frames = Vec::new();
     for (f, &ahead) in future_times.iter().enumerate().take(j) {

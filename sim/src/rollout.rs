@@ -36,10 +36,11 @@ pub trait Policy {
     fn plan(&self) -> Option<&[Action]> {
         None
     }
-    /// The camera frames the last `act` predicted (a world-action model's rgb futures);
-    /// empty for a policy that predicts none.
-    fn predicted_frames(&self) -> &[PredictedFrame] {
-        &[]
+    /// The camera frames the last `act` predicted (a world-action model's rgb futures),
+    /// made on request (only observers that show them ask); empty for a policy that
+    /// predicts none.
+    fn predicted_frames(&self) -> Result<Vec<PredictedFrame>> {
+        Ok(Vec::new())
     }
 }
 
@@ -81,8 +82,13 @@ pub trait RolloutObserver {
     fn on_plan(&mut self, _world: &mut World, _step: usize, _plan: &[Action]) -> Result<()> {
         Ok(())
     }
+    /// Whether [`RolloutObserver::on_predicted_frames`] is wanted (the policy's frames are
+    /// only made then).
+    fn wants_predicted_frames(&self) -> bool {
+        false
+    }
     /// The frames the policy predicted when it replanned at `step` (after `on_plan`; only
-    /// for policies that predict any).
+    /// for policies that predict any, and observers that want them).
     fn on_predicted_frames(&mut self, _step: usize, _frames: &[PredictedFrame]) -> Result<()> {
         Ok(())
     }
@@ -171,11 +177,15 @@ pub fn rollout_observed(
         let chunk = ask(world, policy, step, image.as_ref())?;
         if !observers.is_empty() {
             let plan = policy.plan().map(<[Action]>::to_vec).unwrap_or_else(|| chunk.clone());
-            let frames = policy.predicted_frames();
+            let frames = if observers.iter().any(|o| o.wants_predicted_frames()) {
+                policy.predicted_frames()?
+            } else {
+                Vec::new()
+            };
             for o in observers.iter_mut() {
                 o.on_plan(world, step, &plan)?;
-                if !frames.is_empty() {
-                    o.on_predicted_frames(step, frames)?;
+                if !frames.is_empty() && o.wants_predicted_frames() {
+                    o.on_predicted_frames(step, &frames)?;
                 }
             }
         }

@@ -1,5 +1,5 @@
 //! MP4 videos (`modar sim eval --video`, `modar inspect --video`): frames composed on a
-//! [`Canvas`] (pictures scaled into panels, captions in an 8x8 bitmap font) and encoded
+//! [`Picture`] (pictures scaled into panels, captions in an 8x8 bitmap font) and encoded
 //! by FFmpeg as H.264 (yuv420p, what every player and browser plays).
 //!
 //! FFmpeg runs as a subprocess fed raw RGB on its stdin, as imageio and most robot-learning
@@ -23,16 +23,10 @@ fn video_err(path: &Path, reason: impl std::fmt::Display) -> ViewError {
     ViewError::Video { path: path.to_path_buf(), reason: reason.to_string() }
 }
 
-/// An RGB drawing surface, row-major `[height, width, 3]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Canvas {
-    pub width: usize,
-    pub height: usize,
-    pub rgb: Vec<u8>,
-}
-
-impl Canvas {
-    pub fn new(width: usize, height: usize, background: [u8; 3]) -> Self {
+/// Drawing on a [`Picture`]: the frames of a video are composed on one.
+impl Picture {
+    /// A `width` x `height` picture of one colour.
+    pub fn filled(width: usize, height: usize, background: [u8; 3]) -> Self {
         Self { width, height, rgb: background.repeat(width * height) }
     }
 
@@ -48,7 +42,14 @@ impl Canvas {
 
     /// `picture` resized (nearest neighbour) into the `w` x `h` panel at (`x`, `y`).
     pub fn blit(&mut self, picture: &Picture, x: usize, y: usize, w: usize, h: usize) {
-        if picture.width == 0 || picture.height == 0 {
+        self.blit_rgb((picture.width, picture.height), &picture.rgb, x, y, w, h);
+    }
+
+    /// [`Picture::blit`] of raw RGB bytes of `size` (width, height), without a copy into a
+    /// picture first.
+    pub fn blit_rgb(&mut self, size: (usize, usize), rgb: &[u8], x: usize, y: usize, w: usize, h: usize) {
+        let (sw, sh) = size;
+        if sw == 0 || sh == 0 || rgb.len() < sw * sh * 3 {
             return;
         }
         for py in 0..h {
@@ -56,16 +57,16 @@ impl Canvas {
             if yy >= self.height {
                 break;
             }
-            let sy = py * picture.height / h;
+            let sy = py * sh / h;
             for px in 0..w {
                 let xx = x + px;
                 if xx >= self.width {
                     break;
                 }
-                let sx = px * picture.width / w;
-                let s = (sy * picture.width + sx) * 3;
+                let sx = px * sw / w;
+                let s = (sy * sw + sx) * 3;
                 let d = (yy * self.width + xx) * 3;
-                self.rgb[d..d + 3].copy_from_slice(&picture.rgb[s..s + 3]);
+                self.rgb[d..d + 3].copy_from_slice(&rgb[s..s + 3]);
             }
         }
     }
@@ -101,14 +102,6 @@ impl Canvas {
             let (x, y) = (x.round() as usize, y.round() as usize);
             self.fill(x.saturating_sub(half), y.saturating_sub(half), width.max(1), width.max(1), color);
         }
-    }
-
-    pub fn into_picture(self) -> Picture {
-        Picture { width: self.width, height: self.height, rgb: self.rgb }
-    }
-
-    pub fn as_picture(&self) -> Picture {
-        Picture { width: self.width, height: self.height, rgb: self.rgb.clone() }
     }
 }
 
@@ -254,7 +247,7 @@ pub fn denoising_video(record: &RunRecord, path: &Path) -> Result<usize> {
     let total = record.total_steps.max(1);
     let mut last = None;
     for g in 0..total {
-        let mut c = Canvas::new(width, height, BACKGROUND);
+        let mut c = Picture::filled(width, height, BACKGROUND);
         let current = record
             .order
             .iter()
@@ -283,7 +276,7 @@ pub fn denoising_video(record: &RunRecord, path: &Path) -> Result<usize> {
                     c.text(GAP, y + 28, "waiting", 1, DIM);
                 }
             }
-            let panels = |c: &mut Canvas, visuals: &[Visual], x0: usize| {
+            let panels = |c: &mut Picture, visuals: &[Visual], x0: usize| {
                 if let Stream::Actions = stream {
                     if let Some(Visual::Chunk(rows)) = visuals.first() {
                         let span = futures * (pw + GAP) - GAP;
@@ -304,13 +297,12 @@ pub fn denoising_video(record: &RunRecord, path: &Path) -> Result<usize> {
             }
             panels(&mut c, &rec.ground_truth, label_w + GAP + futures * (pw + GAP));
         }
-        w.write(&c.as_picture())?;
+        w.write(&c)?;
         last = Some(c);
     }
     if let Some(c) = last {
-        let p = c.into_picture();
         for _ in 0..(2.0 * DENOISING_FPS) as usize {
-            w.write(&p)?;
+            w.write(&c)?;
         }
     }
     w.finish()
@@ -325,7 +317,7 @@ const DIM: [u8; 3] = [150, 150, 160];
 /// over the observation (green visible, red occluded), or a grey box when missing.
 #[allow(clippy::too_many_arguments)]
 fn draw_visual(
-    c: &mut Canvas,
+    c: &mut Picture,
     v: &Visual,
     obs: Option<&Picture>,
     x: usize,
@@ -358,7 +350,7 @@ fn draw_visual(
 
 /// An action chunk `[horizon][joints]` as one curve per joint over the horizon, each joint
 /// in its own colour and scaled to its typical range (`spans`, else its own min..max).
-fn draw_chunk(c: &mut Canvas, rows: &[Vec<f32>], spans: &[(f32, f32)], x: usize, y: usize, w: usize, h: usize) {
+fn draw_chunk(c: &mut Picture, rows: &[Vec<f32>], spans: &[(f32, f32)], x: usize, y: usize, w: usize, h: usize) {
     c.fill(x, y, w, h, [12, 12, 16]);
     let (horizon, joints) = (rows.len(), rows.first().map_or(0, Vec::len));
     if horizon < 2 || joints == 0 {
@@ -406,14 +398,14 @@ mod tests {
 
     #[test]
     fn text_draws_glyph_pixels_and_blit_scales() {
-        let mut c = Canvas::new(64, 16, [0, 0, 0]);
+        let mut c = Picture::filled(64, 16, [0, 0, 0]);
         let w = c.text(0, 0, "Hi", 1, [255, 255, 255]);
         assert_eq!(w, 16);
         let lit = c.rgb.chunks(3).filter(|p| p[0] == 255).count();
         assert!(lit > 10 && lit < 64, "an H and an i light some, not all, of their 128 pixels: {lit}");
         // a 2x1 picture blitted into 4x2: each source pixel becomes a 2x2 block
         let p = Picture { width: 2, height: 1, rgb: vec![10, 10, 10, 200, 200, 200] };
-        let mut c = Canvas::new(4, 2, [0, 0, 0]);
+        let mut c = Picture::filled(4, 2, [0, 0, 0]);
         c.blit(&p, 0, 0, 4, 2);
         let row: Vec<u8> = c.rgb.chunks(3).map(|p| p[0]).collect();
         assert_eq!(row, vec![10, 10, 200, 200, 10, 10, 200, 200]);

@@ -9,7 +9,7 @@ use modar_sim::SimError;
 use modar_sim::rollout::{Outcome, PredictedFrame, RolloutObserver, StepView};
 use modar_sim::world::World;
 use modar_views::pictures::Picture;
-use modar_views::video::{Canvas, VideoWriter};
+use modar_views::video::VideoWriter;
 
 /// How much larger than the camera each panel is drawn.
 const SCALE: usize = 2;
@@ -35,9 +35,10 @@ pub struct RolloutVideo {
     writer: Option<VideoWriter>,
     /// The task, seed and step limit of the episode being written.
     episode: (String, u64, usize),
-    futures: Vec<PredictedFrame>,
+    /// The last replanning's predicted frames, as pictures.
+    futures: Vec<(usize, Picture)>,
     planned_at: usize,
-    last: Option<Canvas>,
+    last: Option<Picture>,
     /// Every video finished so far.
     pub written: Vec<PathBuf>,
 }
@@ -57,25 +58,26 @@ impl RolloutVideo {
         }
     }
 
-    fn compose(&self, image: Option<&Picture>, cam: (usize, usize), step: usize) -> Canvas {
+    /// One frame: `image` (the camera's RGB of `cam` = (width, height)), the predicted
+    /// frames beside it.
+    fn compose(&self, image: Option<&[u8]>, cam: (usize, usize), step: usize) -> Picture {
         let (pw, ph) = (cam.0 * SCALE, cam.1 * SCALE);
         let panels = 1 + self.futures.len();
         let width = panels * pw + (panels + 1) * GAP;
         let height = HEADER + ph + CAPTION + GAP;
-        let mut c = Canvas::new(width, height, BACKGROUND);
+        let mut c = Picture::filled(width, height, BACKGROUND);
         let (task, seed, max) = &self.episode;
         c.text(GAP, 8, &format!("{task}  seed {seed}  step {step}/{max}"), 2, TEXT);
         let y = HEADER;
         match image {
-            Some(p) => c.blit(p, GAP, y, pw, ph),
+            Some(rgb) => c.blit_rgb(cam, rgb, GAP, y, pw, ph),
             None => c.fill(GAP, y, pw, ph, [0, 0, 0]),
         }
         c.text(GAP, y + ph + 8, "camera", 1, TEXT);
-        for (k, f) in self.futures.iter().enumerate() {
+        for (k, (ahead, p)) in self.futures.iter().enumerate() {
             let x = GAP + (k + 1) * (pw + GAP);
-            let p = Picture { width: f.width, height: f.height, rgb: f.rgb.clone() };
-            c.blit(&p, x, y, pw, ph);
-            c.text(x, y + ph + 8, &format!("predicted t+{} at step {}", f.ahead, self.planned_at), 1, TEXT);
+            c.blit(p, x, y, pw, ph);
+            c.text(x, y + ph + 8, &format!("predicted t+{ahead} at step {}", self.planned_at), 1, TEXT);
         }
         c
     }
@@ -92,15 +94,20 @@ impl RolloutObserver for RolloutVideo {
         self.last = None;
         Ok(())
     }
+    fn wants_predicted_frames(&self) -> bool {
+        true
+    }
     fn on_predicted_frames(&mut self, step: usize, frames: &[PredictedFrame]) -> modar_sim::Result<()> {
-        self.futures = frames.to_vec();
+        self.futures = frames
+            .iter()
+            .map(|f| (f.ahead, Picture { width: f.width, height: f.height, rgb: f.rgb.clone() }))
+            .collect();
         self.planned_at = step;
         Ok(())
     }
     fn on_step(&mut self, world: &mut World, s: &StepView) -> modar_sim::Result<()> {
         let cam = (world.env.camera.width, world.env.camera.height);
-        let image = s.image.map(|i| Picture { width: cam.0, height: cam.1, rgb: i.rgb.clone() });
-        let frame = self.compose(image.as_ref(), cam, s.step);
+        let frame = self.compose(s.image.map(|i| i.rgb.as_slice()), cam, s.step);
         if self.writer.is_none() {
             let (task, seed, _) = &self.episode;
             let path = self.dir.join(format!("{}{task}_{seed:07}.mp4", self.prefix));
@@ -111,7 +118,7 @@ impl RolloutObserver for RolloutVideo {
             // the policy's futures appeared or went: keep the first size, camera only
             return Err(obs_err(format!("{}: the frame size changed mid-episode", w.path().display())));
         }
-        w.write(&frame.as_picture()).map_err(obs_err)?;
+        w.write(&frame).map_err(obs_err)?;
         self.last = Some(frame);
         Ok(())
     }
@@ -128,9 +135,8 @@ impl RolloutObserver for RolloutVideo {
         let used = last.text(GAP, 8, &banner, 2, TEXT);
         last.text(GAP + used + 16, 12, policy, 1, TEXT);
         let hold = (OUTCOME_SECS * self.fps).round().max(1.0) as usize;
-        let frame = last.into_picture();
         for _ in 0..hold {
-            w.write(&frame).map_err(obs_err)?;
+            w.write(&last).map_err(obs_err)?;
         }
         let path = w.path().to_path_buf();
         w.finish().map_err(obs_err)?;

@@ -172,20 +172,9 @@ pub fn sample(
 
 /// One closed-loop policy inference: the whole pipeline for `samples` independent
 /// initial noises of the one observation `obs` in one batch, then their action chunks'
-/// consensus. `[horizon, action_dim]` (`samples` = 1: that draw).
-pub fn sample_action_chunk(
-    model: &Wam,
-    obs: &Observation,
-    samples: usize,
-    consensus: crate::config::ActionConsensus,
-    opts: SampleOptions,
-    observer: &mut dyn DenoiseObserver,
-) -> Result<Tensor> {
-    Ok(sample_policy(model, obs, samples, consensus, opts, observer)?.0)
-}
-
-/// [`sample_action_chunk`], with the batch's whole [`Sample`] beside the executed chunk:
-/// every draw's predicted futures (draw 0 first), for views of what a policy foresaw.
+/// consensus `[horizon, action_dim]` (`samples` = 1: that draw), with the batch's whole
+/// [`Sample`] beside it: every draw's predicted futures (draw 0 first), for views of what a
+/// policy foresaw.
 pub fn sample_policy(
     model: &Wam,
     obs: &Observation,

@@ -31,7 +31,7 @@ use modar_core::checkpoint::Checkpoint;
 use modar_core::config::{ActionConsensus, MAX_ACTION_SAMPLES};
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::device::DeviceChoice;
-use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, sample_action_chunk};
+use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, sample_policy};
 use modar_core::{Batch, Modality, Observation, Wam};
 use modar_views::rerun_log::{
     DENOISE_STEP, REQUEST, RerunObserver, log_action_chunk, log_robot_chunk, serve_blueprint,
@@ -150,7 +150,7 @@ impl ServedPolicy {
     /// batch and their consensus. `[horizon, action_dim]` in the robot's joint units.
     pub fn act(&self, obs: &Observation, seed: u64, observer: &mut dyn DenoiseObserver) -> Result<Tensor> {
         let opts = SampleOptions { context_tau: self.context_tau, ..SampleOptions::from_config(&self.model, seed) };
-        Ok(sample_action_chunk(&self.model, obs, self.action_samples, self.consensus, opts, observer)?)
+        Ok(sample_policy(&self.model, obs, self.action_samples, self.consensus, opts, observer)?.0)
     }
 }
 
