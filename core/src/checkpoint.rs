@@ -90,6 +90,9 @@ pub struct Checkpoint {
     /// evaluation renders through the same one); `None` for mixed or camera-less data and
     /// for checkpoints written before it was recorded.
     pub camera: Option<CameraInfo>,
+    /// Names of the action (and proprio) dimensions, from the training episodes when they
+    /// agree; `None` for mixed data and older checkpoints.
+    pub joint_names: Option<Vec<String>>,
     pub state: TrainState,
     pub weights: TensorSet,
     /// EMA weights (training checkpoints).
@@ -170,6 +173,9 @@ impl Checkpoint {
         if let Some(c) = &self.camera {
             meta.insert("camera".to_string(), json(c)?);
         }
+        if let Some(j) = &self.joint_names {
+            meta.insert("joint_names".to_string(), json(j)?);
+        }
         safetensors::serialize(data.iter().map(|(n, b)| (n.as_str(), b)), Some(meta))
             .map_err(|e| ModarError::Batch(format!("serialising a checkpoint: {e}")))
     }
@@ -209,6 +215,15 @@ impl Checkpoint {
             Some(s) => Some(serde_json::from_str(s).map_err(|e| bad(format!("embedded camera: {e}")))?),
             None => None,
         };
+        let joint_names: Option<Vec<String>> = match meta.get("joint_names") {
+            Some(s) => Some(serde_json::from_str(s).map_err(|e| bad(format!("embedded joint names: {e}")))?),
+            None => None,
+        };
+        if let Some(j) = &joint_names
+            && j.len() != config.model.action_dim
+        {
+            return Err(bad(format!("{} joint names for model.action_dim = {}", j.len(), config.model.action_dim)));
+        }
         let mut sets: [TensorSet; 4] = Default::default();
         for (name, view) in st.iter() {
             let Some(k) = PREFIXES.iter().position(|p| name.starts_with(p)) else {
@@ -232,7 +247,7 @@ impl Checkpoint {
             (false, false) => Some((m, v)),
             _ => return Err(bad("has only one of the AdamW moments".into())),
         };
-        Ok(Self { config, stats, tasks, camera, state, weights, ema, adam })
+        Ok(Self { config, stats, tasks, camera, joint_names, state, weights, ema, adam })
     }
 
     /// The model with the chosen weights, on `device`, with the checkpoint's

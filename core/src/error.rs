@@ -42,6 +42,10 @@ pub enum ModarError {
     #[error("sampling cancelled before denoising step {global_step}")]
     Cancelled { global_step: usize },
     /// The requested compute device is not available (not built in, or not present).
+    /// A video could not be read or written (FFmpeg missing or failing, a bad frame).
+    #[error("video {path}: {reason}")]
+    Video { path: PathBuf, reason: String },
+
     #[error("device {device}: {reason}")]
     Device { device: String, reason: String },
     /// An error from candle.

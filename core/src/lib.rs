@@ -43,6 +43,7 @@ pub mod nn;
 pub mod sampling;
 pub mod stream;
 pub mod train;
+pub mod video;
 
 pub use checkpoint::Checkpoint;
 pub use config::Config;

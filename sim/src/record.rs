@@ -137,6 +137,7 @@ impl Capture {
             .collect(),
             rollout,
             takeover,
+            source: None,
         };
         std::fs::create_dir_all(dir).map_err(|e| crate::error::SimError::Io { path: dir.to_path_buf(), source: e })?;
         let file = dir.join(format!("{}_{:05}.mcap", world.task.name, world.seed));

@@ -121,6 +121,7 @@ fn data_inspect_summarises_episodes_and_names_bad_files() {
             units: Default::default(),
             rollout: None,
             takeover: None,
+            source: None,
         };
         let mut w = EpisodeWriter::create(&dir.join(format!("ep{i}.mcap")), &meta).unwrap();
         for _ in 0..(5 + i) {

@@ -1,19 +1,12 @@
 //! MP4 videos (`modar sim eval --video`, `modar inspect --video`): frames composed on a
 //! [`Picture`] (pictures scaled into panels, captions in an 8x8 bitmap font) and encoded
-//! by FFmpeg as H.264 (yuv420p, what every player and browser plays).
-//!
-//! FFmpeg runs as a subprocess fed raw RGB on its stdin, as imageio and most robot-learning
-//! tools drive it, rather than through the `ffmpeg-next` bindings: those build against
-//! FFmpeg's development headers of one major version and add a C binding build to every
-//! cold build, while the command line has been stable across versions. The file is written
-//! under a temporary name and renamed when FFmpeg has finished, so an interrupted run
-//! never leaves a truncated `.mp4` under the final name.
+//! by FFmpeg as H.264 (yuv420p, what every player and browser plays) through
+//! [`modar_core::video::Encoder`].
 
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::path::Path;
 
 use modar_core::stream::Stream;
+use modar_core::video::{Codec, Encoder};
 
 use crate::error::{Result, ViewError};
 use crate::pictures::{Picture, turbo};
@@ -105,121 +98,43 @@ impl Picture {
     }
 }
 
-/// An MP4 being encoded: frames of one size in, `finish` to complete the file.
+/// An MP4 being encoded as H.264 from [`Picture`]s of one size; `finish` completes it.
 #[derive(Debug)]
-pub struct VideoWriter {
-    path: PathBuf,
-    partial: PathBuf,
-    child: Option<Child>,
-    stdin: Option<ChildStdin>,
-    width: usize,
-    height: usize,
-    frames: usize,
-}
+pub struct VideoWriter(Encoder);
 
 impl VideoWriter {
     /// Starts FFmpeg writing `path` at `fps` frames per second; `width` and `height` must
     /// be even (yuv420p halves the chroma planes).
     pub fn create(path: &Path, width: usize, height: usize, fps: f64) -> Result<Self> {
-        if width == 0 || height == 0 || width % 2 == 1 || height % 2 == 1 {
-            return Err(video_err(path, format!("frames of {width}x{height}: H.264 needs an even, nonzero size")));
-        }
-        if !(fps.is_finite() && fps > 0.0) {
-            return Err(video_err(path, format!("{fps} frames per second")));
-        }
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| video_err(path, format!("creating its folder: {e}")))?;
-        }
-        let mut name = path.file_name().unwrap_or_default().to_os_string();
-        name.push(".partial");
-        let partial = path.with_file_name(name);
-        let mut child = Command::new("ffmpeg")
-            .args(["-hide_banner", "-loglevel", "error", "-nostdin", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24"])
-            .args(["-video_size", &format!("{width}x{height}"), "-framerate", &format!("{fps}"), "-i", "pipe:0"])
-            .args(["-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p"])
-            .args(["-movflags", "+faststart", "-f", "mp4"])
-            .arg(&partial)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| {
-                if e.kind() == std::io::ErrorKind::NotFound {
-                    video_err(path, "ffmpeg is not on PATH: videos are encoded by FFmpeg (`apt-get install ffmpeg`; ./scripts/setup installs it)")
-                } else {
-                    video_err(path, format!("starting ffmpeg: {e}"))
-                }
-            })?;
-        let stdin = child.stdin.take();
-        Ok(Self { path: path.to_path_buf(), partial, child: Some(child), stdin, width, height, frames: 0 })
+        Ok(Self(Encoder::create(path, width, height, fps, &Codec::H264)?))
     }
 
     pub fn path(&self) -> &Path {
-        &self.path
+        self.0.path()
     }
 
     /// The frame size, (width, height).
     pub fn size(&self) -> (usize, usize) {
-        (self.width, self.height)
+        self.0.size()
     }
 
     /// Frames written so far.
     pub fn frames(&self) -> usize {
-        self.frames
+        self.0.frames()
     }
 
     /// Appends one frame of the video's size.
     pub fn write(&mut self, frame: &Picture) -> Result<()> {
-        if (frame.width, frame.height) != (self.width, self.height) || frame.rgb.len() != self.width * self.height * 3 {
-            return Err(video_err(
-                &self.path,
-                format!("a {}x{} frame in a {}x{} video", frame.width, frame.height, self.width, self.height),
-            ));
+        if (frame.width, frame.height) != self.size() {
+            let (w, h) = self.size();
+            return Err(video_err(self.path(), format!("a {}x{} frame in a {w}x{h} video", frame.width, frame.height)));
         }
-        let stdin = self.stdin.as_mut().ok_or_else(|| video_err(&self.path, "already finished"))?;
-        if let Err(e) = stdin.write_all(&frame.rgb) {
-            // ffmpeg went away: its own message says why
-            self.stdin = None;
-            let why = self.wait().err().map_or_else(|| e.to_string(), |w| w.to_string());
-            return Err(video_err(&self.path, format!("ffmpeg stopped taking frames: {why}")));
-        }
-        self.frames += 1;
-        Ok(())
-    }
-
-    /// Waits for FFmpeg; an error carries what it printed.
-    fn wait(&mut self) -> Result<()> {
-        let Some(child) = self.child.take() else { return Ok(()) };
-        let out = child.wait_with_output().map_err(|e| video_err(&self.path, format!("waiting for ffmpeg: {e}")))?;
-        if out.status.success() {
-            return Ok(());
-        }
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        Err(video_err(&self.path, format!("ffmpeg failed ({}): {}", out.status, stderr.trim())))
+        Ok(self.0.write(&frame.rgb)?)
     }
 
     /// Completes the file (renamed into place); returns the number of frames.
-    pub fn finish(mut self) -> Result<usize> {
-        if self.frames == 0 {
-            return Err(video_err(&self.path, "no frames to encode"));
-        }
-        drop(self.stdin.take());
-        self.wait()?;
-        std::fs::rename(&self.partial, &self.path)
-            .map_err(|e| video_err(&self.path, format!("renaming into place: {e}")))?;
-        Ok(self.frames)
-    }
-}
-
-impl Drop for VideoWriter {
-    /// An unfinished video (an error on the way) leaves no file behind.
-    fn drop(&mut self) {
-        drop(self.stdin.take());
-        if let Some(mut child) = self.child.take() {
-            let _ = child.kill();
-            let _ = child.wait();
-            let _ = std::fs::remove_file(&self.partial);
-        }
+    pub fn finish(self) -> Result<usize> {
+        Ok(self.0.finish()?)
     }
 }
 
@@ -375,21 +290,7 @@ fn draw_chunk(c: &mut Picture, rows: &[Vec<f32>], spans: &[(f32, f32)], x: usize
 /// Frame count and size of a video, read back by `ffprobe` (which comes with FFmpeg):
 /// (frames, width, height).
 pub fn probe(path: &Path) -> Result<(usize, usize, usize)> {
-    let out = Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
-        .args(["-show_entries", "stream=nb_read_frames,width,height", "-of", "csv=p=0:nk=1"])
-        .arg(path)
-        .output()
-        .map_err(|e| video_err(path, format!("running ffprobe: {e}")))?;
-    if !out.status.success() {
-        return Err(video_err(path, format!("ffprobe: {}", String::from_utf8_lossy(&out.stderr).trim())));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let v: Vec<usize> = text.trim().split(',').filter_map(|s| s.trim().parse().ok()).collect();
-    match v[..] {
-        [w, h, n] => Ok((n, w, h)),
-        _ => Err(video_err(path, format!("ffprobe printed `{}`", text.trim()))),
-    }
+    Ok(modar_core::video::probe(path)?)
 }
 
 #[cfg(test)]

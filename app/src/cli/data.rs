@@ -74,6 +74,45 @@ pub enum DataCommand {
         #[arg(long)]
         force: bool,
     },
+    /// Import another format's dataset as episodes: a LeRobot dataset folder (v2.0, v2.1 or
+    /// v3.0, e.g. what `huggingface-cli download --repo-type dataset` leaves) becomes one
+    /// `episode_NNNNNN.mcap` per episode, frames decoded from its videos and matched to
+    /// its rows by timestamp, state and action in their own dimensions with the dataset's
+    /// joint names; a dataset without actions imports as actionless episodes.
+    Import {
+        /// The source format: `lerobot`.
+        #[arg(long = "from", value_name = "FORMAT")]
+        from: String,
+        /// The dataset folder (holding meta/info.json).
+        dir: PathBuf,
+        /// Output folder of episodes.
+        #[arg(long)]
+        out: PathBuf,
+        /// The camera (feature key) imported as rgb; default: the first colour camera.
+        #[arg(long)]
+        camera: Option<String>,
+        /// The camera imported as depth; default: one LeRobot marks as a depth map.
+        #[arg(long)]
+        depth_camera: Option<String>,
+        /// Metres per unit of integer depth pixels (0.001: millimetres).
+        #[arg(long, default_value_t = 0.001)]
+        depth_scale: f32,
+        /// Episode indices, e.g. `0-49` or `0-9,20-`; default: all.
+        #[arg(long)]
+        episodes: Option<String>,
+        /// Resize frames to HEIGHTxWIDTH (e.g. 96x128); default: the camera's size.
+        #[arg(long)]
+        size: Option<String>,
+        /// Largest gap allowed between a row's timestamp and its video frame, seconds.
+        #[arg(long, default_value_t = 1e-4)]
+        tolerance_s: f64,
+        /// The state feature (imported as proprio).
+        #[arg(long, default_value = "observation.state")]
+        state_key: String,
+        /// The action feature.
+        #[arg(long, default_value = "action")]
+        action_key: String,
+    },
     /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
     /// episodes and write them as JSON.
     Stats {
@@ -98,6 +137,38 @@ pub fn run(cmd: DataCommand) -> Result<()> {
             };
             let _lock = super::lock_folder(&dir, &format!("modar data dino {}", path.display()))?;
             data_dino(&path, weights.as_deref(), &grid, pca, force)
+        }
+        DataCommand::Import {
+            from,
+            dir,
+            out,
+            camera,
+            depth_camera,
+            depth_scale,
+            episodes,
+            size,
+            tolerance_s,
+            state_key,
+            action_key,
+        } => {
+            anyhow::ensure!(from == "lerobot", "--from {from}: the formats read are: lerobot");
+            let opts = modar_lerobot::import::ImportOptions {
+                camera,
+                depth_camera,
+                depth_scale,
+                size: size.as_deref().map(parse_size).transpose().context("--size")?,
+                episodes: episodes
+                    .as_deref()
+                    .map(modar_lerobot::import::parse_ranges)
+                    .transpose()
+                    .map_err(|e| anyhow::anyhow!("--episodes: {e}"))?,
+                tolerance_s,
+                state_key,
+                action_key,
+            };
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let _lock = super::lock_folder(&out, &format!("modar data import {}", dir.display()))?;
+            data_import(&dir, &out, &opts)
         }
         DataCommand::Synth { out, episodes, frames, preset, mixed } => {
             let (h, w) = write_episodes(&out, episodes, frames, &preset, mixed)?;
@@ -161,6 +232,15 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
                 modar_core::data::episode::TOPIC_PLAN,
             );
         }
+        if let Some(src) = &m.source {
+            println!(
+                "  imported from {} episode {} of {}{}",
+                src.format,
+                src.episode_index,
+                src.dataset,
+                src.robot_type.as_ref().map_or_else(String::new, |r| format!(" (robot {r})"))
+            );
+        }
         if let Some(t) = &m.takeover {
             println!(
                 "  the scripted expert taking over from {} at step {} of seed {}{}",
@@ -185,6 +265,57 @@ fn data_inspect(path: &std::path::Path) -> Result<()> {
         println!("  {task:<24} {episodes:>5} episodes {n:>8} frames");
     }
     println!("episodes: {} ({labeled} labeled, {actionless} actionless), frames: {frames}", files.len());
+    Ok(())
+}
+
+/// `96x128` as (height, width).
+fn parse_size(text: &str) -> Result<(usize, usize)> {
+    let (h, w) = text.split_once('x').with_context(|| format!("`{text}` is not HEIGHTxWIDTH"))?;
+    let (h, w): (usize, usize) = (h.trim().parse()?, w.trim().parse()?);
+    anyhow::ensure!(h > 0 && w > 0 && h <= 4096 && w <= 4096, "`{text}`: sides from 1 to 4096");
+    Ok((h, w))
+}
+
+fn data_import(
+    dir: &std::path::Path,
+    out: &std::path::Path,
+    opts: &modar_lerobot::import::ImportOptions,
+) -> Result<()> {
+    let t = Instant::now();
+    let ds = modar_lerobot::dataset::Dataset::open(dir)?;
+    println!(
+        "{}: {}, {} episodes, {} frames at {} fps, robot {}, cameras {:?}",
+        dir.display(),
+        ds.format_name(),
+        ds.episodes.len(),
+        ds.info.total_frames,
+        ds.info.fps,
+        ds.info.robot_type.as_deref().unwrap_or("unnamed"),
+        ds.cameras()
+    );
+    let pb = super::bar(0);
+    let done = modar_lerobot::import::import(&ds, out, opts, &mut |episodes, total, frames| {
+        pb.set_length(total as u64);
+        pb.set_position(episodes as u64);
+        pb.set_message(format!("{frames} frames"));
+    })?;
+    pb.finish_and_clear();
+    for note in &done.notes {
+        println!("note: {note}");
+    }
+    let size = done.size.map_or_else(|| "no images".to_string(), |(h, w)| format!("{h}x{w}"));
+    println!(
+        "wrote {} episodes ({} labeled, {} actionless; {} frames, {size}, {} joints: {}) to {} in {:.1} s; tasks: {:?}",
+        done.files.len(),
+        done.labeled,
+        done.actionless,
+        done.frames,
+        done.joint_names.len(),
+        done.joint_names.join(" "),
+        out.display(),
+        t.elapsed().as_secs_f64(),
+        done.tasks
+    );
     Ok(())
 }
 

@@ -10,7 +10,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use modar_core::data::episode_batch;
+use modar_core::data::episode::read_episode;
+use modar_core::data::frame_batch;
 use modar_core::eval::{ground_truth_futures, stream_errors};
 use modar_core::sampling::{SampleOptions, sample_given};
 use modar_core::{Stream, Wam};
@@ -295,6 +296,23 @@ pub fn robot(urdf: Option<&std::path::Path>) -> Result<RobotModel> {
     Ok(RobotModel::load(&path)?)
 }
 
+/// Names of a model's `action_dim` action dimensions: `names` (an episode's or a
+/// checkpoint's) when they are as many, else the robot's actuated joints when they are,
+/// else `joint_{j}`.
+pub fn action_joint_names(names: Option<&[String]>, robot: &RobotModel, action_dim: usize) -> Vec<String> {
+    match names {
+        Some(n) if n.len() == action_dim => n.to_vec(),
+        _ if robot.actuated.len() == action_dim => robot.actuated.clone(),
+        _ => (0..action_dim).map(|j| modar_core::data::episode::joint_name(&[], j)).collect(),
+    }
+}
+
+/// `robot` when its actuated joints are the model's action dimensions (a model of another
+/// robot's data, e.g. a 6-joint arm imported from LeRobot, draws no bimanual robot).
+pub fn robot_for(robot: &RobotModel, action_dim: usize) -> Option<&RobotModel> {
+    (robot.actuated.len() == action_dim).then_some(robot)
+}
+
 /// What one logged inference measured.
 #[derive(Debug, Clone)]
 pub struct Logged {
@@ -317,9 +335,16 @@ pub fn log_inference(
     robot: &RobotModel,
 ) -> Result<Logged> {
     let cfg = model.config();
-    let batch = episode_batch(&obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
+    let episode = read_episode(&obs.episode)?;
+    let batch = frame_batch(&episode, &obs.episode, obs.frame, &cfg.model, tasks, model.device())?;
+    let joints = action_joint_names(Some(&episode.meta.joint_names), robot, cfg.model.action_dim);
+    drop(episode);
+    let robot = robot_for(robot, cfg.model.action_dim);
     let opts = sampling.options(model);
-    let mut observer = RerunObserver::new(rec, root, model, &batch, &robot.actuated)?.with_robot(robot);
+    let mut observer = RerunObserver::new(rec, root, model, &batch, &joints)?;
+    if let Some(robot) = robot {
+        observer = observer.with_robot(robot);
+    }
     observer.log_x_tau = obs.x_tau;
     observer.attention = obs.attention;
     let given = if obs.given_futures { ground_truth_futures(model, &batch)? } else { BTreeMap::new() };
@@ -328,17 +353,21 @@ pub fn log_inference(
     let secs = t.elapsed().as_secs_f64();
     anyhow::ensure!(observer.failures() == 0, "{} events could not be logged", observer.failures());
     let pred = out.streams.get(&Stream::Actions).context("no action chunk sampled")?.get(0)?;
-    log_action_chunk(rec, root, "pred", &pred, &robot.actuated, obs.frame)?;
-    log_robot_chunk(rec, root, "pred", robot, &pred, obs.frame, None)?;
+    log_action_chunk(rec, root, "pred", &pred, &joints, obs.frame)?;
+    if let Some(robot) = robot {
+        log_robot_chunk(rec, root, "pred", robot, &pred, obs.frame, None)?;
+    }
     if batch.is_labeled(0)? {
         let gt = batch.actions.get(0)?;
-        log_action_chunk(rec, root, "gt", &gt, &robot.actuated, obs.frame)?;
-        log_robot_chunk(rec, root, "actual", robot, &gt, obs.frame, Some([120, 200, 255, 110]))?;
-        // The demonstration's tool paths from the first denoising step on, beside the
-        // prediction's as it denoises.
-        rec.set_time_sequence(DENOISE_STEP, 0);
-        rec.set_time_sequence(FRAME, obs.frame as i64);
-        log_tool_paths(rec, root, "gt", robot, &gt, [120, 200, 255])?;
+        log_action_chunk(rec, root, "gt", &gt, &joints, obs.frame)?;
+        if let Some(robot) = robot {
+            log_robot_chunk(rec, root, "actual", robot, &gt, obs.frame, Some([120, 200, 255, 110]))?;
+            // The demonstration's tool paths from the first denoising step on, beside the
+            // prediction's as it denoises.
+            rec.set_time_sequence(DENOISE_STEP, 0);
+            rec.set_time_sequence(FRAME, obs.frame as i64);
+            log_tool_paths(rec, root, "gt", robot, &gt, [120, 200, 255])?;
+        }
     }
     let errors = stream_errors(&out.streams, &batch)?.into_iter().map(|(s, e)| (s, e.value)).collect();
     Ok(Logged { errors, secs })

@@ -27,6 +27,8 @@ pub struct EpisodeEntry {
     pub frames: usize,
     /// The camera the episode was recorded with (its metadata's).
     pub camera: Option<crate::data::episode::CameraInfo>,
+    /// The names of its proprio and action dimensions (its metadata's).
+    pub joint_names: Vec<String>,
 }
 
 /// Bytes of decoded episodes kept in memory (least recently used go first), unless
@@ -125,7 +127,14 @@ fn index_episode(path: &Path) -> Result<EpisodeEntry> {
     // Every per-frame channel has one message per frame; a rollout's sparse
     // `/policy/chunk` has fewer, so the longest channel counts the frames.
     let frames = stats.channel_message_counts.values().copied().max().unwrap_or(0) as usize;
-    Ok(EpisodeEntry { path: path.to_path_buf(), task: meta.task, labeled: meta.labeled, frames, camera: meta.camera })
+    Ok(EpisodeEntry {
+        path: path.to_path_buf(),
+        task: meta.task,
+        labeled: meta.labeled,
+        frames,
+        camera: meta.camera,
+        joint_names: meta.joint_names,
+    })
 }
 
 /// Indexes every `.mcap` file in `dir` (sorted by name) from the MCAP summaries.
@@ -350,6 +359,7 @@ mod tests {
             units: Default::default(),
             rollout: None,
             takeover: None,
+            source: None,
         };
         Arc::new(Episode { meta, frames: vec![Frame { rgb: Some(vec![0; bytes]), ..Default::default() }] })
     }

@@ -116,6 +116,7 @@ mod tests {
             units: Default::default(),
             rollout: None,
             takeover: None,
+            source: None,
         };
         let path = dir.join("e.mcap");
         let mut w = EpisodeWriter::create(&path, &meta).unwrap();

@@ -46,16 +46,25 @@ fn err(path: &Path, channel: &str, frame: usize, reason: impl std::fmt::Display)
 
 /// `[H, W, 3]` sRGB bytes as planar `[3, oh, ow]` values in [0, 1] (triangle filter when
 /// the size changes); `None` when the bytes are not `h x w x 3`.
-pub(crate) fn resize_rgb(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
-    let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_raw(w as u32, h as u32, rgb.to_vec())?;
-    let img = if (h, w) == (oh, ow) { img } else { imageops::resize(&img, ow as u32, oh as u32, imageops::Triangle) };
+pub(crate) fn resize_rgb(rgb: &[u8], hw: (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
+    let resized = resize_rgb8(rgb, hw, (oh, ow))?;
     let mut out = vec![0f32; 3 * oh * ow];
-    for (i, p) in img.pixels().enumerate() {
+    for (i, p) in resized.chunks_exact(3).enumerate() {
         for c in 0..3 {
-            out[c * oh * ow + i] = p.0[c] as f32 / 255.0;
+            out[c * oh * ow + i] = p[c] as f32 / 255.0;
         }
     }
     Some(out)
+}
+
+/// `[H, W, 3]` sRGB bytes resized to `[oh, ow, 3]` with the triangle filter windows use;
+/// `None` when the bytes are not `h x w x 3`.
+pub fn resize_rgb8(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<u8>> {
+    if (h, w) == (oh, ow) {
+        return (rgb.len() == h * w * 3).then(|| rgb.to_vec());
+    }
+    let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_raw(w as u32, h as u32, rgb.to_vec())?;
+    Some(imageops::resize(&img, ow as u32, oh as u32, imageops::Triangle).into_raw())
 }
 
 /// A feature map `[C, rows, cols]` area-resized plane by plane to `grid`.
@@ -74,7 +83,7 @@ fn resize_features(v: &[f32], (r, cc): (usize, usize), grid: (usize, usize)) -> 
 /// overlap-weighted mean of the input pixels under its footprint. Exact on constants and
 /// unclamped — image's own resize clamps f32 pixels to [0, 1], which would flatten depth
 /// in metres (caught by the window tests).
-fn resize_plane(v: &[f32], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
+pub fn resize_plane(v: &[f32], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Option<Vec<f32>> {
     if v.len() != h * w || h == 0 || w == 0 {
         return None;
     }

@@ -70,7 +70,15 @@ pub struct Trainer {
     tasks: Vec<String>,
     /// The training episodes' camera, written into checkpoints ([`Trainer::set_camera`]).
     camera: Option<crate::data::episode::CameraInfo>,
+    /// The training episodes' joint names, written into checkpoints.
+    joint_names: Option<Vec<String>>,
     state: TrainState,
+}
+
+/// The joint names all of `entries` carry, if they agree.
+pub fn common_joint_names(entries: &[EpisodeEntry]) -> Option<Vec<String>> {
+    let first = &entries.first()?.joint_names;
+    (!first.is_empty() && entries.iter().all(|e| &e.joint_names == first)).then(|| first.clone())
 }
 
 /// The camera all of `entries` were recorded with, if they agree.
@@ -160,6 +168,7 @@ impl Trainer {
         let init_from = std::iter::once(source).chain(s.init_from.iter().cloned()).collect();
         let mut t = Self::assemble(model, ema, None, ckpt.tasks.clone(), TrainState::start(seed, init_from))?;
         t.camera = ckpt.camera.clone();
+        t.joint_names = ckpt.joint_names.clone();
         Ok(t)
     }
 
@@ -177,6 +186,7 @@ impl Trainer {
         state.seed = seed;
         let mut t = Self::assemble(model, ema, Some((adam, path)), ckpt.tasks.clone(), state)?;
         t.camera = ckpt.camera.clone();
+        t.joint_names = ckpt.joint_names.clone();
         Ok(t)
     }
 
@@ -184,6 +194,12 @@ impl Trainer {
     /// closed-loop evaluation can render through the same one.
     pub fn set_camera(&mut self, camera: Option<crate::data::episode::CameraInfo>) {
         self.camera = camera;
+    }
+
+    /// The training episodes' joint names, kept in every checkpoint (plots and the policy
+    /// server name the action dimensions by them); ignored unless one per action dimension.
+    pub fn set_joint_names(&mut self, names: Option<Vec<String>>) {
+        self.joint_names = names.filter(|n| n.len() == self.model.config().model.action_dim);
     }
 
     fn assemble(
@@ -237,6 +253,7 @@ impl Trainer {
             decay,
             tasks,
             camera: None,
+            joint_names: None,
             state,
             keeps_ema: true,
             replicas: Vec::new(),
@@ -473,6 +490,7 @@ impl Trainer {
             stats: self.model.normalizer().stats().cloned(),
             tasks: self.tasks.clone(),
             camera: self.camera.clone(),
+            joint_names: self.joint_names.clone(),
             state: self.state.clone(),
             weights,
             ema: Some(ema),
@@ -681,6 +699,7 @@ mod tests {
             labeled: true,
             frames: 10,
             camera: None,
+            joint_names: Vec::new(),
         }
     }
 

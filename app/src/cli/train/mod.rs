@@ -58,6 +58,11 @@ pub struct TrainArgs {
     /// A folder of `.mcap` episodes.
     #[arg(long)]
     data: PathBuf,
+    /// Shape a new run's model to the episodes (e.g. imported from LeRobot): action and
+    /// proprio widths from their joints, and only the modalities they carry (no tracks
+    /// stream without recorded tracks, no depth without depth frames). Each change is printed.
+    #[arg(long, conflicts_with_all = ["resume", "init"])]
+    fit_to_data: bool,
     /// A folder of validation episodes, kept apart from --data (which is then all
     /// training data): one validation set for runs on different training folders.
     /// Default: the last train.val_fraction of each task's --data episodes by file name.
@@ -351,9 +356,60 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--fit-to-data`: the model's vector widths and modalities set from the first episode of
+/// `data` (all of a folder's episodes are then checked against them as usual).
+fn fit_to_data(cfg: &mut Config, data: &std::path::Path) -> Result<()> {
+    let first = modar_core::data::index_dir(data)?
+        .into_iter()
+        .next()
+        .with_context(|| format!("{}: no episodes", data.display()))?;
+    let meta = modar_core::data::episode::read_episode(&first.path)?.meta;
+    let m = &mut cfg.model;
+    let mut changes = Vec::new();
+    let joints = meta.joint_names.len();
+    if joints > 0 {
+        for (key, dim) in [("action_dim", &mut m.action_dim), ("proprio_dim", &mut m.proprio_dim)] {
+            if *dim != joints {
+                changes.push(format!("{key} {dim} -> {joints}"));
+                *dim = joints;
+            }
+        }
+    }
+    let has = |x: Modality| match x {
+        Modality::Tracks => !meta.track_grids.is_empty(),
+        Modality::Dino => meta.dino_shape.is_some(),
+        Modality::Depth => meta.has_depth,
+        Modality::Rgb => meta.has_rgb,
+    };
+    for (key, list) in [("modalities", &mut m.modalities), ("observation", &mut m.observation)] {
+        let kept: Vec<Modality> = list.iter().copied().filter(|&x| has(x)).collect();
+        if kept != *list {
+            let names = |l: &[Modality]| l.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(",");
+            changes.push(format!("{key} [{}] -> [{}]", names(list), names(&kept)));
+            *list = kept;
+        }
+    }
+    if let Some([c, _, _]) = meta.dino_shape
+        && m.dino_dim != c
+        && has(Modality::Dino)
+    {
+        changes.push(format!("dino_dim {} -> {c}", m.dino_dim));
+        m.dino_dim = c;
+    }
+    if changes.is_empty() {
+        eprintln!("--fit-to-data: the model already fits {}", first.path.display());
+    } else {
+        eprintln!("--fit-to-data ({}): {}", first.path.display(), changes.join(", "));
+    }
+    Ok(())
+}
+
 /// A fresh run of --preset or --config: normalization statistics from the training split.
 fn fresh(args: &TrainArgs, dev: &Device) -> Result<Trainer> {
     let mut cfg = base_config(args)?.context("give --preset or --config (or --resume, or --init)")?;
+    if args.fit_to_data {
+        fit_to_data(&mut cfg, &args.data)?;
+    }
     apply_overrides(&mut cfg, args)?;
     let (train_entries, _) = episodes(&args.data, args.val_data.as_deref(), &cfg)?;
     let tasks = task_names(&train_entries);
@@ -363,6 +419,7 @@ fn fresh(args: &TrainArgs, dev: &Device) -> Result<Trainer> {
     write_atomic(&args.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
     let mut t = Trainer::new(&cfg, Some(stats), tasks, dev)?;
     t.set_camera(common_camera(&train_entries));
+    t.set_joint_names(modar_core::train::common_joint_names(&train_entries));
     Ok(t)
 }
 

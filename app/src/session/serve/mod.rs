@@ -256,13 +256,7 @@ struct Answer {
 
 /// The model worker: answers jobs one at a time until `stop` is raised (finishing the
 /// job it is on) or every sender is gone.
-fn work(
-    policy: &ServedPolicy,
-    rx: &mpsc::Receiver<Job>,
-    stop: &AtomicBool,
-    log: Option<&(::rerun::RecordingStream, RobotModel)>,
-    seed: u64,
-) -> u64 {
+fn work(policy: &ServedPolicy, rx: &mpsc::Receiver<Job>, stop: &AtomicBool, log: Option<&ServeLog>, seed: u64) -> u64 {
     let mut answered = 0;
     while !stop.load(Ordering::Relaxed) {
         let job = match rx.recv_timeout(Duration::from_millis(100)) {
@@ -297,21 +291,19 @@ fn work(
 }
 
 /// One job's inference, logged where a log is open.
-fn infer(
-    policy: &ServedPolicy,
-    job: &Job,
-    seed: u64,
-    log: Option<&(::rerun::RecordingStream, RobotModel)>,
-) -> Result<(Vec<f32>, [usize; 2])> {
+fn infer(policy: &ServedPolicy, job: &Job, seed: u64, log: Option<&ServeLog>) -> Result<(Vec<f32>, [usize; 2])> {
     let obs = policy.observation(&job.request)?;
     let chunk = match log {
         None => policy.act(&obs, seed, &mut NoObserver)?,
-        Some((rec, robot)) => {
+        Some(ServeLog { rec, robot, joints }) => {
             let m = &policy.model.config().model;
             rec.set_time_sequence(REQUEST, job.id as i64);
             rec.set_time_sequence(DENOISE_STEP, 0);
             let batch = Batch::unlabeled(obs.clone(), m.horizon, m.action_dim)?;
-            let mut observer = RerunObserver::live(rec, "", &policy.model, &batch, &robot.actuated)?.with_robot(robot);
+            let mut observer = RerunObserver::live(rec, "", &policy.model, &batch, joints)?;
+            if let Some(robot) = robot {
+                observer = observer.with_robot(robot);
+            }
             let chunk = policy.act(&obs, seed, &mut observer)?;
             anyhow::ensure!(observer.failures() == 0, "{} events could not be logged", observer.failures());
             let task = policy.tasks.get(job.request.task as usize).map_or("?", |s| s.as_str());
@@ -323,13 +315,24 @@ fn infer(
                 policy.action_samples
             );
             rec.log("request/summary", &::rerun::TextDocument::from_markdown(summary))?;
-            log_action_chunk(rec, "", "served", &chunk, &robot.actuated, 0)?;
-            log_robot_chunk(rec, "", "pred", robot, &chunk, 0, None)?;
+            log_action_chunk(rec, "", "served", &chunk, joints, 0)?;
+            if let Some(robot) = robot {
+                log_robot_chunk(rec, "", "pred", robot, &chunk, 0, None)?;
+            }
             chunk
         }
     };
     let shape = [chunk.dim(0)?, chunk.dim(1)?];
     Ok((chunk.flatten_all()?.to_vec1::<f32>()?, shape))
+}
+
+/// Where served inferences are logged: the recording, the robot drawn (when its joints are
+/// the model's actions) and the names of the action dimensions.
+#[derive(Debug)]
+struct ServeLog {
+    rec: ::rerun::RecordingStream,
+    robot: Option<RobotModel>,
+    joints: Vec<String>,
 }
 
 /// The reply to an answered request, as openpi's server shapes it.
@@ -465,7 +468,9 @@ pub fn serve(spec: &ServeSpec, stop: Arc<AtomicBool>, on_listening: impl FnOnce(
     let ckpt = Checkpoint::load(&spec.checkpoint)?;
     let policy = ServedPolicy::load(&ckpt, spec)?;
     let robot = super::rerun::robot(spec.urdf.as_deref())?;
-    let meta = metadata(&policy, spec, &ckpt, &robot.actuated);
+    let action_dim = policy.model.config().model.action_dim;
+    let joints = super::rerun::action_joint_names(ckpt.joint_names.as_deref(), &robot, action_dim);
+    let meta = metadata(&policy, spec, &ckpt, &joints);
     let log = match &spec.sink {
         None => None,
         Some(sink) => {
@@ -474,7 +479,8 @@ pub fn serve(spec: &ServeSpec, stop: Arc<AtomicBool>, on_listening: impl FnOnce(
             serve_blueprint(&cfg.modalities(), &cfg.model.future_times)
                 .send(&rec, ::rerun::blueprint::BlueprintActivation::default())
                 .context("sending the blueprint")?;
-            Some((rec, robot))
+            let robot = super::rerun::robot_for(&robot, action_dim).cloned();
+            Some(ServeLog { rec, robot, joints })
         }
     };
     let listener = TcpListener::bind((spec.host.as_str(), spec.port))
@@ -519,7 +525,7 @@ pub fn serve(spec: &ServeSpec, stop: Arc<AtomicBool>, on_listening: impl FnOnce(
         }
         worker.join().map_err(|_| anyhow::anyhow!("the model worker panicked"))
     })?;
-    if let (Some((rec, _)), Some(sink)) = (log, &spec.sink)
+    if let (Some(ServeLog { rec, .. }), Some(sink)) = (log, &spec.sink)
         && let Some(size) = super::rerun::finish(rec, sink)?
         && let Some(path) = &sink.save
     {

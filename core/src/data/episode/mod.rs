@@ -105,6 +105,29 @@ pub struct EpisodeMeta {
     /// (`modar sim record --takeover`): its first frame is the state the policy left.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub takeover: Option<TakeoverMeta>,
+    /// Set when the episode was imported from another dataset format (`modar data import`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<SourceMeta>,
+}
+
+/// Where an imported episode came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceMeta {
+    /// The dataset format and its version, e.g. `lerobot v3.0`.
+    pub format: String,
+    /// The dataset folder it was read from.
+    pub dataset: String,
+    /// The episode's index in that dataset.
+    pub episode_index: u64,
+    /// The dataset's robot, when it names one (LeRobot's `robot_type`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_type: Option<String>,
+    /// The dataset's camera (feature key) imported as rgb, and the one imported as depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_camera: Option<String>,
 }
 
 /// Where an expert demonstration that took over from a policy began.
@@ -188,6 +211,7 @@ impl EpisodeMeta {
                 .collect(),
             rollout: None,
             takeover: None,
+            source: None,
         }
     }
 

@@ -40,6 +40,7 @@ fn meta(labeled: bool) -> EpisodeMeta {
         units: BTreeMap::from([(TOPIC_DEPTH.to_string(), "m".to_string())]),
         rollout: None,
         takeover: None,
+        source: None,
     }
 }
 
