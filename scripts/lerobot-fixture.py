@@ -70,9 +70,15 @@ def main():
     if args.depth:
         features["observation.images.depth"] = {
             "dtype": "image", "shape": (H, W, 1), "names": ["height", "width", "channels"]}
+    import inspect
+    kwargs = {}
+    if "vcodec" in inspect.signature(LeRobotDataset.create).parameters:
+        kwargs["vcodec"] = args.vcodec
+    elif args.vcodec != "libsvtav1":
+        raise SystemExit(f"lerobot {lerobot.__version__} encodes with libsvtav1 only (--vcodec is 0.4's)")
     ds = LeRobotDataset.create(
         repo_id="modar/fixture", fps=args.fps, features=features, root=out, robot_type="synthetic_arm",
-        use_videos=True, vcodec=args.vcodec)
+        use_videos=True, **kwargs)
     tasks = [f"move the arm, episode {ep}" for ep in range(args.episodes)]
     for ep in range(args.episodes):
         for t in range(args.frames):
@@ -82,7 +88,10 @@ def main():
                 frame["action"] = action(ep, t)
             if args.depth:
                 frame["observation.images.depth"] = depth(ep, t)
-            ds.add_frame(frame)
+            if "task" in inspect.signature(ds.add_frame).parameters:  # lerobot 0.3: task apart
+                ds.add_frame(frame, task=frame.pop("task"))
+            else:
+                ds.add_frame(frame)
         ds.save_episode()
     if hasattr(ds, "finalize"):
         ds.finalize()

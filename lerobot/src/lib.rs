@@ -11,6 +11,7 @@
 //! episodes into episode files, [`export`] writes a v3.0 dataset of episode files.
 
 pub mod dataset;
+pub mod export;
 pub mod import;
 mod table;
 

@@ -48,7 +48,7 @@ fn floats(v: &Value) -> Vec<f32> {
 /// Every imported episode against expected.json: task, joint names, rate, frame count,
 /// state and action values exactly, and each frame's colour within codec tolerance (so
 /// frames are in order and matched to the right rows).
-fn check_against_expected(dataset: &Path, out: &Path, size: Option<(usize, usize)>) {
+fn check_against_expected(dataset: &Path, out: &Path, size: Option<(usize, usize)>, format: &str) {
     let expected: Value =
         serde_json::from_str(&std::fs::read_to_string(dataset.join("expected.json")).unwrap()).unwrap();
     let joints: Vec<String> =
@@ -65,7 +65,7 @@ fn check_against_expected(dataset: &Path, out: &Path, size: Option<(usize, usize
         assert_eq!(m.labeled, labeled);
         assert!(m.has_rgb && m.has_proprio && !m.has_depth && m.track_grids.is_empty());
         let src = m.source.as_ref().unwrap();
-        assert_eq!((src.format.as_str(), src.episode_index), ("lerobot v3.0", i as u64));
+        assert_eq!((src.format.as_str(), src.episode_index), (format, i as u64));
         let (h, w) = size
             .unwrap_or((expected["height"].as_u64().unwrap() as usize, expected["width"].as_u64().unwrap() as usize));
         assert_eq!(m.image_size(), Some((h, w)));
@@ -116,9 +116,20 @@ fn imports_v3_datasets_the_library_wrote() {
             assert!(stdout.contains("actionless episodes"), "{stdout}");
             assert!(stdout.contains("0 labeled, 2 actionless"), "{stdout}");
         }
-        check_against_expected(&dataset, &out, None);
+        check_against_expected(&dataset, &out, None, "lerobot v3.0");
         std::fs::remove_dir_all(&out).unwrap();
     }
+}
+
+#[test]
+fn imports_v2_1_datasets_the_library_wrote() {
+    // lerobot 0.3.3's layout: one Parquet file and one MP4 per episode, jsonl metadata
+    let dataset = fixture("v2.1-av1");
+    let out = tmp("v2.1");
+    let stdout = import(&dataset, &out, &[]);
+    assert!(stdout.contains("lerobot v2.1, 2 episodes, 24 frames at 10 fps"), "{stdout}");
+    check_against_expected(&dataset, &out, None, "lerobot v2.1");
+    std::fs::remove_dir_all(&out).unwrap();
 }
 
 #[test]
@@ -273,5 +284,93 @@ fn broken_datasets_are_refused_naming_the_file() {
         "wrist",
     ]);
     assert!(!ok && stderr.contains("no feature `wrist`") && stderr.contains("observation.images.top"), "{stderr}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+/// Reads every episode of a folder, sorted by file name.
+fn episodes_in(dir: &Path) -> Vec<modar_core::data::episode::Episode> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    files.retain(|p| p.extension().is_some_and(|e| e == "mcap"));
+    files.sort();
+    files.iter().map(|f| read_episode(f).unwrap()).collect()
+}
+
+#[test]
+fn exported_datasets_import_back_to_the_same_episodes() {
+    let root = tmp("export");
+    // 14-joint episodes with rgb, depth, tracks and DINO (the project's own), two tasks' worth
+    let own = root.join("own");
+    modar_tests::synth_episodes(&own, 3, 20, false);
+    let originals = episodes_in(&own);
+    for vcodec in ["av1", "h264"] {
+        let ds = root.join(format!("lerobot-{vcodec}"));
+        let (ok, stdout, stderr) = run_modar(&[
+            "data",
+            "export",
+            "--to",
+            "lerobot",
+            own.to_str().unwrap(),
+            "--out",
+            ds.to_str().unwrap(),
+            "--vcodec",
+            vcodec,
+            "--robot-type",
+            "bimanual_synthetic",
+        ]);
+        assert!(ok, "{stdout}\n{stderr}");
+        assert!(stdout.contains("3 episodes, 60 frames") && stdout.contains("not exported"), "{stdout}");
+        assert!(!root.join(format!("lerobot-{vcodec}.partial")).exists());
+        let info: Value = serde_json::from_str(&std::fs::read_to_string(ds.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["codebase_version"], "v3.0");
+        assert_eq!(info["features"]["observation.images.rgb"]["info"]["video.codec"], vcodec);
+        assert_eq!(info["features"]["action"]["shape"], serde_json::json!([14]));
+        // the layout the library itself writes: the same files as the fixture's
+        for f in [
+            "meta/info.json",
+            "meta/stats.json",
+            "meta/tasks.parquet",
+            "meta/episodes/chunk-000/file-000.parquet",
+            "data/chunk-000/file-000.parquet",
+        ] {
+            assert!(ds.join(f).is_file() && fixture("v3.0-av1").join(f).is_file(), "{f}");
+        }
+        assert!(ds.join("videos/observation.images.rgb/chunk-000/file-000.mp4").is_file());
+        let back = root.join(format!("back-{vcodec}"));
+        import(&ds, &back, &[]);
+        let imported = episodes_in(&back);
+        assert_eq!(imported.len(), originals.len());
+        for (a, b) in originals.iter().zip(&imported) {
+            assert_eq!(a.meta.task, b.meta.task);
+            assert_eq!(a.meta.joint_names, b.meta.joint_names);
+            assert_eq!(a.meta.control_rate_hz, b.meta.control_rate_hz);
+            assert_eq!(a.meta.image_size(), b.meta.image_size());
+            assert_eq!(b.meta.source.as_ref().unwrap().robot_type.as_deref(), Some("bimanual_synthetic"));
+            assert_eq!(a.frames.len(), b.frames.len());
+            for (t, (fa, fb)) in a.frames.iter().zip(&b.frames).enumerate() {
+                assert_eq!(fa.proprio, fb.proprio, "frame {t}: proprio bit-exact");
+                assert_eq!(fa.action, fb.action, "frame {t}: actions bit-exact");
+                let (ma, mb) = (mean_rgb(fa.rgb.as_deref().unwrap()), mean_rgb(fb.rgb.as_deref().unwrap()));
+                // noise images at CRF 30: the mean survives, the noise does not
+                assert!((0..3).all(|c| (ma[c] - mb[c]).abs() < 6.0), "frame {t}: mean colour {ma:?} -> {mb:?}");
+            }
+        }
+    }
+    // a second export onto the same folder is refused; mixed shapes are refused
+    let ds = root.join("lerobot-av1");
+    let (ok, _, stderr) =
+        run_modar(&["data", "export", "--to", "lerobot", own.to_str().unwrap(), "--out", ds.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("already exists"), "{stderr}");
+    let mixed = root.join("mixed");
+    modar_tests::synth_episodes(&mixed, 2, 10, true);
+    let (ok, _, stderr) = run_modar(&[
+        "data",
+        "export",
+        "--to",
+        "lerobot",
+        mixed.to_str().unwrap(),
+        "--out",
+        root.join("m").to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("export them separately") && !root.join("m").exists(), "{stderr}");
     std::fs::remove_dir_all(&root).unwrap();
 }

@@ -113,6 +113,26 @@ pub enum DataCommand {
         #[arg(long, default_value = "action")]
         action_key: String,
     },
+    /// Export episodes as a LeRobot v3.0 dataset (what `lerobot` 0.4 writes and
+    /// `LeRobotDataset(repo_id, root=DIR)` loads): state, actions and the rgb camera as
+    /// an MP4 (AV1 like LeRobot's default, or H.264), with the task table, episode table,
+    /// info.json and stats.json. The episodes must share one shape.
+    Export {
+        /// The target format: `lerobot`.
+        #[arg(long = "to", value_name = "FORMAT")]
+        to: String,
+        /// A folder of `.mcap` episodes (or one file).
+        path: PathBuf,
+        /// The dataset folder to create.
+        #[arg(long)]
+        out: PathBuf,
+        /// av1 (LeRobot's default, libsvtav1) or h264.
+        #[arg(long, default_value = "av1")]
+        vcodec: String,
+        /// info.json's robot_type.
+        #[arg(long)]
+        robot_type: Option<String>,
+    },
     /// Compute normalisation statistics (actions, proprio, depth, DINO) over a folder of
     /// episodes and write them as JSON.
     Stats {
@@ -169,6 +189,34 @@ pub fn run(cmd: DataCommand) -> Result<()> {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let _lock = super::lock_folder(&out, &format!("modar data import {}", dir.display()))?;
             data_import(&dir, &out, &opts)
+        }
+        DataCommand::Export { to, path, out, vcodec, robot_type } => {
+            anyhow::ensure!(to == "lerobot", "--to {to}: the formats written are: lerobot");
+            let codec = match vcodec.as_str() {
+                "av1" => modar_core::video::Codec::LeRobotAv1,
+                "h264" => modar_core::video::Codec::LeRobotH264,
+                other => anyhow::bail!("--vcodec {other}: av1 or h264"),
+            };
+            let files = episode_files(&path)?;
+            let t = Instant::now();
+            let pb = super::bar(files.len() as u64);
+            let done = modar_lerobot::export::export(&files, &out, &codec, robot_type.as_deref(), &mut |i, _| {
+                pb.set_position(i as u64)
+            })?;
+            pb.finish_and_clear();
+            for note in &done.notes {
+                println!("note: {note}");
+            }
+            println!(
+                "wrote {} (LeRobot v3.0): {} episodes, {} frames, tasks {:?}, features {} in {:.1} s",
+                out.display(),
+                done.episodes,
+                done.frames,
+                done.tasks,
+                done.features.join(" "),
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
         }
         DataCommand::Synth { out, episodes, frames, preset, mixed } => {
             let (h, w) = write_episodes(&out, episodes, frames, &preset, mixed)?;
