@@ -10,7 +10,7 @@ use arrow_array::types::{Float32Type, Float64Type, Int64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
 use parquet::arrow::ProjectionMask;
-use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+use parquet::arrow::arrow_reader::{ArrowReaderOptions, ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
 use crate::{Result, bad};
 
@@ -34,8 +34,15 @@ impl Table {
     /// Opens `path`, reading only the top-level `columns` that exist (all when None).
     pub fn open(path: &Path, columns: Option<&[&str]>) -> Result<Self> {
         let file = File::open(path).map_err(|e| bad(path, e))?;
-        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        // The Arrow schema pyarrow embeds (an IPC flatbuffer in the footer's metadata) is not
+        // read: arrow-ipc 58 panics on some malformed ones (found by fuzzing), and the
+        // Parquet schema alone gives every type the importer reads (lists may come back as
+        // plain lists instead of fixed-size ones; the readers take both).
+        let options = ArrowReaderOptions::new().with_skip_arrow_metadata(true);
+        let builder = ParquetRecordBatchReaderBuilder::try_new_with_options(file, options)
             .map_err(|e| bad(path, format!("not a readable Parquet file: {e}")))?;
+        let len = std::fs::metadata(path).map_err(|e| bad(path, e))?.len();
+        check_chunks(builder.metadata(), len, path)?;
         let builder = match columns {
             None => builder,
             Some(names) => {
@@ -74,6 +81,29 @@ impl Table {
         }
         Ok(out)
     }
+}
+
+/// Every column chunk's byte range inside the file: the parquet crate asserts on
+/// negative offsets rather than returning an error (found by fuzzing).
+fn check_chunks(meta: &parquet::file::metadata::ParquetMetaData, len: u64, path: &Path) -> Result<()> {
+    for (g, group) in meta.row_groups().iter().enumerate() {
+        if group.num_rows() < 0 {
+            return Err(bad(path, format!("row group {g} claims {} rows", group.num_rows())));
+        }
+        for (c, col) in group.columns().iter().enumerate() {
+            let start = col.dictionary_page_offset().unwrap_or(col.data_page_offset());
+            let size = col.compressed_size();
+            if start < 0 || size < 0 || (start as u64).saturating_add(size as u64) > len {
+                return Err(bad(
+                    path,
+                    format!(
+                        "row group {g} column {c}: a chunk at byte {start} of {size} bytes in a file of {len} bytes"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A column of a batch, by name.

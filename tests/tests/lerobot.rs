@@ -374,3 +374,61 @@ fn exported_datasets_import_back_to_the_same_episodes() {
     assert!(!ok && stderr.contains("export them separately") && !root.join("m").exists(), "{stderr}");
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+#[test]
+fn an_import_killed_midway_leaves_only_complete_episodes() {
+    let root = tmp("kill");
+    let own = root.join("own");
+    modar_tests::synth_episodes(&own, 10, 120, false);
+    let ds = root.join("ds");
+    let (ok, _, stderr) = run_modar(&[
+        "data",
+        "export",
+        "--to",
+        "lerobot",
+        own.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--vcodec",
+        "h264",
+    ]);
+    assert!(ok, "{stderr}");
+    let out = root.join("episodes");
+    let complete = |dir: &Path| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map(|d| d.map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "mcap")).collect())
+            .unwrap_or_default();
+        v.sort();
+        v
+    };
+    let mut child = std::process::Command::new(modar_tests::modar_bin())
+        .args(["data", "import", "--from", "lerobot", ds.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while complete(&out).len() < 2 && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let kept = complete(&out);
+    assert!(kept.len() >= 2 && kept.len() < 10, "killed after {} of 10 episodes: not midway", kept.len());
+    for f in &kept {
+        let ep = read_episode(f).unwrap_or_else(|e| panic!("a killed import left {}: {e}", f.display()));
+        assert_eq!(ep.frames.len(), 120, "{}", f.display());
+    }
+    // what a training run or `data inspect` reads is only the complete ones
+    let (ok, stdout, stderr) = run_modar(&["data", "inspect", out.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains(&format!("episodes: {} (", kept.len())), "{stdout}");
+    // the same import again takes over the dead process's lock and completes the folder
+    let (ok, stdout, stderr) =
+        run_modar(&["data", "import", "--from", "lerobot", ds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{stdout}\n{stderr}");
+    assert!(stderr.contains("took over a lock"), "{stderr}");
+    assert_eq!(complete(&out).len(), 10);
+    assert!(std::fs::read_dir(&out).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".partial")));
+    std::fs::remove_dir_all(&root).unwrap();
+}
