@@ -138,8 +138,10 @@ pub(crate) fn format_template(template: &str, ints: &[(&str, u64)], strs: &[(&st
         let (name, spec) = field.split_once(':').unwrap_or((field, ""));
         if let Some(&(_, v)) = ints.iter().find(|(n, _)| *n == name) {
             let width: usize = spec.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
-            if !spec.is_empty() && !spec.ends_with('d') {
-                return Err(format!("`{template}`: format `{spec}` of `{name}` is not an integer format"));
+            if !spec.is_empty() && !spec.ends_with('d') || width > 32 {
+                return Err(format!(
+                    "`{template}`: format `{spec}` of `{name}` is not an integer format of up to 32 digits"
+                ));
             }
             out.push_str(&format!("{v:0width$}"));
         } else if let Some(&(_, v)) = strs.iter().find(|(n, _)| *n == name) {
@@ -416,6 +418,8 @@ mod tests {
             "videos/chunk-000/observation.images.top/episode_000042.mp4"
         );
         assert!(format_template("{nope}", &[], &[]).unwrap_err().contains("nope"));
+        // found by fuzzing: a width past what `format!` takes
+        assert!(format_template("{file_index:0999999999d}", &[("file_index", 1)], &[]).is_err());
         assert!(format_template("a{b", &[], &[]).unwrap_err().contains("unclosed"));
         assert!(inside(Path::new("/d"), "../etc/passwd", Path::new("info.json")).is_err());
     }

@@ -39,7 +39,7 @@ impl Table {
         // Parquet schema alone gives every type the importer reads (lists may come back as
         // plain lists instead of fixed-size ones; the readers take both).
         let options = ArrowReaderOptions::new().with_skip_arrow_metadata(true);
-        let builder = ParquetRecordBatchReaderBuilder::try_new_with_options(file, options)
+        let builder = contain_panics(path, || ParquetRecordBatchReaderBuilder::try_new_with_options(file, options))?
             .map_err(|e| bad(path, format!("not a readable Parquet file: {e}")))?;
         let len = std::fs::metadata(path).map_err(|e| bad(path, e))?.len();
         check_chunks(builder.metadata(), len, path)?;
@@ -58,14 +58,15 @@ impl Table {
                 builder.with_projection(mask)
             }
         };
-        let reader =
-            builder.with_batch_size(BATCH_ROWS).build().map_err(|e| bad(path, format!("reading Parquet: {e}")))?;
+        let reader = contain_panics(path, || builder.with_batch_size(BATCH_ROWS).build())?
+            .map_err(|e| bad(path, format!("reading Parquet: {e}")))?;
         Ok(Self { path: path.to_path_buf(), reader })
     }
 
     /// The next batch of rows, or None at the end.
     pub fn next_batch(&mut self) -> Result<Option<RecordBatch>> {
-        match self.reader.next() {
+        let reader = &mut self.reader;
+        match contain_panics(&self.path, || reader.next())? {
             None => Ok(None),
             Some(Ok(b)) => Ok(Some(b)),
             Some(Err(e)) => Err(bad(&self.path, format!("reading Parquet: {e}"))),
@@ -81,6 +82,39 @@ impl Table {
         }
         Ok(out)
     }
+}
+
+thread_local! {
+    /// Set while the parquet crate decodes: a panic there is turned into an error.
+    static DECODING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` (parquet's decoding), turning a panic inside it into an error naming the file.
+/// The parquet crate asserts on some malformed pages instead of returning an error (a
+/// dictionary-encoded page without its dictionary, found by fuzzing); those assertions
+/// are its bugs, but a user's corrupted file must still get a message, not a crash. While
+/// `f` runs, the panic hook stays quiet on this thread (the error says what happened).
+fn contain_panics<T>(path: &Path, f: impl FnOnce() -> T) -> Result<T> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !DECODING.with(std::cell::Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    DECODING.with(|d| d.set(true));
+    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    DECODING.with(|d| d.set(false));
+    out.map_err(|p| {
+        let what = p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "an internal assertion".into());
+        bad(path, format!("malformed Parquet data (the reader stopped at: {what})"))
+    })
 }
 
 /// Every column chunk's byte range inside the file: the parquet crate asserts on

@@ -100,19 +100,28 @@ fn fuzz_lerobot_import() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
-/// Inputs the fuzzer found (each panicked inside the parquet or arrow-ipc crate before the
-/// importer's checks), stored in tests/fixtures/fuzz: in any of the dataset's Parquet
-/// slots they now give an error naming the file, or (the task table whose only damage
-/// is its embedded Arrow schema, which is no longer read) import.
+/// Inputs the fuzzer found, stored in tests/fixtures/fuzz: an info.json whose path template
+/// asks for a 999999999-digit number (a panic in `format!`), and Parquet files on which the
+/// parquet or arrow-ipc crate panicked (a malformed embedded Arrow schema, a negative
+/// column-chunk offset, dictionary-encoded pages without their dictionary). In any of the
+/// dataset's slots they now give an error naming the file, or (the task table whose only
+/// damage is its embedded Arrow schema, which is no longer read) import.
 #[test]
 fn found_inputs_stay_fixed() {
     let root = std::env::temp_dir().join(format!("modar-fuzz-lerobot-found-{}", std::process::id()));
     let dataset = root.join("dataset");
     seed_dataset(&dataset);
     let fixtures = Path::new(env!("MODAR_ROOT")).join("tests/fixtures/fuzz");
-    for name in ["lerobot-parquet-malformed-arrow-schema.parquet", "lerobot-parquet-negative-chunk-offset.parquet"] {
+    for name in [
+        "lerobot-info-template-width.json",
+        "lerobot-parquet-malformed-arrow-schema.parquet",
+        "lerobot-parquet-negative-chunk-offset.parquet",
+        "lerobot-parquet-dictionary-page-missing-a.parquet",
+        "lerobot-parquet-dictionary-page-missing-b.parquet",
+    ] {
         let bytes = std::fs::read(fixtures.join(name)).unwrap();
-        for slot in &FILES[1..] {
+        let slots = if name.ends_with(".json") { &FILES[..1] } else { &FILES[1..] };
+        for slot in slots {
             let path = dataset.join(slot);
             let good = std::fs::read(&path).unwrap();
             std::fs::write(&path, &bytes).unwrap();

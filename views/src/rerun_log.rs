@@ -577,15 +577,41 @@ pub fn log_robot_chunk(
 
 /// The default layout: observation and ground truth, per-modality predictions, robot and
 /// action curves, attention — one tab per run root.
-pub fn blueprint(roots: &[String], modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
-    inspection_layout(roots, modalities, future_times, DENOISE_STEP)
+/// Which optional views an inspection layout holds: the depth observation (when the model
+/// observes depth) and the 3D robot (when the robot's joints are the model's actions).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shown {
+    pub depth: bool,
+    pub robot: bool,
+}
+
+impl Shown {
+    /// For `cfg`, drawn on a robot with `robot_joints` actuated joints.
+    pub fn for_model(cfg: &modar_core::config::ModelConfig, robot_joints: usize) -> Self {
+        Self { depth: cfg.observation.contains(&Modality::Depth), robot: cfg.action_dim == robot_joints }
+    }
+}
+
+impl Default for Shown {
+    fn default() -> Self {
+        Self { depth: true, robot: true }
+    }
+}
+
+pub fn blueprint(
+    roots: &[String],
+    modalities: &[Modality],
+    future_times: &[usize],
+    shown: Shown,
+) -> rerun::blueprint::Blueprint {
+    inspection_layout(roots, modalities, future_times, DENOISE_STEP, shown)
 }
 
 /// The layout of `modar serve`'s log: one inspection's views, opened on the `request`
 /// timeline (each served inference's final predictions, following the requests as they
 /// come; the `denoise_step` timeline shows the latest request's steps).
-pub fn serve_blueprint(modalities: &[Modality], future_times: &[usize]) -> rerun::blueprint::Blueprint {
-    inspection_layout(&[String::new()], modalities, future_times, REQUEST)
+pub fn serve_blueprint(modalities: &[Modality], future_times: &[usize], shown: Shown) -> rerun::blueprint::Blueprint {
+    inspection_layout(&[String::new()], modalities, future_times, REQUEST, shown)
 }
 
 fn inspection_layout(
@@ -593,11 +619,12 @@ fn inspection_layout(
     modalities: &[Modality],
     future_times: &[usize],
     timeline: &str,
+    shown: Shown,
 ) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{ContainerLike, Tabs};
     let runs: Vec<(String, String)> =
         roots.iter().map(|r| (r.clone(), if r.is_empty() { "run".to_string() } else { r.clone() })).collect();
-    let mut tabs = inspection_tabs(&runs, modalities, future_times);
+    let mut tabs = inspection_tabs(&runs, modalities, future_times, shown);
     let root: ContainerLike = if tabs.len() == 1 { tabs.remove(0) } else { Tabs::new(tabs).into() };
     // Open on the timeline at its last step (the final prediction of every stream,
     // following the data as it streams in); the user scrubs back through the steps.
@@ -617,12 +644,13 @@ pub fn compare_blueprint(
     runs: &[(String, String)],
     modalities: &[Modality],
     future_times: &[usize],
+    shown: Shown,
 ) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::components::PanelState;
     use rerun::blueprint::{
         BlueprintPanel, ContainerLike, Grid, SelectionPanel, Spatial2DView, Tabs, TextDocumentView,
     };
-    let mut tabs = inspection_tabs(runs, modalities, future_times);
+    let mut tabs = inspection_tabs(runs, modalities, future_times, shown);
     let prefix = |root: &str| if root.is_empty() { String::new() } else { format!("{root}/") };
     let mut cells: Vec<ContainerLike> = Vec::new();
     for (root, label) in runs {
@@ -684,6 +712,7 @@ pub fn inspection_tabs(
     runs: &[(String, String)],
     modalities: &[Modality],
     future_times: &[usize],
+    shown: Shown,
 ) -> Vec<rerun::blueprint::ContainerLike> {
     use rerun::blueprint::{
         BarChartView, ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView,
@@ -692,10 +721,11 @@ pub fn inspection_tabs(
     let mut tabs: Vec<ContainerLike> = Vec::new();
     for (root, name) in runs {
         let r = if root.is_empty() { String::new() } else { format!("{root}/") };
-        let mut obs: Vec<ContainerLike> = vec![
-            Spatial2DView::new("observation rgb").with_origin(format!("{r}obs/rgb")).into(),
-            Spatial2DView::new("observation depth").with_origin(format!("{r}obs/depth")).into(),
-        ];
+        let mut obs: Vec<ContainerLike> =
+            vec![Spatial2DView::new("observation rgb").with_origin(format!("{r}obs/rgb")).into()];
+        if shown.depth {
+            obs.push(Spatial2DView::new("observation depth").with_origin(format!("{r}obs/depth")).into());
+        }
         if modalities.contains(&Modality::Dino) {
             obs.push(Spatial2DView::new("observation dino (PCA)").with_origin(format!("{r}obs/dino")).into());
         }
@@ -738,9 +768,11 @@ pub fn inspection_tabs(
                 .with_origin(o.clone())
                 .with_contents([format!("+ {o}"), format!("- {o}/mass")])
         };
-        let actions_look = Horizontal::new([
-            ContainerLike::from(over("rgb", "actions")),
-            over("depth", "actions").into(),
+        let mut looks: Vec<ContainerLike> = vec![over("rgb", "actions").into()];
+        if shown.depth {
+            looks.push(over("depth", "actions").into());
+        }
+        looks.push(
             Vertical::new([
                 ContainerLike::from(
                     BarChartView::new("actions: mass per key group").with_origin(format!("{a}/keys/actions")),
@@ -748,7 +780,8 @@ pub fn inspection_tabs(
                 TextDocumentView::new("key groups").with_origin(format!("{a}/keys/actions/table")).into(),
             ])
             .into(),
-        ]);
+        );
+        let actions_look = Horizontal::new(looks);
         let every_stream: Vec<ContainerLike> = streams_of(modalities).map(|n| over("rgb", n).into()).collect();
         let attention = Tabs::new([
             ContainerLike::from(actions_look.with_name("actions look at")),
@@ -769,8 +802,12 @@ pub fn inspection_tabs(
             TextDocumentView::new("segments").with_origin(format!("{a}/segments")).into(),
         ]);
         let left = Vertical::new([ContainerLike::from(Vertical::new(obs)), errors.into(), taus.into()]);
-        let right = Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()])
-            .with_row_shares([0.8, 1.5, 1.3]);
+        let right = if shown.robot {
+            Vertical::new([ContainerLike::from(robot), actions.into(), attention.into()])
+                .with_row_shares([0.8, 1.5, 1.3])
+        } else {
+            Vertical::new([ContainerLike::from(actions), attention.into()]).with_row_shares([1.5, 1.3])
+        };
         let body =
             Horizontal::new([ContainerLike::from(left), Grid::new(preds).with_grid_columns(6).into(), right.into()])
                 .with_column_shares([1.0, 2.5, 1.5]);

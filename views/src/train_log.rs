@@ -115,7 +115,9 @@ pub fn inspect_root(stem: &str, frame: usize) -> String {
 /// With periodic inspections (`inspect`: roots, modalities, future times), a tab per
 /// inspected frame in `modar inspect`'s layout follows the training tab, and the training
 /// tab gains the inspected frames' errors.
-pub fn train_blueprint(inspect: Option<(&[String], &[modar_core::Modality], &[usize])>) -> rerun::blueprint::Blueprint {
+pub fn train_blueprint(
+    inspect: Option<(&[String], &[modar_core::Modality], &[usize], crate::rerun_log::Shown)>,
+) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{ContainerLike, Horizontal, Tabs, TimeSeriesView, Vertical};
     let losses = TimeSeriesView::new("loss per stream (train, val)")
         .with_origin("/")
@@ -139,11 +141,11 @@ pub fn train_blueprint(inspect: Option<(&[String], &[modar_core::Modality], &[us
     let training = Vertical::new(rows).with_row_shares(shares).with_name("training");
     let root: ContainerLike = match inspect {
         None => training.into(),
-        Some((roots, modalities, future_times)) => {
+        Some((roots, modalities, future_times, shown)) => {
             let mut tabs = vec![ContainerLike::from(training)];
             let runs: Vec<(String, String)> =
                 roots.iter().map(|r| (r.clone(), if r.is_empty() { "run".to_string() } else { r.clone() })).collect();
-            tabs.extend(crate::rerun_log::inspection_tabs(&runs, modalities, future_times));
+            tabs.extend(crate::rerun_log::inspection_tabs(&runs, modalities, future_times, shown));
             Tabs::new(tabs).into()
         }
     };

@@ -237,10 +237,16 @@ fn inspect_video(
     robot: &modar_views::robot::RobotModel,
     path: &std::path::Path,
 ) -> Result<usize> {
-    let batch = episode_batch(&obs.episode, obs.frame, &model.config().model, tasks, model.device())?;
+    let episode = modar_core::data::episode::read_episode(&obs.episode)?;
+    let m = &model.config().model;
+    let batch = modar_core::data::frame_batch(&episode, &obs.episode, obs.frame, m, tasks, model.device())?;
     let opts = sampling.options(model);
     let mut rec = StepRecorder::new(model, &batch, opts.steps_per_stream, Default::default())?;
-    rec.set_action_names(robot.actuated.clone());
+    rec.set_action_names(crate::session::rerun::action_joint_names(
+        Some(&episode.meta.joint_names),
+        robot,
+        m.action_dim,
+    ));
     rec.keep_x_tau = false;
     let given =
         if obs.given_futures { modar_core::eval::ground_truth_futures(model, &batch)? } else { Default::default() };
@@ -258,7 +264,7 @@ fn inspect_rerun(
     cfg: &modar_core::Config,
 ) -> Result<()> {
     let sink = args.sink.sink()?;
-    let rec = inspection(&sink, model)?;
+    let rec = inspection(&sink, model, robot)?;
     // With --time-baseline: a warm-up inference, then plain sampling timed, then the
     // logged one, so both see the same warm caches.
     let baseline = if args.time_baseline {
@@ -370,7 +376,11 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         let (model, tasks) =
             load_model(&ModelSpec::new(src.clone(), &args.preset).with_formulation(*f).with_device(args.device))?;
         let cfg = model.config();
-        shape.get_or_insert((cfg.modalities(), cfg.model.future_times.clone()));
+        shape.get_or_insert((
+            cfg.modalities(),
+            cfg.model.future_times.clone(),
+            modar_views::rerun_log::Shown::for_model(&cfg.model, robot.actuated.len()),
+        ));
         let mut label = match src {
             Some(p) => p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
             None => cfg.preset.clone(),
@@ -400,10 +410,10 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         rows.push((root.clone(), label, logged.errors, logged.secs));
         roots.push(root);
     }
-    if let Some((modalities, futures)) = shape {
+    if let Some((modalities, futures, shown)) = shape {
         let labels: Vec<String> = rows.iter().map(|r| r.1.clone()).collect();
         let runs: Vec<(String, String)> = roots.iter().cloned().zip(distinct_words(&labels)).collect();
-        compare_blueprint(&runs, &modalities, &futures)
+        compare_blueprint(&runs, &modalities, &futures, shown)
             .send(&rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the blueprint")?;
     }

@@ -297,11 +297,12 @@ pub fn robot(urdf: Option<&std::path::Path>) -> Result<RobotModel> {
 }
 
 /// Names of a model's `action_dim` action dimensions: `names` (an episode's or a
-/// checkpoint's) when they are as many, else the robot's actuated joints when they are,
-/// else `joint_{j}`.
+/// checkpoint's) when they are as many and say more than `joint_{j}`, else the robot's
+/// actuated joints when they are as many, else `joint_{j}`.
 pub fn action_joint_names(names: Option<&[String]>, robot: &RobotModel, action_dim: usize) -> Vec<String> {
+    let generic = |n: &[String]| n.iter().enumerate().all(|(j, s)| *s == modar_core::data::episode::joint_name(&[], j));
     match names {
-        Some(n) if n.len() == action_dim => n.to_vec(),
+        Some(n) if n.len() == action_dim && !generic(n) => n.to_vec(),
         _ if robot.actuated.len() == action_dim => robot.actuated.clone(),
         _ => (0..action_dim).map(|j| modar_core::data::episode::joint_name(&[], j)).collect(),
     }
@@ -373,11 +374,12 @@ pub fn log_inference(
     Ok(Logged { errors, secs })
 }
 
-/// A recording for one inspection of `model`, its default blueprint sent.
-pub fn inspection(sink: &Sink, model: &Wam) -> Result<::rerun::RecordingStream> {
+/// A recording for one inspection of `model` (drawn on `robot`), its default blueprint sent.
+pub fn inspection(sink: &Sink, model: &Wam, robot: &RobotModel) -> Result<::rerun::RecordingStream> {
     let cfg = model.config();
     let rec = recording(sink, "modar_inspect")?;
-    blueprint(&[String::new()], &cfg.modalities(), &cfg.model.future_times)
+    let shown = modar_views::rerun_log::Shown::for_model(&cfg.model, robot.actuated.len());
+    blueprint(&[String::new()], &cfg.modalities(), &cfg.model.future_times, shown)
         .send(&rec, ::rerun::blueprint::BlueprintActivation::default())
         .context("sending the blueprint")?;
     Ok(rec)
@@ -388,7 +390,7 @@ pub fn inspection(sink: &Sink, model: &Wam) -> Result<::rerun::RecordingStream> 
 pub fn hand_over(sink: &Sink, run: &RunSpec) -> Result<BTreeMap<Stream, f64>> {
     let (model, tasks) = load_model(&run.model)?;
     let robot = robot(run.observation.urdf.as_deref())?;
-    let rec = inspection(sink, &model)?;
+    let rec = inspection(sink, &model, &robot)?;
     let logged = log_inference(&rec, "", &model, &tasks, &run.observation, run.sampling, &robot)?;
     rec.flush_with_timeout(VIEWER_FLUSH).context("flushing the Rerun log to the viewer")?;
     Ok(logged.errors)

@@ -339,8 +339,10 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(rec) = &rec {
         let roots: Vec<String> = inspect.iter().flat_map(|i| i.frames.iter().map(|(r, _)| r.clone())).collect();
         let modalities = cfg.modalities();
-        let layout =
-            inspect.as_ref().map(|_| (roots.as_slice(), modalities.as_slice(), cfg.model.future_times.as_slice()));
+        let layout = inspect.as_ref().map(|i| {
+            let shown = modar_views::rerun_log::Shown::for_model(&cfg.model, i.robot.actuated.len());
+            (roots.as_slice(), modalities.as_slice(), cfg.model.future_times.as_slice(), shown)
+        });
         train_blueprint(layout)
             .send(rec, rerun::blueprint::BlueprintActivation::default())
             .context("sending the training blueprint")?;

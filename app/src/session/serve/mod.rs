@@ -476,7 +476,8 @@ pub fn serve(spec: &ServeSpec, stop: Arc<AtomicBool>, on_listening: impl FnOnce(
         Some(sink) => {
             let rec = super::rerun::recording(sink, "modar_serve")?;
             let cfg = policy.model.config();
-            serve_blueprint(&cfg.modalities(), &cfg.model.future_times)
+            let shown = modar_views::rerun_log::Shown::for_model(&cfg.model, robot.actuated.len());
+            serve_blueprint(&cfg.modalities(), &cfg.model.future_times, shown)
                 .send(&rec, ::rerun::blueprint::BlueprintActivation::default())
                 .context("sending the blueprint")?;
             let robot = super::rerun::robot_for(&robot, action_dim).cloned();
