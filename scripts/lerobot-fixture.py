@@ -4,6 +4,9 @@
     .lerobot-venv/bin/python scripts/lerobot-fixture.py OUT [--episodes 2] [--frames 12]
         [--fps 10] [--vcodec libsvtav1] [--no-actions] [--depth]
 
+--depth adds a depth camera, `observation.images.depth`, as a grey video at 1 cm per level
+(import it with --depth-camera observation.images.depth --depth-scale 0.01).
+
 Synthetic frames whose pixels encode (episode, frame) as smooth gradients (so a decoded
 frame can be checked within codec tolerance), 6-D states and actions that are known
 functions of (episode, frame), one task string per episode. Writes OUT (LeRobot's own
@@ -32,9 +35,17 @@ def image(ep, t, n):
     return img.clip(0, 255).astype(np.uint8)
 
 
-def depth(ep, t):
+def depth_m(ep, t):
+    """Depth in metres: 0.5 m at the top row to 1.0 m at the bottom, nearer each frame."""
     y, _ = np.mgrid[0:H, 0:W]
-    return (0.5 + 0.01 * ep + 0.5 * y / (H - 1) + 0.001 * t).astype(np.float32)[..., None]
+    return 0.5 + 0.5 * y / (H - 1) - 0.01 * t + 0.02 * ep
+
+
+def depth(ep, t):
+    """The depth camera as lerobot can store one: a grey 3-channel video, 1 cm per level
+    (its image writer takes 3 channels only; 1-channel depth is a TODO in its code)."""
+    grey = np.round(depth_m(ep, t) * 100).clip(0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)
 
 
 def state(ep, t):
@@ -69,7 +80,7 @@ def main():
         features["action"] = {"dtype": "float32", "shape": (len(JOINTS),), "names": JOINTS}
     if args.depth:
         features["observation.images.depth"] = {
-            "dtype": "image", "shape": (H, W, 1), "names": ["height", "width", "channels"]}
+            "dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]}
     import inspect
     kwargs = {}
     if "vcodec" in inspect.signature(LeRobotDataset.create).parameters:
@@ -112,6 +123,8 @@ def main():
                 "action": None if args.no_actions else [action(ep, t).tolist() for t in range(args.frames)],
                 "first_pixel": image(ep, 0, args.frames)[0, 0].tolist(),
                 "mean_rgb": [image(ep, t, args.frames).reshape(-1, 3).mean(0).tolist() for t in range(args.frames)],
+                "mean_depth_m": [float(np.round(depth_m(ep, t) * 100).mean() / 100) for t in range(args.frames)]
+                if args.depth else None,
             }
             for ep in range(args.episodes)
         ],

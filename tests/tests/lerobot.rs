@@ -63,7 +63,8 @@ fn check_against_expected(dataset: &Path, out: &Path, size: Option<(usize, usize
         assert_eq!(m.control_rate_hz, expected["fps"].as_f64().unwrap());
         let labeled = !want["action"].is_null();
         assert_eq!(m.labeled, labeled);
-        assert!(m.has_rgb && m.has_proprio && !m.has_depth && m.track_grids.is_empty());
+        assert!(m.has_rgb && m.has_proprio && m.track_grids.is_empty());
+        assert_eq!(m.has_depth, !want["mean_depth_m"].is_null());
         let src = m.source.as_ref().unwrap();
         assert_eq!((src.format.as_str(), src.episode_index), (format, i as u64));
         let (h, w) = size
@@ -89,6 +90,13 @@ fn check_against_expected(dataset: &Path, out: &Path, size: Option<(usize, usize
                     got[c],
                     want_mean[c]
                 );
+            }
+            if let Some(depth) = want["mean_depth_m"].as_array() {
+                let d = f.depth.as_deref().unwrap();
+                let mean = d.iter().map(|&v| v as f64).sum::<f64>() / d.len() as f64;
+                let want_m = depth[t].as_f64().unwrap();
+                // a grey video at 1 cm per level: a level or two of codec error
+                assert!((mean - want_m).abs() < 0.02, "episode {i} frame {t}: mean depth {mean} m, written {want_m} m");
             }
             if t == 0 && size.is_none() {
                 let first = floats(&want["first_pixel"]);
@@ -129,6 +137,23 @@ fn imports_v2_1_datasets_the_library_wrote() {
     let stdout = import(&dataset, &out, &[]);
     assert!(stdout.contains("lerobot v2.1, 2 episodes, 24 frames at 10 fps"), "{stdout}");
     check_against_expected(&dataset, &out, None, "lerobot v2.1");
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn imports_a_depth_camera_in_metres() {
+    let dataset = fixture("v3.0-av1-depth");
+    let out = tmp("depth");
+    let stdout = import(
+        &dataset,
+        &out,
+        &["--camera", "observation.images.top", "--depth-camera", "observation.images.depth", "--depth-scale", "0.01"],
+    );
+    assert!(stdout.contains("depth from observation.images.depth"), "{stdout}");
+    check_against_expected(&dataset, &out, None, "lerobot v3.0");
+    let m = read_episode(&out.join("episode_000000.mcap")).unwrap().meta;
+    assert_eq!(m.units.get("/camera/depth").map(String::as_str), Some("m"));
+    assert_eq!(m.source.unwrap().depth_camera.as_deref(), Some("observation.images.depth"));
     std::fs::remove_dir_all(&out).unwrap();
 }
 
