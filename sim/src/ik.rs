@@ -141,7 +141,7 @@ impl Ik {
 }
 
 /// `J^T (J J^T + lambda^2 I)^-1 e` for a 6x6 `J`.
-fn damped_least_squares(j: &[[f64; 6]; 6], e: &[f64; 6], lambda: f64) -> [f64; 6] {
+pub(crate) fn damped_least_squares(j: &[[f64; 6]; 6], e: &[f64; 6], lambda: f64) -> [f64; 6] {
     let mut a = [[0.0; 6]; 6];
     for r in 0..6 {
         for c in 0..6 {

@@ -8,6 +8,7 @@
 //! - [`rollout`]: the policy interface and closed-loop evaluation.
 
 pub mod aloha;
+pub mod aloha_expert;
 pub mod env;
 pub mod error;
 pub mod ik;
