@@ -153,6 +153,8 @@ pub struct AlohaEnv {
     /// Geom ids by name, for the reward's contact pairs.
     geoms: std::collections::HashMap<String, usize>,
     renderer: Option<(MjRenderer, usize, usize)>,
+    /// The `top` camera's id.
+    top: Option<usize>,
 }
 
 impl std::fmt::Debug for AlohaEnv {
@@ -195,14 +197,16 @@ impl AlohaEnv {
                     .width(w as u32)
                     .height(h as u32)
                     .rgb(true)
+                    .depth(true)
                     .camera(MjvCamera::new_fixed(cam))
                     .build(&model)
                     .map_err(|e| SimError::Render(e.to_string()))?;
                 Some((r, w, h))
             }
         };
+        let top = model.name_to_id(MjtObjBase::mjOBJ_CAMERA, "top");
         let data = MjData::new(model);
-        Ok(Self { scene, data, geoms, renderer })
+        Ok(Self { scene, data, geoms, renderer, top })
     }
 
     pub fn task(&self) -> &'static str {
@@ -340,10 +344,51 @@ impl AlohaEnv {
 
     /// The `top` camera's RGB, `[height, width, 3]`.
     pub fn render(&mut self) -> Result<Vec<u8>> {
+        Ok(self.render_rgbd()?.0)
+    }
+
+    /// The `top` camera's RGB `[height, width, 3]` and depth `[height, width]` (metres).
+    pub fn render_rgbd(&mut self) -> Result<(Vec<u8>, Vec<f32>)> {
         let (r, _, _) = self.renderer.as_mut().ok_or_else(|| SimError::Render("opened without a renderer".into()))?;
         r.sync_data(&mut self.data).map_err(|e| SimError::Render(e.to_string()))?;
         r.render().map_err(|e| SimError::Render(e.to_string()))?;
-        Ok(r.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?.to_vec())
+        let rgb = r.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?.to_vec();
+        let depth = r.depth_flat().ok_or_else(|| SimError::Render("no depth buffer".into()))?.to_vec();
+        Ok((rgb, depth))
+    }
+
+    /// The `top` camera in the episode format's convention (pinhole from its fovy; x
+    /// right, y down, z forward), at the renderer's size.
+    pub fn top_camera(&self) -> Result<modar_core::data::episode::CameraInfo> {
+        let (_, w, h) = self.renderer.as_ref().ok_or_else(|| SimError::Render("opened without a renderer".into()))?;
+        let cam = self.top.ok_or_else(|| err(self.scene.task, "no camera `top`"))?;
+        let fovy = self.scene.model.cam_fovy()[cam];
+        let fy = (*h as f64 / 2.0) / (fovy.to_radians() / 2.0).tan();
+        let p = self.data.cam_xpos()[cam];
+        let m = self.data.cam_xmat()[cam];
+        // MuJoCo's camera looks along -z with y up: OpenCV's axes are (x, -y, -z)
+        let world_from_camera =
+            [m[0], -m[1], -m[2], p[0], m[3], -m[4], -m[5], p[1], m[6], -m[7], -m[8], p[2], 0.0, 0.0, 0.0, 1.0];
+        Ok(modar_core::data::episode::CameraInfo {
+            width: *w,
+            height: *h,
+            fx: fy,
+            fy,
+            cx: *w as f64 / 2.0,
+            cy: *h as f64 / 2.0,
+            world_from_camera,
+        })
+    }
+
+    /// Names of the 14 action dimensions: the MJCF's arm joints, and each arm's normalised
+    /// gripper.
+    pub fn joint_names(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        for side in ["left", "right"] {
+            names.extend(ARM_JOINTS.iter().map(|j| format!("vx300s_{side}/{j}")));
+            names.push(format!("vx300s_{side}/gripper"));
+        }
+        names
     }
 }
 

@@ -332,6 +332,60 @@ pub fn run_expert_episode(env: &mut AlohaEnv, seed: u32, steps: usize) -> Result
     Ok(ExpertEpisode { best, last, solved_at, final_contacts: env.contact_pairs() })
 }
 
+/// Records the expert's episode `seed` on `env` (opened with a renderer) into
+/// `dir/{task}_{seed:05}.mcap`: per control step the `top` camera's RGB and depth before
+/// the step, the 14-D joint state and the action; written only when the expert solves it
+/// (reward 4 reached). Returns the file, or None for a failed episode.
+pub fn record_expert_episode(
+    env: &mut AlohaEnv,
+    seed: u32,
+    dir: &std::path::Path,
+) -> Result<Option<std::path::PathBuf>> {
+    use modar_core::data::episode::{EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame, TOPIC_DEPTH};
+    let objects = env.reset(seed);
+    let mut expert = AlohaExpert::new(env, &objects)?;
+    let camera = env.top_camera()?;
+    let meta = EpisodeMeta {
+        format_version: FORMAT_VERSION,
+        task: env.task().to_string(),
+        labeled: true,
+        joint_names: env.joint_names(),
+        control_rate_hz: 1.0 / crate::aloha::DT,
+        camera: Some(camera),
+        has_rgb: true,
+        has_depth: true,
+        has_proprio: true,
+        dino_shape: None,
+        track_grids: Vec::new(),
+        track_offsets: Vec::new(),
+        units: [(TOPIC_DEPTH.to_string(), "m".to_string())].into(),
+        rollout: None,
+        takeover: None,
+        source: None,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io { path: dir.to_path_buf(), source: e })?;
+    let path = dir.join(format!("{}_{seed:05}.mcap", env.task()));
+    let mut writer = EpisodeWriter::create(&path, &meta)?;
+    let mut best = 0;
+    for t in 0..crate::aloha::EPISODE_STEPS {
+        let (rgb, depth) = env.render_rgbd()?;
+        let proprio = env.qpos().map(|v| v as f32).to_vec();
+        let action = expert.act(t);
+        writer.write_frame(&Frame {
+            rgb: Some(rgb),
+            depth: Some(depth),
+            proprio: Some(proprio),
+            action: Some(action.map(|v| v as f32).to_vec()),
+            ..Default::default()
+        })?;
+        best = best.max(env.step(&action)?);
+    }
+    if best < crate::aloha::MAX_REWARD {
+        return Ok(None); // the writer, dropped unfinished, removes its partial file
+    }
+    Ok(Some(writer.finish()?))
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -354,6 +408,32 @@ mod tests {
             norm(orientation_error(&rr, &quat_to_mat(axis_angle([0.0, 0.0, 1.0], 180.0)))) < 1e-4,
             "the MJCF turns the right base by 3.1416, not pi"
         );
+    }
+
+    /// A recorded expert episode reads back whole: 400 frames of the top camera at the
+    /// asked size, depth in metres (the table about a metre below the camera), the joint
+    /// state and actions under the MJCF's joint names; the camera's pose is the MJCF's.
+    #[test]
+    fn an_expert_episode_records_and_reads_back() {
+        let dir = std::env::temp_dir().join(format!("modar-aloha-rec-{}", std::process::id()));
+        let mut env = AlohaEnv::new("aloha_transfer_cube", Some((160, 120))).unwrap();
+        let path = record_expert_episode(&mut env, 3, &dir).unwrap().expect("the expert solves seed 3");
+        let ep = modar_core::data::episode::read_episode(&path).unwrap();
+        assert_eq!(ep.frames.len(), crate::aloha::EPISODE_STEPS);
+        let m = &ep.meta;
+        assert_eq!((m.control_rate_hz, m.image_size()), (50.0, Some((120, 160))));
+        assert_eq!(m.joint_names[0], "vx300s_left/waist");
+        assert_eq!(m.joint_names[13], "vx300s_right/gripper");
+        let cam = m.camera.as_ref().unwrap();
+        // the MJCF's `top` camera: at (0, 0.6, 0.8) looking down at the table
+        let w = &cam.world_from_camera;
+        assert!((w[3] - 0.0).abs() < 1e-6 && (w[7] - 0.6).abs() < 1e-6 && (w[11] - 0.8).abs() < 1e-6, "{w:?}");
+        assert!(w[10] < -0.9, "its optical axis (z) points down: {w:?}");
+        let centre = ep.frames[0].depth.as_ref().unwrap()[60 * 160 + 80];
+        assert!((centre - 0.8).abs() < 0.1, "depth at the image centre {centre} m: the table 0.8 m below");
+        let a = ep.frames[100].action.as_ref().unwrap();
+        assert!((0.0..=1.0).contains(&a[6]) && (0.0..=1.0).contains(&a[13]), "normalised grippers {a:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

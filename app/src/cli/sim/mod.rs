@@ -35,9 +35,14 @@ pub enum SimCommand {
     /// Record scripted-expert demonstrations as episode files (failed attempts are
     /// skipped and the next seed is tried).
     Record {
-        /// A task name (see `modar sim tasks`) or `all`.
+        /// A task name (see `modar sim tasks`) or `all`; `aloha_transfer_cube` and
+        /// `aloha_insertion` record ALOHA's scene with its scripted expert (RGB and depth
+        /// from the `top` camera, the 14-D joint state and actions; seeds are gym-aloha's).
         #[arg(long)]
         task: String,
+        /// Image size HEIGHTxWIDTH of ALOHA recordings (the `top` camera rendered at it).
+        #[arg(long, default_value = "240x320")]
+        aloha_size: String,
         /// Episodes to write per task.
         #[arg(long)]
         episodes: usize,
@@ -175,6 +180,47 @@ fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     Ok(vec![t.name])
 }
 
+/// `sim record --task aloha_*`: the scripted expert's solved episodes, one file per seed.
+fn record_aloha(task: &str, episodes: usize, out: &std::path::Path, seed: u64, resume: bool, size: &str) -> Result<()> {
+    use modar_sim::aloha::AlohaEnv;
+    use modar_sim::aloha_expert::record_expert_episode;
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    let (h, w) = size.split_once('x').context("--aloha-size: HEIGHTxWIDTH")?;
+    let (h, w): (usize, usize) = (h.trim().parse()?, w.trim().parse()?);
+    anyhow::ensure!(
+        (16..=1080).contains(&h) && (16..=1920).contains(&w),
+        "--aloha-size {size}: 16 to 1080 x 16 to 1920"
+    );
+    let first = u32::try_from(seed).context("--seed: ALOHA seeds are numpy's 32-bit seeds")?;
+    let _lock = super::lock_folder(out, &format!("modar sim record --out {}", out.display()))?;
+    let mut env = AlohaEnv::new(task, Some((w, h)))?;
+    let pb = bar(episodes as u64);
+    pb.set_message(task.to_string());
+    let t = Instant::now();
+    let (mut written, mut kept, mut failed, mut s) = (0, 0, 0, first);
+    while written < episodes {
+        if resume && out.join(format!("{task}_{s:05}.mcap")).exists() {
+            (written, kept) = (written + 1, kept + 1);
+        } else {
+            anyhow::ensure!(failed < episodes + 10, "{task}: the expert failed {failed} times for {written} episodes");
+            match record_expert_episode(&mut env, s, out)? {
+                Some(_) => written += 1,
+                None => failed += 1,
+            }
+        }
+        pb.set_position(written as u64);
+        s = s.checked_add(1).context("seeds past 2^32")?;
+    }
+    pb.finish_and_clear();
+    println!(
+        "{task}: wrote {} episodes ({kept} kept, {failed} failed attempts skipped) of 400 frames at {h}x{w} to {} in {:.1} s",
+        written - kept,
+        out.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
         SimCommand::Tasks => {
@@ -184,8 +230,12 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             }
             Ok(())
         }
+        SimCommand::Record { task, episodes, out, seed, resume, aloha_size, .. } if task.starts_with("aloha_") => {
+            record_aloha(&task, episodes, &out, seed, resume, &aloha_size)
+        }
         SimCommand::Record {
             task,
+            aloha_size: _,
             episodes,
             out,
             seed,
