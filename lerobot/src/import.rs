@@ -115,6 +115,24 @@ impl Camera {
         };
         Self { key: key.to_string(), feature: feature.clone(), source, batch_values: Vec::new() }
     }
+
+    /// The frame of a video camera at `ts` seconds into episode `ep`.
+    fn video_frame(&mut self, ep: &EpisodeInfo, ts: f64, tol: f64, file: &Path) -> Result<(&[u8], (usize, usize))> {
+        let Source::Video(v) = &mut self.source else {
+            return Err(bad(file, format!("`{}` is not a video feature", self.key)));
+        };
+        let (video, start) = ep
+            .videos
+            .get(&self.key)
+            .ok_or_else(|| bad(file, format!("episode {}: no video of `{}`", ep.index, self.key)))?;
+        v.frame(&self.key, video, start + ts, tol)
+    }
+
+    /// The image of an image camera in row `row` of the table.
+    fn table_image(&self, batch: &RecordBatch, row: usize, file: &Path) -> Result<image::DynamicImage> {
+        let bytes = table::image_bytes(table::column(batch, &self.key, file)?, row, &self.key, file)?;
+        decode_image(bytes, &self.key, file, row)
+    }
 }
 
 /// A camera's MP4 decoder, reopened when the next frame wanted is in another file or
@@ -300,6 +318,7 @@ pub fn import(
         return Err(bad(&info_path, format!("no episodes selected (the dataset has {})", ds.episodes.len())));
     }
     std::fs::create_dir_all(out).map_err(|e| bad(out, format!("creating the folder: {e}")))?;
+    let by_index: std::collections::BTreeMap<u64, &EpisodeInfo> = selected.iter().map(|e| (e.index, *e)).collect();
     let mut data_files: Vec<&Path> = selected.iter().map(|e| e.data_file.as_path()).collect();
     data_files.dedup();
     let mut columns: Vec<String> =
@@ -337,7 +356,7 @@ pub fn import(
                 if current.as_ref().is_some_and(|c| c.info.index != ep) {
                     finish(current.take(), action.is_some(), &mut done, total, progress)?;
                 }
-                let Some(info) = selected.iter().find(|e| e.index == ep) else { continue };
+                let Some(&info) = by_index.get(&ep) else { continue };
                 if info.data_file != file {
                     return Err(bad(
                         file,
@@ -514,21 +533,12 @@ fn rgb_frame(
     file: &Path,
 ) -> Result<Vec<u8>> {
     let (rgb, hw) = match c.source {
-        Source::Video(ref mut v) => {
-            let (video, start) = ep
-                .videos
-                .get(&c.key)
-                .ok_or_else(|| bad(file, format!("episode {}: no video of `{}`", ep.index, c.key)))?;
-            let (rgb, hw) = v.frame(&c.key, video, start + ts, tol)?;
+        Source::Video(_) => {
+            let (rgb, hw) = c.video_frame(ep, ts, tol, file)?;
             (rgb.to_vec(), hw)
         }
         Source::Image => {
-            let img = decode_image(
-                table::image_bytes(table::column(batch, &c.key, file)?, row, &c.key, file)?,
-                &c.key,
-                file,
-                row,
-            )?;
+            let img = c.table_image(batch, row, file)?;
             let (w, h) = (img.width() as usize, img.height() as usize);
             (img.into_rgb8().into_raw(), (h, w))
         }
@@ -552,22 +562,13 @@ fn depth_frame(
 ) -> Result<Vec<f32>> {
     let scale = opts.depth_scale;
     let (plane, hw): (Vec<f32>, (usize, usize)) = match c.source {
-        Source::Video(ref mut v) => {
-            let (video, start) = ep
-                .videos
-                .get(&c.key)
-                .ok_or_else(|| bad(file, format!("episode {}: no video of `{}`", ep.index, c.key)))?;
-            let (rgb, hw) = v.frame(&c.key, video, start + ts, opts.tolerance_s)?;
+        Source::Video(_) => {
+            let (rgb, hw) = c.video_frame(ep, ts, opts.tolerance_s, file)?;
             // a grey video: the luma of each pixel, in depth units
             (rgb.chunks_exact(3).map(|p| p[0] as f32 * scale).collect(), hw)
         }
         Source::Image => {
-            let img = decode_image(
-                table::image_bytes(table::column(batch, &c.key, file)?, row, &c.key, file)?,
-                &c.key,
-                file,
-                row,
-            )?;
+            let img = c.table_image(batch, row, file)?;
             let hw = (img.height() as usize, img.width() as usize);
             let plane = match img {
                 image::DynamicImage::ImageLuma16(g) => g.into_raw().into_iter().map(|v| v as f32 * scale).collect(),

@@ -157,26 +157,25 @@ fn cast(col: &dyn Array, to: &DataType, name: &str, path: &Path) -> Result<Array
     arrow_cast::cast(&col, to).map_err(|e| bad(path, format!("column `{name}` ({}) as {to}: {e}", col.data_type())))
 }
 
-/// A numeric column (or a column of one-element lists) as i64 values.
-pub(crate) fn i64s(col: &dyn Array, name: &str, path: &Path) -> Result<Vec<i64>> {
+/// A numeric column (or a column of one-element lists) cast to the primitive type `T`.
+fn numbers<T: arrow_array::ArrowPrimitiveType>(col: &dyn Array, name: &str, path: &Path) -> Result<Vec<T::Native>> {
     let col = scalars(col, name, path)?;
     if !col.data_type().is_numeric() {
         return Err(bad(path, format!("column `{name}` holds {}, not numbers", col.data_type())));
     }
-    let v = cast(&col, &DataType::Int64, name, path)?;
+    let v = cast(&col, &T::DATA_TYPE, name, path)?;
     no_nulls(&v, name, path)?;
-    Ok(v.as_primitive::<Int64Type>().values().to_vec())
+    Ok(v.as_primitive::<T>().values().to_vec())
+}
+
+/// A numeric column (or a column of one-element lists) as i64 values.
+pub(crate) fn i64s(col: &dyn Array, name: &str, path: &Path) -> Result<Vec<i64>> {
+    numbers::<Int64Type>(col, name, path)
 }
 
 /// A numeric column (or a column of one-element lists) as f64 values.
 pub(crate) fn f64s(col: &dyn Array, name: &str, path: &Path) -> Result<Vec<f64>> {
-    let col = scalars(col, name, path)?;
-    if !col.data_type().is_numeric() {
-        return Err(bad(path, format!("column `{name}` holds {}, not numbers", col.data_type())));
-    }
-    let v = cast(&col, &DataType::Float64, name, path)?;
-    no_nulls(&v, name, path)?;
-    Ok(v.as_primitive::<Float64Type>().values().to_vec())
+    numbers::<Float64Type>(col, name, path)
 }
 
 /// Unwraps a column of one-element lists (how some writers store shape-[1] features).
