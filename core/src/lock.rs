@@ -92,6 +92,23 @@ impl DirLock {
     pub fn path(&self) -> &Path {
         &self.path
     }
+
+    /// Removes the `*.partial` files in the locked folder (not below it): every writer of
+    /// the folder holds this lock, so any there now were left by a writer that was killed
+    /// mid-file. Returns how many.
+    pub fn remove_partials(&self) -> Result<usize> {
+        let dir = self.path.parent().unwrap_or(Path::new("."));
+        let entries = std::fs::read_dir(dir).map_err(|e| io(dir, e))?;
+        let mut n = 0;
+        for entry in entries.flatten() {
+            let p = entry.path();
+            if p.is_file() && p.file_name().is_some_and(|f| f.to_string_lossy().ends_with(".partial")) {
+                std::fs::remove_file(&p).map_err(|e| io(&p, e))?;
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
 }
 
 impl Drop for DirLock {
@@ -127,6 +144,21 @@ mod tests {
         let again = DirLock::acquire(&d, "modar sim record --out run").unwrap();
         assert!(again.took_over.is_none());
         drop(again);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn partial_files_in_the_locked_folder_are_removed_and_others_kept() {
+        let d = dir("partials");
+        std::fs::create_dir_all(d.join("sub")).unwrap();
+        for f in ["a.mcap.partial", "b.json.partial", "a.mcap", "sub/c.mcap.partial"] {
+            std::fs::write(d.join(f), b"x").unwrap();
+        }
+        let lock = DirLock::acquire(&d, "modar sim record --out run").unwrap();
+        assert_eq!(lock.remove_partials().unwrap(), 2);
+        assert!(!d.join("a.mcap.partial").exists() && !d.join("b.json.partial").exists());
+        assert!(d.join("a.mcap").exists() && d.join("sub/c.mcap.partial").exists() && lock.path().exists());
+        drop(lock);
         let _ = std::fs::remove_dir_all(&d);
     }
 

@@ -491,16 +491,23 @@ fn a_killed_dino_annotation_leaves_only_whole_episodes() {
         std::thread::sleep(Duration::from_millis(2));
     }
     std::thread::sleep(Duration::from_millis(300));
+    // and killed mid-file again, a few episodes on
+    while !partial() && first.try_wait().unwrap().is_none() {
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let running = first.try_wait().unwrap().is_none();
     first.kill().unwrap();
     first.wait().unwrap();
     assert!(running, "data dino finished within 0.3 s of its first episode: the test needs more episodes");
+    // (the rename can just beat the kill; then there is nothing to clear)
+    let left = partial();
     let (ok, out, err) = run_modar(&["data", "inspect", d]);
     assert!(ok, "a killed annotation left a file that does not read as an episode: {err}");
     assert!(out.contains("episodes: 40"), "every original is still there: {out}");
     let (ok, out, err) = run_modar(&["data", "dino", d, "--weights", &weights]);
     assert!(ok, "{err}");
     assert!(err.contains("took over a lock"), "{err}");
+    assert!(!left || err.contains("removed 1 partial file"), "the killed run's temporary file is cleared: {err}");
     // the killed run's episodes kept (already 32 channels) or rewritten now: all annotated
     let (ok, out2, _) = run_modar(&["data", "inspect", d]);
     assert!(ok && out2.contains("episodes: 40"), "{out}\n{out2}");

@@ -155,7 +155,7 @@ pub fn run(cmd: DataCommand) -> Result<()> {
             } else {
                 path.parent().filter(|p| !p.as_os_str().is_empty()).map_or_else(|| PathBuf::from("."), PathBuf::from)
             };
-            let _lock = super::lock_folder(&dir, &format!("modar data dino {}", path.display()))?;
+            let _lock = super::lock_episode_folder(&dir, &format!("modar data dino {}", path.display()))?;
             data_dino(&path, weights.as_deref(), &grid, pca, force)
         }
         DataCommand::Import {
@@ -187,7 +187,7 @@ pub fn run(cmd: DataCommand) -> Result<()> {
                 action_key,
             };
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let _lock = super::lock_folder(&out, &format!("modar data import {}", dir.display()))?;
+            let _lock = super::lock_episode_folder(&out, &format!("modar data import {}", dir.display()))?;
             data_import(&dir, &out, &opts)
         }
         DataCommand::Export { to, path, out, vcodec, robot_type } => {

@@ -218,6 +218,17 @@ pub(crate) fn lock_folder(dir: &std::path::Path, what: &str) -> Result<modar_cor
     Ok(lock)
 }
 
+/// [`lock_folder`] for a folder of episodes, then removes the `*.partial` files a killed
+/// writer of it left (an episode is only ever whole under its own name).
+pub(crate) fn lock_episode_folder(dir: &std::path::Path, what: &str) -> Result<modar_core::lock::DirLock> {
+    let lock = lock_folder(dir, what)?;
+    let n = lock.remove_partials()?;
+    if n > 0 {
+        eprintln!("note: {}: removed {n} partial file(s) left by an interrupted writer", dir.display());
+    }
+    Ok(lock)
+}
+
 /// `12x16,4x4` as grids `[rows, cols]`.
 pub(crate) fn parse_grids(text: &str) -> Result<Vec<[usize; 2]>> {
     text.split(',')

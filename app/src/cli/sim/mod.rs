@@ -192,7 +192,7 @@ fn record_aloha(task: &str, episodes: usize, out: &std::path::Path, seed: u64, r
         "--aloha-size {size}: 16 to 1080 x 16 to 1920"
     );
     let first = u32::try_from(seed).context("--seed: ALOHA seeds are numpy's 32-bit seeds")?;
-    let _lock = super::lock_folder(out, &format!("modar sim record --out {}", out.display()))?;
+    let _lock = super::lock_episode_folder(out, &format!("modar sim record --out {}", out.display()))?;
     let mut env = AlohaEnv::new(task, Some((w, h)))?;
     let pb = bar(episodes as u64);
     pb.set_message(task.to_string());
@@ -253,7 +253,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let camera = HeadCamera::by_name(&camera)?;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             // One recorder per folder: a second `sim record --out` on it is refused.
-            let _lock = super::lock_folder(&out, &format!("modar sim record --out {}", out.display()))?;
+            let _lock = super::lock_episode_folder(&out, &format!("modar sim record --out {}", out.display()))?;
             let handovers = parse_handovers(handover.as_deref().unwrap_or("16,32,48,64"))?;
             let live = match &takeover {
                 Some(_) => live_dino(dino_weights.as_deref(), dino_pca.as_deref())?,
