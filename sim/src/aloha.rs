@@ -23,6 +23,11 @@ pub const SCENES: [(&str, &str); 2] = [
     ("aloha_insertion", "bimanual_viperx_insertion.xml"),
 ];
 
+/// Whether `task` is one of ALOHA's (`aloha_transfer_cube`, `aloha_insertion`).
+pub fn is_task(task: &str) -> bool {
+    SCENES.iter().any(|(t, _)| *t == task)
+}
+
 /// Where the scene's files are: `MODAR_ALOHA_ASSETS`, else `<repo>/.aloha/assets`.
 pub fn assets_dir() -> PathBuf {
     std::env::var_os("MODAR_ALOHA_ASSETS")
@@ -340,6 +345,11 @@ impl AlohaEnv {
         let g = *self.geoms.get(name).ok_or_else(|| err(self.scene.task, format!("no geom `{name}`")))?;
         let p = &self.data.geom_xpos()[g];
         Ok([p[0], p[1], p[2]])
+    }
+
+    /// The renderer's (width, height), when opened with one.
+    pub fn render_size(&self) -> Option<(usize, usize)> {
+        self.renderer.as_ref().map(|(_, w, h)| (*w, *h))
     }
 
     /// The `top` camera's RGB, `[height, width, 3]`.

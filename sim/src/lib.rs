@@ -6,8 +6,11 @@
 //! - [`tasks`]: tasks, success checks and expert plans; [`world`]: a task ready to run.
 //! - [`tracks`]: ground-truth point tracks; [`record`]: demonstrations to MCAP.
 //! - [`rollout`]: the policy interface and closed-loop evaluation.
+//! - [`aloha`], [`aloha_expert`], [`aloha_eval`]: ALOHA's bimanual tasks (gym-aloha's
+//!   scene), their scripted experts, and closed-loop evaluation on them.
 
 pub mod aloha;
+pub mod aloha_eval;
 pub mod aloha_expert;
 pub mod env;
 pub mod error;

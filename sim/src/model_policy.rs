@@ -52,8 +52,11 @@ pub struct ModelPolicy {
     /// The rgb futures `[J, 3, H, W]` of the last inference's first draw (when the model
     /// predicts rgb), turned into frames only when asked.
     futures: Option<candle_core::Tensor>,
-    /// The scene camera the checkpoint's training episodes were recorded with.
-    camera: crate::scene::HeadCamera,
+    /// The scene camera the checkpoint's training episodes were recorded with (`None`
+    /// for an ALOHA task: its `top` camera, checked by [`crate::aloha_eval`]).
+    camera: Option<crate::scene::HeadCamera>,
+    /// Those episodes' camera as the checkpoint stores it.
+    trained_camera: Option<modar_core::data::episode::CameraInfo>,
 }
 
 impl ModelPolicy {
@@ -72,15 +75,16 @@ impl ModelPolicy {
         }
         // Checkpoints from before cameras were recorded were all trained on `head` episodes.
         let camera = match &ckpt.camera {
-            None => crate::scene::HEAD_CAMERA,
-            Some(info) => crate::scene::HeadCamera::matching(info).ok_or_else(|| {
+            _ if crate::aloha::is_task(task) => None,
+            None => Some(crate::scene::HEAD_CAMERA),
+            Some(info) => Some(crate::scene::HeadCamera::matching(info).ok_or_else(|| {
                 SimError::Policy(format!(
                     "{}: trained on episodes from a camera that is none of the simulator's ({}); its \
                      policy cannot be evaluated here",
                     path.display(),
                     crate::scene::CAMERAS.iter().map(|c| c.name).collect::<Vec<_>>().join(", ")
                 ))
-            })?,
+            })?),
         };
         let label = format!("{} ({})", path.display(), model.config().objective.formulation.name());
         let context_tau = model.config().sampling.context_tau;
@@ -101,13 +105,87 @@ impl ModelPolicy {
             last: Vec::new(),
             futures: None,
             camera,
+            trained_camera: ckpt.camera.clone(),
         })
     }
 
     /// The scene camera to evaluate the policy through: the one its training episodes
-    /// were recorded with.
-    pub fn camera(&self) -> crate::scene::HeadCamera {
+    /// were recorded with (`None` for an ALOHA task).
+    pub fn camera(&self) -> Option<crate::scene::HeadCamera> {
         self.camera
+    }
+
+    /// The camera of the checkpoint's training episodes (size and intrinsics), where the
+    /// checkpoint records it.
+    pub fn trained_camera(&self) -> Option<&modar_core::data::episode::CameraInfo> {
+        self.trained_camera.as_ref()
+    }
+
+    /// Starts an episode: the sampling seed of each inference follows `seed`.
+    pub fn begin_episode(&mut self, seed: u64) {
+        self.seed = seed;
+        self.calls = 0;
+    }
+
+    /// One inference on a live frame (RGB `[h, w, 3]` bytes and depth `[h, w]` metres of
+    /// `size` (h, w)) and the joint state: the actions to execute before replanning.
+    pub fn infer(&mut self, rgb: &[u8], depth: &[f32], size: (usize, usize), proprio: &[f64]) -> Result<Vec<Action>> {
+        let cfg = &self.model.config().model;
+        let q: Vec<f32> = proprio.iter().map(|&v| v as f32).collect();
+        let dino = match (&self.dino, self.observes_dino()) {
+            (Some(d), true) => {
+                let f = d.encoder.encode_rgb(&[rgb], size.0, size.1, d.grid)?.remove(0);
+                let f = match &d.pca {
+                    Some(p) => p.project(&f)?,
+                    None => f,
+                };
+                let c = f.len() / (d.grid[0] * d.grid[1]);
+                Some((f, [c, d.grid[0], d.grid[1]]))
+            }
+            _ => None,
+        };
+        let live = LiveFrame {
+            rgb,
+            depth,
+            size,
+            depth_size: size,
+            dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
+        };
+        let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
+        let opts = SampleOptions {
+            context_tau: self.context_tau,
+            ..SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls))
+        };
+        self.calls += 1;
+        // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
+        let (chunk, sample) =
+            sample_policy(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
+        self.futures = sample
+            .streams
+            .get(&Stream::Modality(Modality::Rgb))
+            .map(|rgb| rgb.get(0))
+            .transpose()
+            .map_err(modar_core::ModarError::from)?;
+        let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
+        self.last = rows
+            .iter()
+            .map(|r| {
+                let mut act = [0.0; ACTION_DIM];
+                for (k, v) in r.iter().take(ACTION_DIM).enumerate() {
+                    act[k] = *v as f64;
+                }
+                act
+            })
+            .collect();
+        Ok(self.last.iter().take(self.execute).copied().collect())
+    }
+
+    /// The rgb futures of the last inference as frames (empty when the model predicts none).
+    pub fn future_frames(&self) -> Result<Vec<PredictedFrame>> {
+        match &self.futures {
+            Some(rgb) => rgb_frames(rgb, &self.model.config().model.future_times),
+            None => Ok(Vec::new()),
+        }
     }
 
     /// Whether the model observes DINO features (and so needs [`Self::with_dino`]).
@@ -198,61 +276,13 @@ impl Policy for ModelPolicy {
         name
     }
     fn reset(&mut self, world: &World) -> Result<()> {
-        self.seed = world.seed;
-        self.calls = 0;
+        self.begin_episode(world.seed);
         Ok(())
     }
     fn act(&mut self, _world: &mut World, input: &PolicyInput) -> Result<Vec<Action>> {
         let image = input.image.ok_or_else(|| SimError::Policy("the model needs the camera image".into()))?;
-        let cfg = &self.model.config().model;
-        let q: Vec<f32> = input.proprio.iter().map(|&v| v as f32).collect();
         let size = (crate::scene::IMAGE_HEIGHT, crate::scene::IMAGE_WIDTH);
-        let dino = match (&self.dino, self.observes_dino()) {
-            (Some(d), true) => {
-                let f = d.encoder.encode_rgb(&[&image.rgb], size.0, size.1, d.grid)?.remove(0);
-                let f = match &d.pca {
-                    Some(p) => p.project(&f)?,
-                    None => f,
-                };
-                let c = f.len() / (d.grid[0] * d.grid[1]);
-                Some((f, [c, d.grid[0], d.grid[1]]))
-            }
-            _ => None,
-        };
-        let live = LiveFrame {
-            rgb: &image.rgb,
-            depth: &image.depth,
-            size,
-            depth_size: size,
-            dino: dino.as_ref().map(|(f, shape)| (f.as_slice(), *shape)),
-        };
-        let obs = live_observation(cfg, &live, Some(&q), self.task, &Device::Cpu)?;
-        let opts = SampleOptions {
-            context_tau: self.context_tau,
-            ..SampleOptions::from_config(&self.model, self.seed.wrapping_add(self.calls))
-        };
-        self.calls += 1;
-        // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
-        let (chunk, sample) =
-            sample_policy(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
-        self.futures = sample
-            .streams
-            .get(&Stream::Modality(Modality::Rgb))
-            .map(|rgb| rgb.get(0))
-            .transpose()
-            .map_err(modar_core::ModarError::from)?;
-        let rows = chunk.to_vec2::<f32>().map_err(modar_core::ModarError::from)?;
-        self.last = rows
-            .iter()
-            .map(|r| {
-                let mut act = [0.0; ACTION_DIM];
-                for (k, v) in r.iter().take(ACTION_DIM).enumerate() {
-                    act[k] = *v as f64;
-                }
-                act
-            })
-            .collect();
-        Ok(self.last.iter().take(self.execute).copied().collect())
+        self.infer(&image.rgb, &image.depth, size, &input.proprio)
     }
     fn needs_image(&self) -> bool {
         true
@@ -261,10 +291,7 @@ impl Policy for ModelPolicy {
         Some(&self.last)
     }
     fn predicted_frames(&self) -> Result<Vec<PredictedFrame>> {
-        match &self.futures {
-            Some(rgb) => rgb_frames(rgb, &self.model.config().model.future_times),
-            None => Ok(Vec::new()),
-        }
+        self.future_frames()
     }
 }
 

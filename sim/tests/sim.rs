@@ -333,13 +333,13 @@ fn a_policy_evaluates_through_the_camera_it_was_trained_on() {
     let default = root.join("assets/default/tiny-sim.safetensors");
     let dir = std::env::temp_dir().join(format!("modar-sim-camera-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    assert_eq!(ModelPolicy::load(&default, "lift").unwrap().camera(), HEAD_CAMERA, "checkpoints without a camera");
+    assert_eq!(ModelPolicy::load(&default, "lift").unwrap().camera(), Some(HEAD_CAMERA), "checkpoints without a camera");
     let mut ckpt = modar_core::Checkpoint::load(&default).unwrap();
     ckpt.camera = Some(WORKSPACE_CAMERA.info(224, 168));
     let ws = dir.join("ws.safetensors");
     ckpt.save(&ws).unwrap();
     assert_eq!(modar_core::Checkpoint::load(&ws).unwrap().camera, ckpt.camera, "the camera survives a save");
-    assert_eq!(ModelPolicy::load(&ws, "lift").unwrap().camera(), WORKSPACE_CAMERA);
+    assert_eq!(ModelPolicy::load(&ws, "lift").unwrap().camera(), Some(WORKSPACE_CAMERA));
     let mut odd = WORKSPACE_CAMERA.info(224, 168);
     odd.fy *= 2.0;
     ckpt.camera = Some(odd);

@@ -514,3 +514,92 @@ fn a_killed_dino_annotation_leaves_only_whole_episodes() {
     assert!(!partial(), "a finished run leaves no temporary file");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// ALOHA end to end: the expert's episode recorded, a model fitted to it (no tracks, the
+/// `top` camera's rgb and depth), and that checkpoint evaluated in closed loop on the
+/// same task, replanning every 8 steps for 400 steps, with its rollout video and JSON;
+/// the expert scores its own seed; a task the model never saw is refused by name.
+#[test]
+fn an_aloha_checkpoint_is_evaluated_in_closed_loop() {
+    let dir = std::env::temp_dir().join(format!("modar-aloha-eval-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let data = dir.join("data");
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "aloha_transfer_cube",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+        "--aloha-size",
+        "48x64",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(ok, "{out}\n{err}");
+    let run = dir.join("run");
+    let (ok, out, err) = run_modar(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--fit-to-data",
+        "--out",
+        run.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+    ]);
+    assert!(ok, "{out}\n{err}");
+    assert!(err.contains("modalities [tracks,dino,depth,rgb] -> [depth,rgb]"), "{err}");
+    let ckpt = run.join("checkpoints/step-00000002.safetensors");
+    let (json, video) = (dir.join("eval.jsonl"), dir.join("videos"));
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "eval",
+        "--task",
+        "aloha_transfer_cube",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--seed",
+        "7",
+        "--replan-every",
+        "8",
+        "--action-samples",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+        "--video",
+        video.to_str().unwrap(),
+    ]);
+    assert!(ok, "{out}\n{err}");
+    assert!(out.lines().any(|l| l.starts_with("aloha_transfer_cube") && l.contains("/1")), "{out}");
+    let row: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
+    assert_eq!(row["episodes"], 1);
+    assert_eq!(row["episode_steps"], 400);
+    assert_eq!(row["inferences"], 50, "400 steps replanned every 8: {row}");
+    assert_eq!(row["replan_every"], 8);
+    assert_eq!(row["per_episode"][0]["seed"], 7);
+    // a 2-step model does not transfer the cube: the row says so and names the seed
+    assert_eq!(row["successes"], 0, "{row}");
+    assert_eq!(row["failed_seeds"][0], 7);
+    let mp4 = video.join("aloha_transfer_cube_0000007.mp4");
+    // the camera and the two predicted futures side by side, each drawn at twice its size
+    let frame = decode_video_frame(&mp4, 399, 3 * 2 * 64 + 4 * 8, 32 + 2 * 48 + 24 + 8);
+    assert!(frame.iter().any(|&v| v > 60), "the video's last step is drawn");
+    // the expert through the same command solves the seed its episode was recorded from
+    let (ok, out, err) =
+        run_modar(&["sim", "eval", "--task", "aloha_transfer_cube", "--episodes", "1", "--seed", "5"]);
+    assert!(ok, "{err}");
+    assert!(out.lines().any(|l| l.starts_with("aloha_transfer_cube") && l.contains("1/1")), "{out}");
+    let (ok, _, err) =
+        run_modar(&["sim", "eval", "--task", "aloha_insertion", "--checkpoint", ckpt.to_str().unwrap(), "--episodes", "1"]);
+    assert!(!ok && err.contains("not `aloha_insertion`"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

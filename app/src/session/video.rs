@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use modar_sim::SimError;
+use modar_sim::aloha_eval::{AlohaObserver, AlohaOutcome};
 use modar_sim::rollout::{Outcome, PredictedFrame, RolloutObserver, StepView};
 use modar_sim::world::World;
 use modar_views::pictures::Picture;
@@ -20,6 +21,11 @@ const BACKGROUND: [u8; 3] = [24, 24, 28];
 const TEXT: [u8; 3] = [235, 235, 235];
 /// Seconds the outcome is shown for at the end.
 const OUTCOME_SECS: f64 = 1.5;
+
+/// The header's text scale: 2 where the line fits in `width` pixels, else 1.
+fn fit(text: &str, width: usize) -> usize {
+    if text.chars().count() * 16 + 2 * GAP <= width { 2 } else { 1 }
+}
 
 fn obs_err(e: impl std::fmt::Display) -> SimError {
     SimError::Observer(format!("writing the video: {e}"))
@@ -67,7 +73,8 @@ impl RolloutVideo {
         let height = HEADER + ph + CAPTION + GAP;
         let mut c = Picture::filled(width, height, BACKGROUND);
         let (task, seed, max) = &self.episode;
-        c.text(GAP, 8, &format!("{task}  seed {seed}  step {step}/{max}"), 2, TEXT);
+        let header = format!("{task}  seed {seed}  step {step}/{max}");
+        c.text(GAP, 8, &header, fit(&header, width), TEXT);
         let y = HEADER;
         match image {
             Some(rgb) => c.blit_rgb(cam, rgb, GAP, y, pw, ph),
@@ -83,31 +90,25 @@ impl RolloutVideo {
     }
 }
 
-impl RolloutObserver for RolloutVideo {
-    fn needs_images(&self) -> bool {
-        true
-    }
-    fn on_start(&mut self, world: &mut World) -> modar_sim::Result<()> {
-        self.episode = (world.task.name.to_string(), world.seed, world.task.max_steps());
+impl RolloutVideo {
+    fn start(&mut self, task: &str, seed: u64, max_steps: usize) {
+        self.episode = (task.to_string(), seed, max_steps);
         self.writer = None;
         self.futures.clear();
         self.last = None;
-        Ok(())
     }
-    fn wants_predicted_frames(&self) -> bool {
-        true
-    }
-    fn on_predicted_frames(&mut self, step: usize, frames: &[PredictedFrame]) -> modar_sim::Result<()> {
+
+    fn set_futures(&mut self, step: usize, frames: &[PredictedFrame]) {
         self.futures = frames
             .iter()
             .map(|f| (f.ahead, Picture { width: f.width, height: f.height, rgb: f.rgb.clone() }))
             .collect();
         self.planned_at = step;
-        Ok(())
     }
-    fn on_step(&mut self, world: &mut World, s: &StepView) -> modar_sim::Result<()> {
-        let cam = (world.env.camera.width, world.env.camera.height);
-        let frame = self.compose(s.image.map(|i| i.rgb.as_slice()), cam, s.step);
+
+    /// Writes step `step`'s frame (`image` from a camera of `cam` = (width, height)).
+    fn frame(&mut self, image: Option<&[u8]>, cam: (usize, usize), step: usize) -> modar_sim::Result<()> {
+        let frame = self.compose(image, cam, step);
         if self.writer.is_none() {
             let (task, seed, _) = &self.episode;
             let path = self.dir.join(format!("{}{task}_{seed:07}.mp4", self.prefix));
@@ -122,17 +123,16 @@ impl RolloutObserver for RolloutVideo {
         self.last = Some(frame);
         Ok(())
     }
-    fn on_end(&mut self, _world: &mut World, policy: &str, o: &Outcome) -> modar_sim::Result<()> {
+
+    /// Holds the last frame with the outcome `banner` over it, and closes the video.
+    fn finish(&mut self, banner: &str, success: bool, policy: &str) -> modar_sim::Result<()> {
         let (Some(mut w), Some(mut last)) = (self.writer.take(), self.last.take()) else {
             return Ok(());
         };
-        let (banner, color) = if o.success {
-            (format!("SUCCESS in {} steps", o.steps), [30, 140, 60])
-        } else {
-            (format!("FAILED: closest {:.1} cm", 100.0 * o.closest_m), [170, 40, 40])
-        };
+        let color = if success { [30, 140, 60] } else { [170, 40, 40] };
         last.fill(0, 0, last.width, HEADER, color);
-        let used = last.text(GAP, 8, &banner, 2, TEXT);
+        let scale = fit(banner, last.width);
+        let used = last.text(GAP, if scale == 2 { 8 } else { 12 }, banner, scale, TEXT);
         last.text(GAP + used + 16, 12, policy, 1, TEXT);
         let hold = (OUTCOME_SECS * self.fps).round().max(1.0) as usize;
         for _ in 0..hold {
@@ -142,5 +142,56 @@ impl RolloutObserver for RolloutVideo {
         w.finish().map_err(obs_err)?;
         self.written.push(path);
         Ok(())
+    }
+}
+
+impl RolloutObserver for RolloutVideo {
+    fn needs_images(&self) -> bool {
+        true
+    }
+    fn on_start(&mut self, world: &mut World) -> modar_sim::Result<()> {
+        self.start(world.task.name, world.seed, world.task.max_steps());
+        Ok(())
+    }
+    fn wants_predicted_frames(&self) -> bool {
+        true
+    }
+    fn on_predicted_frames(&mut self, step: usize, frames: &[PredictedFrame]) -> modar_sim::Result<()> {
+        self.set_futures(step, frames);
+        Ok(())
+    }
+    fn on_step(&mut self, world: &mut World, s: &StepView) -> modar_sim::Result<()> {
+        let cam = (world.env.camera.width, world.env.camera.height);
+        self.frame(s.image.map(|i| i.rgb.as_slice()), cam, s.step)
+    }
+    fn on_end(&mut self, _world: &mut World, policy: &str, o: &Outcome) -> modar_sim::Result<()> {
+        let banner = if o.success {
+            format!("SUCCESS in {} steps", o.steps)
+        } else {
+            format!("FAILED: closest {:.1} cm", 100.0 * o.closest_m)
+        };
+        self.finish(&banner, o.success, policy)
+    }
+}
+
+/// ALOHA's rollouts: the `top` camera, the futures, and the reward stage reached.
+impl AlohaObserver for RolloutVideo {
+    fn begin(&mut self, task: &str, seed: u32) -> modar_sim::Result<()> {
+        self.start(task, u64::from(seed), modar_sim::aloha::EPISODE_STEPS);
+        Ok(())
+    }
+    fn planned(&mut self, step: usize, frames: &[PredictedFrame]) -> modar_sim::Result<()> {
+        self.set_futures(step, frames);
+        Ok(())
+    }
+    fn step(&mut self, step: usize, rgb: &[u8], size: (usize, usize), _reward: u8) -> modar_sim::Result<()> {
+        self.frame(Some(rgb), size, step)
+    }
+    fn end(&mut self, policy: &str, o: &AlohaOutcome) -> modar_sim::Result<()> {
+        let banner = match o.solved_at {
+            Some(t) => format!("SUCCESS at step {t}"),
+            None => format!("FAILED: reward stage {} of 4", o.best),
+        };
+        self.finish(&banner, o.success(), policy)
     }
 }

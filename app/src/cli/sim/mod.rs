@@ -1,5 +1,6 @@
 //! `modar sim`: list tasks, record demonstrations, evaluate policies in closed loop.
 
+mod aloha;
 mod eval_json;
 mod policy;
 
@@ -128,7 +129,9 @@ pub enum SimCommand {
         /// the seeds of the failed episodes.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// A task name or `all`.
+        /// A task name or `all` (the project's three), or `aloha_transfer_cube` /
+        /// `aloha_insertion`: ALOHA's scene, 400 steps per episode, success at gym-aloha's
+        /// reward 4, seeds drawn as gym-aloha draws them.
         #[arg(long, default_value = "all")]
         task: String,
         /// Episodes per task.
@@ -180,47 +183,6 @@ fn tasks_of(name: &str) -> Result<Vec<&'static str>> {
     Ok(vec![t.name])
 }
 
-/// `sim record --task aloha_*`: the scripted expert's solved episodes, one file per seed.
-fn record_aloha(task: &str, episodes: usize, out: &std::path::Path, seed: u64, resume: bool, size: &str) -> Result<()> {
-    use modar_sim::aloha::AlohaEnv;
-    use modar_sim::aloha_expert::record_expert_episode;
-    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    let (h, w) = size.split_once('x').context("--aloha-size: HEIGHTxWIDTH")?;
-    let (h, w): (usize, usize) = (h.trim().parse()?, w.trim().parse()?);
-    anyhow::ensure!(
-        (16..=1080).contains(&h) && (16..=1920).contains(&w),
-        "--aloha-size {size}: 16 to 1080 x 16 to 1920"
-    );
-    let first = u32::try_from(seed).context("--seed: ALOHA seeds are numpy's 32-bit seeds")?;
-    let _lock = super::lock_episode_folder(out, &format!("modar sim record --out {}", out.display()))?;
-    let mut env = AlohaEnv::new(task, Some((w, h)))?;
-    let pb = bar(episodes as u64);
-    pb.set_message(task.to_string());
-    let t = Instant::now();
-    let (mut written, mut kept, mut failed, mut s) = (0, 0, 0, first);
-    while written < episodes {
-        if resume && out.join(format!("{task}_{s:05}.mcap")).exists() {
-            (written, kept) = (written + 1, kept + 1);
-        } else {
-            anyhow::ensure!(failed < episodes + 10, "{task}: the expert failed {failed} times for {written} episodes");
-            match record_expert_episode(&mut env, s, out)? {
-                Some(_) => written += 1,
-                None => failed += 1,
-            }
-        }
-        pb.set_position(written as u64);
-        s = s.checked_add(1).context("seeds past 2^32")?;
-    }
-    pb.finish_and_clear();
-    println!(
-        "{task}: wrote {} episodes ({kept} kept, {failed} failed attempts skipped) of 400 frames at {h}x{w} to {} in {:.1} s",
-        written - kept,
-        out.display(),
-        t.elapsed().as_secs_f64()
-    );
-    Ok(())
-}
-
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
         SimCommand::Tasks => {
@@ -231,7 +193,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             Ok(())
         }
         SimCommand::Record { task, episodes, out, seed, resume, aloha_size, .. } if task.starts_with("aloha_") => {
-            record_aloha(&task, episodes, &out, seed, resume, &aloha_size)
+            aloha::record(&task, episodes, &out, seed, resume, &aloha_size)
         }
         SimCommand::Record {
             task,
@@ -381,6 +343,27 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 action_consensus: sampling.action_consensus,
                 replan_every,
             };
+            if task.starts_with("aloha_") {
+                let unsupported = [
+                    ("--camera", camera.is_some()),
+                    ("--urdf", urdf.is_some()),
+                    ("--record", record.is_some()),
+                    ("--dino-weights", dino_weights.is_some()),
+                    ("--save/--connect/--spawn", sink.optional().is_some()),
+                ];
+                if let Some((flag, _)) = unsupported.iter().find(|(_, given)| *given) {
+                    anyhow::bail!("{flag} is for the project's own scene tasks; ALOHA's evaluation takes --json and --video");
+                }
+                return aloha::eval(&aloha::AlohaEval {
+                    task: &task,
+                    checkpoints: &checkpoint,
+                    episodes,
+                    seed,
+                    overrides,
+                    json: json.as_deref(),
+                    video: video.as_deref(),
+                });
+            }
             let urdf = urdf.unwrap_or_else(default_urdf);
             let policies: Vec<Option<PathBuf>> =
                 if checkpoint.is_empty() { vec![None] } else { checkpoint.into_iter().map(Some).collect() };
@@ -421,7 +404,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
                             let p = model_policy(path, name, asked, live_dino.as_ref(), overrides)?;
-                            view = p.camera();
+                            view = p.camera().unwrap_or(view);
                             used_tau = Some(p.context_tau());
                             used_samples = Some((p.action_samples(), p.action_consensus().name()));
                             used_replan = p.replan_every();

@@ -57,13 +57,13 @@ pub(super) fn model_policy(
     overrides: PolicyOverrides,
 ) -> Result<modar_sim::model_policy::ModelPolicy> {
     let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
-    if let Some(a) = asked
-        && a != p.camera()
+    if let (Some(a), Some(trained)) = (asked, p.camera())
+        && a != trained
     {
         anyhow::bail!(
             "{} was trained on `{}` camera episodes; --camera {} would show it another scene",
             path.display(),
-            p.camera().name,
+            trained.name,
             a.name
         );
     }
