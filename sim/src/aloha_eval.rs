@@ -56,6 +56,8 @@ pub fn camera_size(policy: &ModelPolicy, checkpoint: &std::path::Path, task: &st
 #[derive(Debug, Clone, PartialEq)]
 pub struct AlohaOutcome {
     pub seed: u32,
+    /// The objects' initial poses (x y z, qw qx qy qz): the cube; or the peg, then the socket.
+    pub objects: Vec<crate::aloha::Pose7>,
     /// The highest reward reached (gym-aloha's stages 0-4).
     pub best: u8,
     /// The first step at the maximum reward.
@@ -132,7 +134,7 @@ pub fn rollout_aloha(
             o.step(t, rgb, size, reward)?;
         }
     }
-    let outcome = AlohaOutcome { seed, best, solved_at, inferences };
+    let outcome = AlohaOutcome { seed, objects, best, solved_at, inferences };
     if let Some(o) = observer {
         o.end(&policy.name(), &outcome)?;
     }

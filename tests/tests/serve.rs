@@ -31,7 +31,10 @@ struct Server {
 
 impl Server {
     fn start(extra: &[&str]) -> Self {
-        let ckpt = repo().join("assets/default/tiny-sim.safetensors");
+        Self::start_checkpoint(&repo().join("assets/default/tiny-sim.safetensors"), extra)
+    }
+
+    fn start_checkpoint(ckpt: &Path, extra: &[&str]) -> Self {
         let mut child = Command::new(modar_bin())
             .args(["serve", "--checkpoint", ckpt.to_str().unwrap(), "--port", "0"])
             .args(extra)
@@ -354,4 +357,86 @@ fn the_real_openpi_client_round_trips_with_modar_serve() {
     let errors = v["errors"].as_array().unwrap();
     assert_eq!(errors.len(), 5);
     assert!(errors.iter().all(|e| e.as_str().unwrap().contains("Error in inference server")), "{errors:?}");
+}
+
+/// gym-aloha's own environment (the PyPI package with the MuJoCo and dm_control it
+/// installs, in .gym-aloha-venv made by scripts/setup-gym-aloha) driving a served ALOHA
+/// checkpoint through the real openpi-client: scripts/gym-aloha-eval.py. Its episodes start
+/// where modar-sim's port starts them for the same seeds (numpy's generator, the same
+/// draws), and its camera shows what the port's renders for that seed.
+#[test]
+fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
+    use modar_tests::run_modar;
+    if Command::new("python3").arg("--version").output().is_err() {
+        eprintln!("skipped: no python3 on this machine");
+        return;
+    }
+    let setup = Command::new(repo().join("scripts/setup-gym-aloha")).output().expect("running the setup script");
+    assert!(setup.status.success(), "scripts/setup-gym-aloha failed: {}", String::from_utf8_lossy(&setup.stderr));
+    let dir = std::env::temp_dir().join(format!("modar-gym-aloha-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let (data, run) = (dir.join("data"), dir.join("run"));
+    let (ok, out, err) = run_modar(&[
+        "sim", "record", "--task", "aloha_transfer_cube", "--episodes", "1", "--seed", "5",
+        "--aloha-size", "48x64", "--out", data.to_str().unwrap(),
+    ]);
+    assert!(ok, "{out}\n{err}");
+    let (ok, out, err) = run_modar(&[
+        "train", "--data", data.to_str().unwrap(), "--preset", "tiny", "--fit-to-data", "--out",
+        run.to_str().unwrap(), "--steps", "2", "--batch", "2",
+    ]);
+    assert!(ok, "{out}\n{err}");
+    let server = Server::start_checkpoint(&run.join("checkpoints/step-00000002.safetensors"), &[]);
+    let (json, first) = (dir.join("gym.jsonl"), dir.join("first.rgb"));
+    let out = Command::new(repo().join(".gym-aloha-venv/bin/python"))
+        .arg(repo().join("scripts/gym-aloha-eval.py"))
+        .args(["--url", &format!("ws://{}", server.addr), "--task", "transfer_cube", "--episodes", "2"])
+        .args(["--seed", "5", "--steps", "24", "--json", json.to_str().unwrap()])
+        .args(["--first-frame", first.to_str().unwrap()])
+        .output()
+        .expect("running gym-aloha-eval.py");
+    assert!(
+        out.status.success(),
+        "gym-aloha-eval.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let row: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&json).unwrap().trim()).unwrap();
+    assert_eq!(row["simulator"], "gym-aloha");
+    assert_eq!(row["image_size"], serde_json::json!([48, 64]), "rendered at the training camera's size");
+    // the port's initial conditions for the same seeds (the expert's evaluation lists them)
+    let ours_json = dir.join("ours.jsonl");
+    let (ok, _, err) = run_modar(&[
+        "sim", "eval", "--task", "aloha_transfer_cube", "--episodes", "2", "--seed", "5", "--json",
+        ours_json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let ours: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&ours_json).unwrap().trim()).unwrap();
+    for k in 0..2 {
+        let (e, o) = (&row["per_episode"][k], &ours["per_episode"][k]);
+        assert_eq!((&e["seed"], &o["seed"]), (&serde_json::json!(5 + k), &serde_json::json!(5 + k)));
+        // 24 steps replanned every 16 (the 2-step model's whole chunk): two requests
+        assert_eq!(e["requests"], 2, "{e}");
+        let theirs: Vec<f64> = serde_json::from_value(e["objects"][0].clone()).unwrap();
+        let port: Vec<f64> = serde_json::from_value(o["objects"][0].clone()).unwrap();
+        assert!(
+            theirs.len() == 7 && theirs.iter().zip(&port).all(|(a, b)| (a - b).abs() < 1e-12),
+            "seed {}: gym-aloha put the cube at {theirs:?}, the port at {port:?}",
+            5 + k
+        );
+    }
+    // seed 5's first picture from both simulators (the port's is the recorded episode's
+    // frame 0): the same scene
+    let theirs = std::fs::read(&first).unwrap();
+    let ep = read_episode(&data.join("aloha_transfer_cube_00005.mcap")).unwrap();
+    let (start, end) = (ep.frames[0].rgb.clone().unwrap(), ep.frames[399].rgb.clone().unwrap());
+    assert_eq!(theirs.len(), start.len());
+    let mean_diff = |a: &[u8], b: &[u8]| {
+        a.iter().zip(b).map(|(x, y)| f64::from(x.abs_diff(*y))).sum::<f64>() / a.len() as f64
+    };
+    let (same, later) = (mean_diff(&theirs, &start), mean_diff(&theirs, &end));
+    eprintln!("gym-aloha's first frame against the port's: mean |diff| {same:.2} (against its last frame: {later:.2})");
+    assert!(same < 2.0 && same < 0.5 * later, "mean |diff| {same:.2}, against the episode's end {later:.2}");
+    drop(server);
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -146,6 +146,7 @@ pub(super) fn eval(a: &AlohaEval) -> Result<()> {
             row.inferences += o.inferences;
             row.per_episode.push(serde_json::json!({
                 "seed": seed, "success": o.success(), "best_reward": o.best, "solved_at": o.solved_at,
+                "objects": o.objects,
             }));
             pb.inc(1);
         }

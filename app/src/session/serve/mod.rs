@@ -201,7 +201,18 @@ pub fn metadata(policy: &ServedPolicy, spec: &ServeSpec, ckpt: &Checkpoint, join
         ]),
     ));
     observation.push(("seed".into(), text("optional: the request's noise seed (a non-negative integer)")));
-    let camera = ckpt.camera.as_ref().map_or(Wire::Nil, |c| Wire::Str(format!("{c:?}")));
+    // the camera the training episodes were recorded with: a client rendering a simulator
+    // can render at this size
+    let camera = ckpt.camera.as_ref().map_or(Wire::Nil, |c| {
+        map([
+            ("width", int(c.width)),
+            ("height", int(c.height)),
+            ("fx", Wire::Float(c.fx)),
+            ("fy", Wire::Float(c.fy)),
+            ("cx", Wire::Float(c.cx)),
+            ("cy", Wire::Float(c.cy)),
+        ])
+    });
     map([
         ("server", text("modar serve")),
         ("version", text(env!("CARGO_PKG_VERSION"))),
