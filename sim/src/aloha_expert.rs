@@ -16,7 +16,7 @@ use mujoco_rs::prelude::*;
 
 use crate::aloha::{AlohaEnv, Pose7};
 use crate::error::{Result, SimError};
-use crate::ik::damped_least_squares;
+use crate::ik::dls_step;
 use crate::math::{M3, V3, add, mat_vec, norm, orientation_error, scale, sub};
 
 /// The tool centre in `gripper_link`'s frame.
@@ -241,19 +241,10 @@ impl AlohaIk {
                 break;
             }
             let (jp, jr) = self.data.jac(true, true, &x, body);
-            let mut j = [[0.0; 6]; 6];
-            for (c, &d) in dof.iter().enumerate() {
-                for row in 0..3 {
-                    j[row][c] = jp[row * nv + d];
-                    j[row + 3][c] = 0.25 * jr[row * nv + d];
-                }
-            }
             let e = [ep[0], ep[1], ep[2], 0.25 * er[0], 0.25 * er[1], 0.25 * er[2]];
-            let dq = damped_least_squares(&j, &e, 0.02);
-            let step = dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
-            let s = if step > 0.2 { 0.2 / step } else { 1.0 };
+            let dq = dls_step(&jp, &jr, nv, &dof, &e, 0.25, 0.02, 0.2);
             for k in 0..6 {
-                q[6 * a + k] = (q[6 * a + k] + s * dq[k]).clamp(limits[k].0, limits[k].1);
+                q[6 * a + k] = (q[6 * a + k] + dq[k]).clamp(limits[k].0, limits[k].1);
             }
         }
         residual

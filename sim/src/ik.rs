@@ -119,21 +119,11 @@ impl Ik {
                 break;
             }
             let (jp, jr) = self.data.jac_site(true, true, c.site);
-            // 6x6 Jacobian of this arm's joints: rows (position, weighted rotation).
-            let mut j = [[0.0; 6]; 6];
-            for (col, &d) in c.dof.iter().enumerate() {
-                for row in 0..3 {
-                    j[row][col] = jp[row * nv + d];
-                    j[row + 3][col] = ROT_WEIGHT * jr[row * nv + d];
-                }
-            }
             let e = [ep[0], ep[1], ep[2], er[0], er[1], er[2]];
-            let dq = damped_least_squares(&j, &e, 0.05);
-            let step = dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
-            let s = if step > 0.3 { 0.3 / step } else { 1.0 };
+            let dq = dls_step(&jp, &jr, nv, &c.dof, &e, ROT_WEIGHT, 0.05, 0.3);
             for (k, d) in dq.iter().enumerate() {
                 let i = arm.offset() + k;
-                q[i] = (q[i] + s * d).clamp(c.limits[k].0, c.limits[k].1);
+                q[i] = (q[i] + d).clamp(c.limits[k].0, c.limits[k].1);
             }
         }
         (q, residual)
@@ -141,6 +131,35 @@ impl Ik {
 }
 
 /// `J^T (J J^T + lambda^2 I)^-1 e` for a 6x6 `J`.
+/// One damped-least-squares step (damping `lambda`) of the six joints whose dofs are
+/// `dof` toward the task-space error `e` (position, then orientation already weighted by
+/// `rot_weight`, which weights the rotational Jacobian `jr` likewise; `jp`, `jr` are 3 x
+/// `nv`): the joint change, scaled so that no joint moves more than `max_step` rad.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dls_step(
+    jp: &[f64],
+    jr: &[f64],
+    nv: usize,
+    dof: &[usize; 6],
+    e: &[f64; 6],
+    rot_weight: f64,
+    lambda: f64,
+    max_step: f64,
+) -> [f64; 6] {
+    // 6x6 Jacobian of the arm's joints: rows (position, weighted rotation)
+    let mut j = [[0.0; 6]; 6];
+    for (col, &d) in dof.iter().enumerate() {
+        for row in 0..3 {
+            j[row][col] = jp[row * nv + d];
+            j[row + 3][col] = rot_weight * jr[row * nv + d];
+        }
+    }
+    let dq = damped_least_squares(&j, e, lambda);
+    let step = dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    let s = if step > max_step { max_step / step } else { 1.0 };
+    dq.map(|d| s * d)
+}
+
 pub(crate) fn damped_least_squares(j: &[[f64; 6]; 6], e: &[f64; 6], lambda: f64) -> [f64; 6] {
     let mut a = [[0.0; 6]; 6];
     for r in 0..6 {
