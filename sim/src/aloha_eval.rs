@@ -114,7 +114,8 @@ pub fn rollout_aloha(
             (AlohaPolicy::Model(m), None) => {
                 if queue.is_empty() {
                     let (rgb, depth) = frame.as_ref().ok_or_else(|| SimError::Render("no frame".into()))?;
-                    let (w, h) = env.render_size().ok_or_else(|| SimError::Render("opened without a renderer".into()))?;
+                    let (w, h) =
+                        env.render_size().ok_or_else(|| SimError::Render("opened without a renderer".into()))?;
                     queue.extend(m.infer(rgb, depth, (h, w), &env.qpos())?);
                     inferences += 1;
                     if let Some(o) = observer.as_deref_mut() {

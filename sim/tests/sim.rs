@@ -333,7 +333,11 @@ fn a_policy_evaluates_through_the_camera_it_was_trained_on() {
     let default = root.join("assets/default/tiny-sim.safetensors");
     let dir = std::env::temp_dir().join(format!("modar-sim-camera-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    assert_eq!(ModelPolicy::load(&default, "lift").unwrap().camera(), Some(HEAD_CAMERA), "checkpoints without a camera");
+    assert_eq!(
+        ModelPolicy::load(&default, "lift").unwrap().camera(),
+        Some(HEAD_CAMERA),
+        "checkpoints without a camera"
+    );
     let mut ckpt = modar_core::Checkpoint::load(&default).unwrap();
     ckpt.camera = Some(WORKSPACE_CAMERA.info(224, 168));
     let ws = dir.join("ws.safetensors");

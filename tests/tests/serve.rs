@@ -377,13 +377,33 @@ fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
     std::fs::remove_dir_all(&dir).ok();
     let (data, run) = (dir.join("data"), dir.join("run"));
     let (ok, out, err) = run_modar(&[
-        "sim", "record", "--task", "aloha_transfer_cube", "--episodes", "1", "--seed", "5",
-        "--aloha-size", "48x64", "--out", data.to_str().unwrap(),
+        "sim",
+        "record",
+        "--task",
+        "aloha_transfer_cube",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+        "--aloha-size",
+        "48x64",
+        "--out",
+        data.to_str().unwrap(),
     ]);
     assert!(ok, "{out}\n{err}");
     let (ok, out, err) = run_modar(&[
-        "train", "--data", data.to_str().unwrap(), "--preset", "tiny", "--fit-to-data", "--out",
-        run.to_str().unwrap(), "--steps", "2", "--batch", "2",
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--fit-to-data",
+        "--out",
+        run.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
     ]);
     assert!(ok, "{out}\n{err}");
     let server = Server::start_checkpoint(&run.join("checkpoints/step-00000002.safetensors"), &[]);
@@ -407,7 +427,15 @@ fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
     // the port's initial conditions for the same seeds (the expert's evaluation lists them)
     let ours_json = dir.join("ours.jsonl");
     let (ok, _, err) = run_modar(&[
-        "sim", "eval", "--task", "aloha_transfer_cube", "--episodes", "2", "--seed", "5", "--json",
+        "sim",
+        "eval",
+        "--task",
+        "aloha_transfer_cube",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--json",
         ours_json.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
@@ -431,9 +459,8 @@ fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
     let ep = read_episode(&data.join("aloha_transfer_cube_00005.mcap")).unwrap();
     let (start, end) = (ep.frames[0].rgb.clone().unwrap(), ep.frames[399].rgb.clone().unwrap());
     assert_eq!(theirs.len(), start.len());
-    let mean_diff = |a: &[u8], b: &[u8]| {
-        a.iter().zip(b).map(|(x, y)| f64::from(x.abs_diff(*y))).sum::<f64>() / a.len() as f64
-    };
+    let mean_diff =
+        |a: &[u8], b: &[u8]| a.iter().zip(b).map(|(x, y)| f64::from(x.abs_diff(*y))).sum::<f64>() / a.len() as f64;
     let (same, later) = (mean_diff(&theirs, &start), mean_diff(&theirs, &end));
     eprintln!("gym-aloha's first frame against the port's: mean |diff| {same:.2} (against its last frame: {later:.2})");
     assert!(same < 2.0 && same < 0.5 * later, "mean |diff| {same:.2}, against the episode's end {later:.2}");

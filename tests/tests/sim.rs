@@ -594,12 +594,19 @@ fn an_aloha_checkpoint_is_evaluated_in_closed_loop() {
     let frame = decode_video_frame(&mp4, 399, 3 * 2 * 64 + 4 * 8, 32 + 2 * 48 + 24 + 8);
     assert!(frame.iter().any(|&v| v > 60), "the video's last step is drawn");
     // the expert through the same command solves the seed its episode was recorded from
-    let (ok, out, err) =
-        run_modar(&["sim", "eval", "--task", "aloha_transfer_cube", "--episodes", "1", "--seed", "5"]);
+    let (ok, out, err) = run_modar(&["sim", "eval", "--task", "aloha_transfer_cube", "--episodes", "1", "--seed", "5"]);
     assert!(ok, "{err}");
     assert!(out.lines().any(|l| l.starts_with("aloha_transfer_cube") && l.contains("1/1")), "{out}");
-    let (ok, _, err) =
-        run_modar(&["sim", "eval", "--task", "aloha_insertion", "--checkpoint", ckpt.to_str().unwrap(), "--episodes", "1"]);
+    let (ok, _, err) = run_modar(&[
+        "sim",
+        "eval",
+        "--task",
+        "aloha_insertion",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "1",
+    ]);
     assert!(!ok && err.contains("not `aloha_insertion`"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

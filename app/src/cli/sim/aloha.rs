@@ -153,7 +153,11 @@ pub(super) fn eval(a: &AlohaEval) -> Result<()> {
         pb.finish_and_clear();
         row.secs = t.elapsed().as_secs_f64();
         if let Some(v) = &video {
-            println!("wrote {} rollout videos (MP4) in {}", v.written.len(), a.video.map_or(String::new(), |d| d.display().to_string()));
+            println!(
+                "wrote {} rollout videos (MP4) in {}",
+                v.written.len(),
+                a.video.map_or(String::new(), |d| d.display().to_string())
+            );
         }
         rows.push(row);
     }

@@ -352,7 +352,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     ("--save/--connect/--spawn", sink.optional().is_some()),
                 ];
                 if let Some((flag, _)) = unsupported.iter().find(|(_, given)| *given) {
-                    anyhow::bail!("{flag} is for the project's own scene tasks; ALOHA's evaluation takes --json and --video");
+                    anyhow::bail!(
+                        "{flag} is for the project's own scene tasks; ALOHA's evaluation takes --json and --video"
+                    );
                 }
                 return aloha::eval(&aloha::AlohaEval {
                     task: &task,
