@@ -198,15 +198,7 @@ impl AlohaEnv {
                 let cam = model
                     .name_to_id(MjtObjBase::mjOBJ_CAMERA, "top")
                     .ok_or_else(|| err(scene.task, "no camera `top`"))?;
-                let r = MjRenderer::builder()
-                    .width(w as u32)
-                    .height(h as u32)
-                    .rgb(true)
-                    .depth(true)
-                    .camera(MjvCamera::new_fixed(cam))
-                    .build(&model)
-                    .map_err(|e| SimError::Render(e.to_string()))?;
-                Some((r, w, h))
+                Some((crate::env::rgbd_renderer(&model, cam, w, h)?, w, h))
             }
         };
         let top = model.name_to_id(MjtObjBase::mjOBJ_CAMERA, "top");

@@ -62,6 +62,19 @@ pub struct SimEnv {
     name: String,
 }
 
+/// An offscreen renderer of RGB and depth through the model's fixed camera `camera` (an id)
+/// at `width` x `height`: the project's scene and ALOHA's both render this way.
+pub(crate) fn rgbd_renderer(model: &Arc<MjModel>, camera: usize, width: usize, height: usize) -> Result<MjRenderer> {
+    MjRenderer::builder()
+        .width(width as u32)
+        .height(height as u32)
+        .rgb(true)
+        .depth(true)
+        .camera(MjvCamera::new_fixed(camera))
+        .build(model)
+        .map_err(|e| SimError::Render(e.to_string()))
+}
+
 fn scene_err(name: &str, reason: impl std::fmt::Display) -> SimError {
     SimError::Scene { scene: name.to_string(), reason: reason.to_string() }
 }
@@ -98,19 +111,7 @@ impl SimEnv {
         }
         let cam_id =
             model.name_to_id(MjtObjBase::mjOBJ_CAMERA, "head").ok_or_else(|| scene_err(name, "no camera `head`"))?;
-        let renderer = if render {
-            let r = MjRenderer::builder()
-                .width(IMAGE_WIDTH as u32)
-                .height(IMAGE_HEIGHT as u32)
-                .rgb(true)
-                .depth(true)
-                .camera(MjvCamera::new_fixed(cam_id))
-                .build(&model)
-                .map_err(|e| SimError::Render(e.to_string()))?;
-            Some(r)
-        } else {
-            None
-        };
+        let renderer = if render { Some(rgbd_renderer(&model, cam_id, IMAGE_WIDTH, IMAGE_HEIGHT)?) } else { None };
         let camera = head.info(IMAGE_WIDTH, IMAGE_HEIGHT);
         let pixel_rays = pixel_rays(&camera);
         let mut env = Self {
