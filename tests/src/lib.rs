@@ -42,6 +42,52 @@ pub fn synth_episodes(dir: &std::path::Path, episodes: usize, frames: usize, mix
     assert!(ok, "modar data synth failed: {err}");
 }
 
+/// `modar train --preset tiny --fit-to-data` on `data` for `steps` steps at `batch` into
+/// `run`; the trainer's stderr (its --fit-to-data line) and the last checkpoint.
+pub fn fit_tiny_model(data: &std::path::Path, run: &std::path::Path, steps: u64, batch: usize) -> (String, PathBuf) {
+    let (s, b) = (steps.to_string(), batch.to_string());
+    let (ok, out, err) = run_modar(&[
+        "train",
+        "--data",
+        &data.to_string_lossy(),
+        "--preset",
+        "tiny",
+        "--fit-to-data",
+        "--out",
+        &run.to_string_lossy(),
+        "--steps",
+        &s,
+        "--batch",
+        &b,
+    ]);
+    assert!(ok, "modar train failed:\n{out}\n{err}");
+    (err, run.join(format!("checkpoints/step-{steps:08}.safetensors")))
+}
+
+/// One ALOHA transfer-cube expert episode (seed 5, 48x64) recorded into `dir/data` and a
+/// 2-step model fitted to it in `dir/run`: the episode folder, the trainer's stderr and
+/// the checkpoint.
+pub fn tiny_aloha_model(dir: &std::path::Path) -> (PathBuf, String, PathBuf) {
+    let data = dir.join("data");
+    let (ok, out, err) = run_modar(&[
+        "sim",
+        "record",
+        "--task",
+        "aloha_transfer_cube",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+        "--aloha-size",
+        "48x64",
+        "--out",
+        &data.to_string_lossy(),
+    ]);
+    assert!(ok, "{out}\n{err}");
+    let (log, ckpt) = fit_tiny_model(&data, &dir.join("run"), 2, 2);
+    (data, log, ckpt)
+}
+
 /// A tmpfs of `size` mounted for one test, unmounted when dropped (even on a panic).
 #[derive(Debug)]
 pub struct SmallDisk(pub PathBuf);

@@ -188,28 +188,12 @@ fn a_six_joint_model_trains_and_inspects_on_an_import() {
     let out = tmp("train");
     let episodes = out.join("episodes");
     import(&fixture("v3.0-av1"), &episodes, &[]);
-    let run = out.join("run");
-    let (ok, stdout, stderr) = run_modar(&[
-        "train",
-        "--data",
-        episodes.to_str().unwrap(),
-        "--preset",
-        "tiny",
-        "--fit-to-data",
-        "--out",
-        run.to_str().unwrap(),
-        "--steps",
-        "6",
-        "--batch",
-        "4",
-    ]);
-    assert!(ok, "{stdout}\n{stderr}");
+    let (stderr, ckpt) = modar_tests::fit_tiny_model(&episodes, &out.join("run"), 6, 4);
     assert!(
         stderr.contains("action_dim 14 -> 6, proprio_dim 14 -> 6")
             && stderr.contains("modalities [tracks,dino,depth,rgb] -> [rgb]"),
         "{stderr}"
     );
-    let ckpt = run.join("checkpoints/step-00000006.safetensors");
     let c = modar_core::Checkpoint::load(&ckpt).unwrap();
     assert_eq!(c.config.model.action_dim, 6);
     assert_eq!(c.joint_names.as_deref().unwrap()[0], "waist", "the episodes' joint names travel with the checkpoint");

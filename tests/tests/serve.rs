@@ -375,38 +375,8 @@ fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
     assert!(setup.status.success(), "scripts/setup-gym-aloha failed: {}", String::from_utf8_lossy(&setup.stderr));
     let dir = std::env::temp_dir().join(format!("modar-gym-aloha-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
-    let (data, run) = (dir.join("data"), dir.join("run"));
-    let (ok, out, err) = run_modar(&[
-        "sim",
-        "record",
-        "--task",
-        "aloha_transfer_cube",
-        "--episodes",
-        "1",
-        "--seed",
-        "5",
-        "--aloha-size",
-        "48x64",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
-    assert!(ok, "{out}\n{err}");
-    let (ok, out, err) = run_modar(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--preset",
-        "tiny",
-        "--fit-to-data",
-        "--out",
-        run.to_str().unwrap(),
-        "--steps",
-        "2",
-        "--batch",
-        "2",
-    ]);
-    assert!(ok, "{out}\n{err}");
-    let server = Server::start_checkpoint(&run.join("checkpoints/step-00000002.safetensors"), &[]);
+    let (data, _, ckpt) = modar_tests::tiny_aloha_model(&dir);
+    let server = Server::start_checkpoint(&ckpt, &[]);
     let (json, first) = (dir.join("gym.jsonl"), dir.join("first.rgb"));
     let out = Command::new(repo().join(".gym-aloha-venv/bin/python"))
         .arg(repo().join("scripts/gym-aloha-eval.py"))

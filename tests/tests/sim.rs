@@ -523,40 +523,8 @@ fn a_killed_dino_annotation_leaves_only_whole_episodes() {
 fn an_aloha_checkpoint_is_evaluated_in_closed_loop() {
     let dir = std::env::temp_dir().join(format!("modar-aloha-eval-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
-    let data = dir.join("data");
-    let (ok, out, err) = run_modar(&[
-        "sim",
-        "record",
-        "--task",
-        "aloha_transfer_cube",
-        "--episodes",
-        "1",
-        "--seed",
-        "5",
-        "--aloha-size",
-        "48x64",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
-    assert!(ok, "{out}\n{err}");
-    let run = dir.join("run");
-    let (ok, out, err) = run_modar(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--preset",
-        "tiny",
-        "--fit-to-data",
-        "--out",
-        run.to_str().unwrap(),
-        "--steps",
-        "2",
-        "--batch",
-        "2",
-    ]);
-    assert!(ok, "{out}\n{err}");
-    assert!(err.contains("modalities [tracks,dino,depth,rgb] -> [depth,rgb]"), "{err}");
-    let ckpt = run.join("checkpoints/step-00000002.safetensors");
+    let (_, log, ckpt) = modar_tests::tiny_aloha_model(&dir);
+    assert!(log.contains("modalities [tracks,dino,depth,rgb] -> [depth,rgb]"), "{log}");
     let (json, video) = (dir.join("eval.jsonl"), dir.join("videos"));
     let (ok, out, err) = run_modar(&[
         "sim",
