@@ -53,6 +53,18 @@ fn tune_thread_pools() {
     }
 }
 
+/// candle's elementwise ops on the thread that calls them (`CANDLE_NUM_THREADS=1`, unless
+/// the user set it): for data-parallel CPU ranks, each of which runs its ops on its own
+/// thread pool (`cli::cpu_ranks`). candle reads it once, when its pool first starts.
+#[allow(unsafe_code)]
+pub(crate) fn elementwise_on_calling_thread() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: the training commands call this before their first tensor op and before
+        // they start any thread, so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") }
+    }
+}
+
 /// Dies quietly on a closed pipe (`modar info | head`) as command-line tools do, instead
 /// of Rust's default of ignoring SIGPIPE and panicking in `println!`.
 #[allow(unsafe_code)]

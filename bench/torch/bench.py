@@ -5,10 +5,15 @@ bf16 autocast. Prints one line:
 
     torch <what> <precision> batch <B>: <seconds> s (median of <reps> after a warm-up), peak RSS <GB> GB
 
-python bench.py infer|train [--batch B] [--threads 2] [--reps 1] [--bf16]
+python bench.py infer|train [--batch B] [--threads 2] [--reps 1] [--bf16] [--config-json F]
+
+--config-json F: the shape of `modar info --config C --json > F` instead of the paper
+preset; the peer's parameter count must equal modar's, or it stops.
 """
 import argparse
+import json
 import resource
+import sys
 import statistics
 import time
 
@@ -24,11 +29,17 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--config-json")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    cfg = Cfg()
+    info = json.load(open(a.config_json)) if a.config_json else None
+    cfg = Cfg.from_modar(info) if info else Cfg()
     model = ModAR(cfg)
+    if info:
+        n = sum(p.numel() for p in model.parameters())
+        if n != info["parameters"]:
+            sys.exit(f"{a.config_json}: the peer has {n} parameters, modar {info['parameters']}: not the same shape")
     batch = random_inputs(cfg, a.batch)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.1)
     # modar's recipe keeps an EMA of the weights, updated after every step.

@@ -12,6 +12,10 @@ each) with a KV cache of the observation and finished streams. Weights are rando
 flow times are drawn from one logit-normal (0, 1) for every stream: only shapes and FLOPs
 matter for timing. Parameters: 35,750,305, exactly `modar info --preset paper`'s (checked
 2026-12-16 with torch 2.x: `sum(p.numel() for p in ModAR(Cfg()).parameters())`).
+
+Any other shape comes from `modar info --config F --json` ([`Cfg.from_modar`]): the
+predicted modalities and observation, sizes, trunk and experts of that config; bench.py
+checks that the parameter count is modar's.
 """
 import math
 from dataclasses import dataclass, field
@@ -19,9 +23,6 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-MODALITIES = ["tracks", "dino", "depth", "rgb"]
-
 
 @dataclass
 class Cfg:
@@ -47,6 +48,23 @@ class Cfg:
     )
     delta: float = 0.05
     steps: int = 8
+    # predicted modalities, in generation order
+    modalities: tuple = ("tracks", "dino", "depth", "rgb")
+    context_beta: float = 0.5
+
+    @classmethod
+    def from_modar(cls, info):
+        """The shape of `modar info --json`'s resolved config."""
+        m, o = info["config"]["model"], info["config"]["objective"]
+        return cls(
+            height=m["image_height"], width_px=m["image_width"], patch=m["patch"], futures=tuple(m["future_times"]),
+            horizon=m["horizon"], action_dim=m["action_dim"], proprio_dim=m["proprio_dim"], n_tasks=m["n_tasks"],
+            dino_dim=m["dino_dim"], width=m["width"], depth=m["depth"], heads=m["heads"], mlp_ratio=m["mlp_ratio"],
+            rope_split=tuple(m["rope_split"]), rope_theta=m["rope_theta"], observation=tuple(m["observation"]),
+            experts={s: (e["blocks"], e["width"]) for s, e in m["experts"].items()}, delta=o["delta"],
+            steps=info["config"]["sampling"]["steps_per_stream"], modalities=tuple(m["modalities"]),
+            context_beta=o["context_noise_beta"],
+        )
 
     @property
     def rows(self):
@@ -68,7 +86,7 @@ class Cfg:
 
     @property
     def streams(self):
-        return MODALITIES + ["actions"]
+        return list(self.modalities) + ["actions"]
 
 
 def rope_tables(positions, split, theta):
@@ -156,7 +174,7 @@ class ModAR(nn.Module):
         embedded = list(cfg.observation) + [s for s in cfg.streams if s not in cfg.observation]
         self.inp = nn.ModuleDict({s: nn.Linear(cfg.token_dim(s), w) for s in embedded})
         self.memb = nn.ParameterDict({s: nn.Parameter(torch.randn(w) * 0.02) for s in embedded})
-        self.track_query = nn.Linear(2, w)
+        self.track_query = nn.Linear(2, w) if "tracks" in cfg.modalities else None
         qy, qx = torch.meshgrid(torch.arange(cfg.rows), torch.arange(cfg.cols), indexing="ij")
         self.register_buffer("query_grid", torch.stack([qx, qy], -1).reshape(-1, 2).float(), persistent=False)
         self.t_fc1, self.t_fc2 = nn.Linear(256, w), nn.Linear(w, w)
@@ -167,7 +185,7 @@ class ModAR(nn.Module):
         self.experts = nn.ModuleDict(
             {s: Expert(cfg, cfg.experts[s][0], cfg.experts[s][1], cfg.token_dim(s)) for s in cfg.streams}
         )
-        obs_pos = grid(cfg, 0.0) * (len(cfg.observation) + 1)
+        obs_pos = grid(cfg, 0.0) * (len(cfg.observation) + ("tracks" in cfg.modalities))
         self.rope_obs = rope_tables(obs_pos, cfg.rope_split, cfg.rope_theta)
         self.rope = {}
         for s in cfg.streams:
@@ -194,14 +212,15 @@ class ModAR(nn.Module):
     def embed_obs(self, obs):
         b = next(iter(obs.values())).shape[0]
         parts = [self.embed(m, obs[m]) for m in self.cfg.observation]
-        q = self.track_query(self.query_grid) + self.memb["tracks"]
-        parts.append(q[None].expand(b, -1, -1))
+        if "tracks" in self.cfg.modalities:
+            q = self.track_query(self.query_grid) + self.memb["tracks"]
+            parts.append(q[None].expand(b, -1, -1))
         return torch.cat(parts, 1)
 
     # ---- training ----
     def visible(self, q, k):
         """ModAR's block-causal rule over roles ('obs' | ('ctx', m) | ('pred', s))."""
-        rank = MODALITIES.index
+        rank = self.cfg.modalities.index
         if k == "obs":
             return True
         if q == "obs":
@@ -226,8 +245,8 @@ class ModAR(nn.Module):
         b = batch["proprio"].shape[0]
         base = self.base(batch["proprio"], batch["task"])
         segs = [("obs", self.embed_obs(batch["obs"]), torch.ones(b), self.rope_obs)]
-        for m in MODALITIES:  # context copies, noised with tau_ctx ~ U(0.5, 1)
-            tc = 1 - 0.5 * torch.rand(b)
+        for m in cfg.modalities:  # context copies, noised with tau_ctx ~ U(1 - beta, 1)
+            tc = 1 - cfg.context_beta * torch.rand(b)
             x = tc[:, None, None] * batch["targets"][m] + (1 - tc[:, None, None]) * torch.randn_like(batch["targets"][m])
             segs.append((("ctx", m), self.embed(m, x), tc, self.rope[m]))
         taus = {}

@@ -229,44 +229,42 @@ fn bf16_mixed_precision_training_tracks_f32_and_keeps_f32_weights() {
     std::fs::remove_dir_all(dir).ok();
 }
 
-/// Data parallel: two ranks, each on half of every batch, averaging gradients, take the
-/// same steps as one trainer on the whole batch (weights, EMA and moments), and a batch
-/// that does not split evenly is refused.
-#[test]
-fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
+/// Four samples from two synthetic batches of two, `first` then `second` (each a
+/// [labeled, actionless] pair) interleaved by `order` (indices into the four).
+fn mixed_batch(cfg: &Config, order: [usize; 4]) -> modar_core::Batch {
     use candle_core::Tensor;
-    use modar_core::train::parallel::LocalReduce;
-    fast_alloc();
-    let cfg = micro();
-    // [labeled, actionless, labeled, actionless]: each half holds one labeled sample, so
-    // the action term's per-rank average is the whole batch's.
     let halves: Vec<_> =
-        (0..2).map(|k| modar_core::data::synthetic::batch(&cfg, 2, 10 + k, &Device::Cpu).unwrap()).collect();
-    let cat = |f: &dyn Fn(&modar_core::Batch) -> Tensor| Tensor::cat(&[f(&halves[0]), f(&halves[1])], 0).unwrap();
+        (0..2).map(|k| modar_core::data::synthetic::batch(cfg, 2, 10 + k, &Device::Cpu).unwrap()).collect();
+    let idx = Tensor::new(&order.map(|i| i as u32), &Device::Cpu).unwrap();
+    let pick = |f: &dyn Fn(&modar_core::Batch) -> Tensor| {
+        Tensor::cat(&[f(&halves[0]), f(&halves[1])], 0).unwrap().index_select(&idx, 0).unwrap()
+    };
     let mut batch = halves[0].clone();
-    batch.actions = cat(&|b| b.actions.clone());
-    batch.action_valid = cat(&|b| b.action_valid.clone());
-    batch.labeled = cat(&|b| b.labeled.clone());
-    batch.obs.proprio = cat(&|b| b.obs.proprio.clone());
-    batch.obs.has_proprio = cat(&|b| b.obs.has_proprio.clone());
-    batch.obs.task = cat(&|b| b.obs.task.clone());
+    batch.actions = pick(&|b| b.actions.clone());
+    batch.action_valid = pick(&|b| b.action_valid.clone());
+    batch.labeled = pick(&|b| b.labeled.clone());
+    batch.obs.proprio = pick(&|b| b.obs.proprio.clone());
+    batch.obs.has_proprio = pick(&|b| b.obs.has_proprio.clone());
+    batch.obs.task = pick(&|b| b.obs.task.clone());
     for m in halves[0].obs.frames.keys() {
-        batch.obs.frames.insert(*m, cat(&|b| b.obs.frames[m].clone()));
+        batch.obs.frames.insert(*m, pick(&|b| b.obs.frames[m].clone()));
     }
     for m in halves[0].targets.keys() {
-        batch.targets.insert(*m, cat(&|b| b.targets[m].clone()));
+        batch.targets.insert(*m, pick(&|b| b.targets[m].clone()));
     }
-    assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 0.0, 1.0, 0.0]);
+    batch
+}
 
-    let tasks = vec!["lift".to_string()];
-    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
-    let mut two = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
-    two.replicate(&[Device::Cpu], Box::new(LocalReduce::new(2))).unwrap();
-    assert_eq!(two.world(), 2);
+/// Three steps of `two` (data parallel) and of `one` on `batch`: the same losses, gradient
+/// norms, weights, EMA and samples seen.
+fn assert_steps_alike(one: &mut Trainer, two: &mut Trainer, batch: &modar_core::Batch) {
     for _ in 0..3 {
-        let (a, b) = (one.step(&batch).unwrap(), two.step(&batch).unwrap());
+        let (a, b) = (one.step(batch).unwrap(), two.step(batch).unwrap());
         assert!((a.loss - b.loss).abs() < 1e-5 * a.loss.abs().max(1.0), "loss {} vs {}", a.loss, b.loss);
         assert!((a.grad_norm - b.grad_norm).abs() < 1e-4 * a.grad_norm.max(1.0), "{} vs {}", a.grad_norm, b.grad_norm);
+        for (s, v) in &a.per_stream {
+            assert!((v - b.per_stream[s]).abs() < 1e-5 * v.abs().max(1.0), "{s}: {v} vs {}", b.per_stream[s]);
+        }
     }
     let (ca, cb) = (one.checkpoint().unwrap(), two.checkpoint().unwrap());
     for (what, x, y) in
@@ -279,6 +277,48 @@ fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
         }
     }
     assert_eq!(ca.state.samples_seen, cb.state.samples_seen);
+}
+
+/// Data parallel: two ranks, each on half of every batch, averaging gradients, take the
+/// same steps as one trainer on the whole batch (weights, EMA and moments), and a batch
+/// that does not split evenly is refused.
+#[test]
+fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
+    use modar_core::train::parallel::LocalReduce;
+    fast_alloc();
+    let cfg = micro();
+    // [labeled, actionless, labeled, actionless]: one labeled sample per half.
+    let batch = mixed_batch(&cfg, [0, 1, 2, 3]);
+    assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 0.0, 1.0, 0.0]);
+    let tasks = vec!["lift".to_string()];
+    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let mut two = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    two.replicate(&[Device::Cpu], Box::new(LocalReduce::new(2))).unwrap();
+    assert_eq!(two.world(), 2);
+    assert_steps_alike(&mut one, &mut two, &batch);
     let three = modar_core::data::synthetic::batch(&cfg, 3, 1, &Device::Cpu).unwrap();
     assert!(two.step(&three).unwrap_err().to_string().contains("does not split evenly"));
+}
+
+/// CPU ranks on their own thread pools (`--cpu-ranks`) step like one trainer too, also
+/// when the labeled samples all fall into one rank's shard: the action term divides by the
+/// whole batch's labeled count, not the shard's (a shard-local mean would weigh rank 0's
+/// two labeled samples by 1/2 each and give rank 1's none, doubling the action term).
+#[test]
+fn cpu_ranks_step_like_one_trainer_when_the_labeled_samples_are_uneven() {
+    fast_alloc();
+    let cfg = micro();
+    // [labeled, labeled, actionless, actionless]: rank 0 holds both labeled samples.
+    let batch = mixed_batch(&cfg, [0, 2, 1, 3]);
+    assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 1.0, 0.0, 0.0]);
+    let tasks = vec!["lift".to_string()];
+    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let mut two = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    two.replicate_on_cpu(2, 1).unwrap();
+    assert_eq!(two.world(), 2);
+    assert_steps_alike(&mut one, &mut two, &batch);
+    // A rank count that does not divide the configured batch is refused up front.
+    let mut three = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    let e = three.replicate_on_cpu(3, 1).unwrap_err().to_string();
+    assert!(e.contains("3 CPU ranks") && e.contains("batch_size 4"), "{e}");
 }

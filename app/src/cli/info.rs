@@ -9,9 +9,33 @@ use modar_core::formulation::{Role, TauSharing};
 use super::ModelArgs;
 use crate::session::load_model;
 
-pub fn run(args: &ModelArgs) -> Result<()> {
+#[derive(Debug, clap::Args)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Print the resolved config (every key, the preset's where a file left one out), the
+    /// parameter count and its breakdown as one JSON object instead (for other tools, e.g.
+    /// the PyTorch peer of scripts/bench-vs-torch building the same shape).
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(info: &InfoArgs) -> Result<()> {
+    let args = &info.model;
     let (model, tasks) = load_model(&args.spec()?)?;
     let cfg = model.config().clone();
+    if info.json {
+        let breakdown: serde_json::Map<String, serde_json::Value> =
+            model.parameter_breakdown().into_iter().map(|(part, n)| (part.to_string(), n.into())).collect();
+        let out = serde_json::json!({
+            "config": cfg,
+            "parameters": model.params().count(),
+            "parameter_breakdown": breakdown,
+            "observation_tokens": model.observation_tokens(),
+        });
+        println!("{out}");
+        return Ok(());
+    }
     let m = &cfg.model;
     if let Some(path) = &args.checkpoint {
         let ckpt = Checkpoint::load(path)?;

@@ -14,6 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::ModelArgs;
+use super::cpu_ranks::{self, CpuRanks};
 
 #[derive(Debug, Args)]
 pub struct LossArgs {
@@ -32,6 +33,10 @@ pub struct LossArgs {
     /// the config's [train] table.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Data-parallel CPU ranks for --train-steps, as `modar train --cpu-ranks` (auto: one
+    /// per core when they split the batch; 1: one rank using every core).
+    #[arg(long, default_value = "auto")]
+    cpu_ranks: CpuRanks,
 }
 
 pub fn run(args: &LossArgs) -> Result<()> {
@@ -40,7 +45,11 @@ pub fn run(args: &LossArgs) -> Result<()> {
     cfg.train.seed = args.seed;
     cfg.train.lr = args.lr;
     cfg.train.warmup_samples = 0;
+    cfg.train.batch_size = args.batch;
     let dev = args.model.device.open()?;
+    // Only the training steps use ranks; the initial pass below is one rank's.
+    let requested = if args.train_steps > 0 { args.cpu_ranks } else { CpuRanks::Count(1) };
+    let ranks = cpu_ranks::prepare(requested, &dev, args.batch)?;
     let mut trainer = Trainer::new(&cfg, None, Vec::new(), &dev)?;
     trainer.set_compute_dtype(args.model.precision.dtype());
     let batch = synthetic::batch(&cfg, args.batch, args.seed.wrapping_add(1), &dev)?;
@@ -68,6 +77,9 @@ pub fn run(args: &LossArgs) -> Result<()> {
     if args.train_steps == 0 {
         return Ok(());
     }
+    cpu_ranks::replicate(&mut trainer, ranks)?;
+    // The peak memory of the steps alone, not of the single-rank initial pass above.
+    let peak_known = reset_peak_rss();
     let t = Instant::now();
     let mut optimizer_secs = 0.0;
     for step in 1..=args.train_steps {
@@ -79,12 +91,34 @@ pub fn run(args: &LossArgs) -> Result<()> {
     }
     let n = args.train_steps as f64;
     let secs = t.elapsed().as_secs_f64() / n;
+    let on = match ranks {
+        (1, _) => String::new(),
+        (r, t) => format!(" on {r} CPU ranks of {t} thread(s)"),
+    };
+    let peak = match peak_rss_bytes() {
+        Some(b) if peak_known => format!(", peak RSS {:.2} GB", b as f64 / 1e9),
+        _ => String::new(),
+    };
     println!(
-        "train step (forward + backward + clip, AdamW, EMA): {secs:.3} s at batch {} (optimizer {:.3} s)",
+        "train step (forward + backward + clip, AdamW, EMA): {secs:.3} s at batch {}{on} (optimizer {:.3} s){peak}",
         args.batch,
         optimizer_secs / n
     );
     Ok(())
+}
+
+/// Resets the process's peak resident set size (Linux: `5` into /proc/self/clear_refs);
+/// false where that is not possible.
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// The peak resident set size since the last reset (VmHWM of /proc/self/status).
+fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 fn print_loss(label: &str, total: f32, per_stream: &std::collections::BTreeMap<Stream, f32>) {

@@ -2,6 +2,7 @@
 //! into the service layer's plain types ([`crate::session`]) and prints the result.
 
 mod bench;
+mod cpu_ranks;
 mod data;
 mod export;
 mod gui;
@@ -38,7 +39,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Print a model's streams, token counts and parameter count.
-    Info(ModelArgs),
+    Info(info::InfoArgs),
     /// Run the training objective on a generated batch: per-stream losses and timings;
     /// with --train-steps, AdamW steps on that fixed batch (the loss must fall).
     Loss(loss::LossArgs),

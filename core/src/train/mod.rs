@@ -67,6 +67,8 @@ pub struct Trainer {
     /// Data-parallel ranks 1.. (see [`Trainer::replicate`]).
     replicas: Vec<Trainer>,
     reduce: Option<Box<dyn parallel::GradReduce>>,
+    /// One thread pool per rank when the ranks share this CPU ([`Trainer::replicate_on_cpu`]).
+    rank_pools: Vec<rayon::ThreadPool>,
     tasks: Vec<String>,
     /// The training episodes' camera, written into checkpoints ([`Trainer::set_camera`]).
     camera: Option<crate::data::episode::CameraInfo>,
@@ -258,6 +260,7 @@ impl Trainer {
             keeps_ema: true,
             replicas: Vec::new(),
             reduce: None,
+            rank_pools: Vec::new(),
         })
     }
 
@@ -292,23 +295,22 @@ impl Trainer {
     /// [`ModarError::NonFinite`] and leaves weights, EMA and moments untouched. With
     /// replicas ([`Trainer::replicate`]) the batch is split across them (data parallel).
     pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
-        if !self.replicas.is_empty() {
-            return self.step_parallel(batch);
-        }
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
-        let noise = TrainingNoise::sample(self.config(), b, &mut rng, self.model.device())?;
+        // Data-parallel ranks shard one draw for the whole batch, made on the CPU.
+        let on = if self.replicas.is_empty() { self.model.device().clone() } else { Device::Cpu };
+        let noise = TrainingNoise::sample(self.config(), b, &mut rng, &on)?;
         self.step_with_noise(batch, &noise)
     }
 
     /// [`Trainer::step`] with the flow times and noise given instead of drawn from the
-    /// step's stream (on one device; a benchmark repeats one batch and its noise).
+    /// step's stream (a benchmark repeats one batch and its noise).
     pub fn step_with_noise(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
         if !self.replicas.is_empty() {
-            return Err(ModarError::Batch("given noise is for one device; data-parallel steps draw their own".into()));
+            return self.step_parallel(batch, noise);
         }
         let batch = &batch.to_device(self.model.device())?;
-        let (value, per_stream, g) = self.gradients(batch, noise)?;
+        let (value, per_stream, g) = self.gradients(batch, noise, None)?;
         self.apply(g, batch.batch_size()?, value, per_stream)
     }
 
@@ -319,9 +321,10 @@ impl Trainer {
         &self,
         batch: &Batch,
         noise: &TrainingNoise,
+        action_norm: Option<f32>,
     ) -> Result<(f32, BTreeMap<Stream, f32>, Vec<Option<Tensor>>)> {
         let step = self.state.step + 1;
-        let loss = training_loss(&self.model, batch, noise)?;
+        let loss = objective::training_loss_of_shard(&self.model, batch, noise, action_norm)?;
         let value = loss.total.to_scalar::<f32>()?;
         if !value.is_finite() {
             return Err(ModarError::NonFinite { step, what: "the loss".into(), value: value as f64 });
@@ -406,22 +409,63 @@ impl Trainer {
         Ok(())
     }
 
+    /// Data parallel on this CPU: `ranks` ranks (this trainer and `ranks - 1` replicas),
+    /// each on its own thread pool of `threads_per_rank` threads, averaging in memory
+    /// ([`parallel::LocalReduce`]). On a small model this beats one rank whose every op is
+    /// split across the cores: the ops are too short for their split to pay (measured on
+    /// the tiny-sim step: 0.39 s on one 2-thread rank, 0.23 s on two 1-thread ranks;
+    /// docs/benchmarks.md). Steps equal one rank's on the whole batch (the same noise
+    /// draws, the action term over the whole batch's labeled samples) up to float rounding.
+    pub fn replicate_on_cpu(&mut self, ranks: usize, threads_per_rank: usize) -> Result<()> {
+        if !matches!(self.model.device(), Device::Cpu) {
+            return Err(ModarError::Device {
+                device: crate::device::describe(self.model.device()),
+                reason: "CPU ranks need the model on the CPU".into(),
+            });
+        }
+        let batch = self.config().train.batch_size;
+        if ranks < 2 || batch % ranks != 0 {
+            return Err(ModarError::Batch(format!(
+                "{ranks} CPU ranks: need at least 2, and batch_size {batch} must divide by them"
+            )));
+        }
+        let pools = (0..ranks)
+            .map(|r| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads_per_rank.max(1))
+                    .thread_name(move |i| format!("modar-rank{r}-{i}"))
+                    .build()
+                    .map_err(|e| ModarError::Device {
+                        device: "cpu".into(),
+                        reason: format!("rank {r}'s threads: {e}"),
+                    })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        self.replicate(&vec![Device::Cpu; ranks - 1], Box::new(parallel::LocalReduce::new(ranks)))?;
+        self.rank_pools = pools;
+        Ok(())
+    }
+
     /// Ranks taking part in each step (1 without replicas).
     pub fn world(&self) -> usize {
         1 + self.replicas.len()
     }
 
-    fn step_parallel(&mut self, batch: &Batch) -> Result<StepReport> {
+    fn step_parallel(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
         let world = self.world();
         let b = batch.batch_size()?;
         if b % world != 0 {
             return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
         }
         let shard = b / world;
-        let mut rng = step_rng(self.state.seed, self.state.step);
-        let noise = TrainingNoise::sample(self.config(), b, &mut rng, &Device::Cpu)?;
+        // The action term divides by the labeled samples of the whole batch, not a shard's:
+        // each rank divides its sum by a 1/world share of them, so the mean over ranks is
+        // one rank's loss on the whole batch even when the shards hold different counts.
+        let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
+        let action_norm = labeled.max(1.0) / world as f32;
         let reduce = self.reduce.take().ok_or_else(|| ModarError::Batch("data parallel without a reduction".into()))?;
         let mut replicas = std::mem::take(&mut self.replicas);
+        let pools = std::mem::take(&mut self.rank_pools);
         let results: Vec<Result<StepReport>> = {
             let mut ranks: Vec<&mut Trainer> = vec![&mut *self];
             ranks.extend(replicas.iter_mut());
@@ -431,12 +475,12 @@ impl Trainer {
                     .into_iter()
                     .enumerate()
                     .map(|(rank, trainer)| {
-                        let (noise, batch) = (&noise, batch);
-                        scope.spawn(move || -> Result<StepReport> {
+                        let (noise, batch, pool) = (noise, batch, pools.get(rank));
+                        let mut work = move || -> Result<StepReport> {
                             let dev = trainer.model.device().clone();
                             let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
                             let noise = noise.shard(rank * shard, shard, &dev)?;
-                            let (loss, per_stream, g) = trainer.gradients(&part, &noise)?;
+                            let (loss, per_stream, g) = trainer.gradients(&part, &noise, Some(action_norm))?;
                             // A variable no rank's loss reaches stays without a gradient (as on
                             // one device); the reduction carries a 0/1 flag per variable.
                             let mut sums: Vec<f32> = g.iter().map(|gi| if gi.is_some() { 1.0 } else { 0.0 }).collect();
@@ -457,6 +501,12 @@ impl Trainer {
                             let loss = rest[rest.len() - 1];
                             let per_stream = per_stream.keys().copied().zip(rest.iter().copied()).collect();
                             trainer.apply(g, b, loss, per_stream)
+                        };
+                        // A CPU rank runs on its own pool: its ops' parallel loops stay on its
+                        // threads, and its allocator heap lives as long as the pool.
+                        scope.spawn(move || match pool {
+                            Some(p) => p.install(work),
+                            None => work(),
                         })
                     })
                     .collect();
@@ -468,6 +518,7 @@ impl Trainer {
         };
         self.replicas = replicas;
         self.reduce = Some(reduce);
+        self.rank_pools = pools;
         let mut results = results.into_iter();
         let report = results.next().ok_or_else(|| ModarError::Batch("no rank 0".into()))??;
         for r in results {

@@ -218,12 +218,35 @@ pub fn loss_weight(tau: &Tensor, delta: f64) -> Result<Tensor> {
 /// and valid steps only (§3.2: "We include the action term only for examples with action
 /// labels").
 pub fn training_loss(model: &Wam, batch: &Batch, noise: &TrainingNoise) -> Result<Loss> {
+    training_loss_of_shard(model, batch, noise, None)
+}
+
+/// [`training_loss`] of one data-parallel shard: with `action_norm`, the action term
+/// divides its sum over labeled samples by that count (the whole batch's labeled samples
+/// over the ranks) instead of the shard's own, so the mean over ranks is the whole
+/// batch's loss however the labeled samples fall into shards.
+pub fn training_loss_of_shard(
+    model: &Wam,
+    batch: &Batch,
+    noise: &TrainingNoise,
+    action_norm: Option<f32>,
+) -> Result<Loss> {
     let out = training_forward(model, batch, noise)?;
-    loss_from_output(model.config(), batch, noise, &out)
+    loss_of(model.config(), batch, noise, &out, action_norm)
 }
 
 /// The loss of a finished forward pass (see [`training_loss`]).
 pub fn loss_from_output(cfg: &Config, batch: &Batch, noise: &TrainingNoise, out: &TrainingOutput) -> Result<Loss> {
+    loss_of(cfg, batch, noise, out, None)
+}
+
+fn loss_of(
+    cfg: &Config,
+    batch: &Batch,
+    noise: &TrainingNoise,
+    out: &TrainingOutput,
+    action_norm: Option<f32>,
+) -> Result<Loss> {
     let delta = cfg.objective.delta;
     let mut total: Option<Tensor> = None;
     let mut per_stream = BTreeMap::new();
@@ -238,8 +261,11 @@ pub fn loss_from_output(cfg: &Config, batch: &Batch, noise: &TrainingNoise, out:
                 let steps = valid.sum(1)?.maximum(1.0)?;
                 let per_sample = ((per_step * &valid)?.sum(1)? / steps)?;
                 let labeled = batch.labeled.to_dtype(DType::F32)?;
-                let n = labeled.sum_all()?.maximum(1.0)?;
-                ((per_sample * w)? * labeled)?.sum_all()?.broadcast_div(&n)?
+                let sum = ((per_sample * w)? * &labeled)?.sum_all()?;
+                match action_norm {
+                    Some(n) => sum.affine(1.0 / n as f64, 0.0)?,
+                    None => sum.broadcast_div(&labeled.sum_all()?.maximum(1.0)?)?,
+                }
             }
         };
         per_stream.insert(s, term.to_scalar::<f32>()?);

@@ -58,8 +58,15 @@ pub(super) fn streams_text(per_stream: &std::collections::BTreeMap<Stream, f32>)
     per_stream.iter().map(|(s, v)| format!("{s} {v:.3}")).collect::<Vec<_>>().join(" ")
 }
 
-/// One training step's line.
-pub(super) fn log_step(metrics: &mut Metrics, r: &StepReport, samples_per_sec: f64, train_secs: f64) -> Result<()> {
+/// One training step's line; `data_wait_secs` is the part of the step spent waiting for
+/// its batch (the data pipeline falling behind shows there).
+pub(super) fn log_step(
+    metrics: &mut Metrics,
+    r: &StepReport,
+    samples_per_sec: f64,
+    train_secs: f64,
+    data_wait_secs: f64,
+) -> Result<()> {
     metrics.write(json!({
         "kind": "train",
         "step": r.step,
@@ -69,5 +76,6 @@ pub(super) fn log_step(metrics: &mut Metrics, r: &StepReport, samples_per_sec: f
         "lr": r.lr,
         "samples_per_sec": samples_per_sec,
         "train_secs": train_secs,
+        "data_wait_secs": data_wait_secs,
     }))
 }

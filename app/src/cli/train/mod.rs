@@ -27,6 +27,7 @@ use serde_json::json;
 
 use self::data::{episodes, inspected_frames, open_data};
 use self::metrics::{Metrics, log_step, streams_json, streams_text};
+use super::cpu_ranks::{self, CpuRanks};
 use super::inspect::close;
 
 use crate::session::rerun::{ObservationSpec, SamplingSpec, log_inference, recording, robot};
@@ -40,6 +41,11 @@ pub struct TrainArgs {
     /// batch size must divide by N). Needs a CUDA build.
     #[arg(long, default_value_t = 1)]
     gpus: usize,
+    /// Data-parallel ranks on the CPU, one per core by default (`auto`: as many as
+    /// threads that split the batch evenly); 1 runs one rank whose ops use every core.
+    /// The same steps either way, up to float rounding; on small models ranks are faster.
+    #[arg(long, default_value = "auto")]
+    cpu_ranks: CpuRanks,
     /// f32, or bf16 mixed precision (f32 master weights, AdamW moments and EMA).
     #[arg(long, default_value = "f32")]
     precision: Precision,
@@ -238,11 +244,15 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         eprintln!("removed {partials} partial checkpoint file(s) left by an interrupted run");
     }
     let latest = dir.latest()?;
+    // CPU ranks are planned before the first tensor op (`cpu_ranks::prepare`).
+    let plan = |cfg: &Config| cpu_ranks::prepare(args.cpu_ranks, &dev, cfg.train.batch_size);
+    let mut ranks = (1, 1);
     let mut trainer = if args.resume {
         let path = latest.with_context(|| format!("--resume: {} holds no checkpoint", dir.checkpoints().display()))?;
         let ckpt = Checkpoint::load(&path)?;
         let mut cfg = base_config(args)?.unwrap_or_else(|| ckpt.config.clone());
         apply_overrides(&mut cfg, args)?;
+        ranks = plan(&cfg)?;
         let trainer = Trainer::resume(&ckpt, Some(&cfg), &path, &dev)?;
         eprintln!("resuming {} at step {}", path.display(), trainer.state().step);
         trainer
@@ -258,6 +268,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             let ckpt = Checkpoint::load(path)?;
             let mut cfg = base_config(args)?.unwrap_or_else(|| ckpt.config.clone());
             apply_overrides(&mut cfg, args)?;
+            ranks = plan(&cfg)?;
             if let Some(stats) = &ckpt.stats {
                 stats.save(&args.out.join("stats.json"))?;
             }
@@ -286,13 +297,17 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             eprintln!("fine-tuning from {} (a new optimizer, from step 0)", path.display());
             t
         } else {
-            fresh(args, &dev)?
+            fresh(args, &dev, |cfg| {
+                ranks = plan(cfg)?;
+                Ok(())
+            })?
         }
     };
     trainer.set_compute_dtype(args.precision.dtype());
     if args.gpus > 1 {
         data_parallel(&mut trainer, args.gpus)?;
     }
+    cpu_ranks::replicate(&mut trainer, ranks)?;
     if trainer.state().step >= args.steps {
         println!("already at step {} (--steps {}); nothing to do", trainer.state().step, args.steps);
         return Ok(());
@@ -407,12 +422,14 @@ fn fit_to_data(cfg: &mut Config, data: &std::path::Path) -> Result<()> {
 }
 
 /// A fresh run of --preset or --config: normalization statistics from the training split.
-fn fresh(args: &TrainArgs, dev: &Device) -> Result<Trainer> {
+/// A new run's trainer; `planned` sees the final config before the first tensor op.
+fn fresh(args: &TrainArgs, dev: &Device, planned: impl FnOnce(&Config) -> Result<()>) -> Result<Trainer> {
     let mut cfg = base_config(args)?.context("give --preset or --config (or --resume, or --init)")?;
     if args.fit_to_data {
         fit_to_data(&mut cfg, &args.data)?;
     }
     apply_overrides(&mut cfg, args)?;
+    planned(&cfg)?;
     let (train_entries, _) = episodes(&args.data, args.val_data.as_deref(), &cfg)?;
     let tasks = task_names(&train_entries);
     let files: Vec<PathBuf> = train_entries.iter().map(|e| e.path.clone()).collect();
@@ -471,7 +488,7 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
         trainer.state_mut().train_secs += secs;
         let rate = t.batch_size as f64 / secs;
         samples_per_sec = if samples_per_sec == 0.0 { rate } else { 0.9 * samples_per_sec + 0.1 * rate };
-        log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs)?;
+        log_step(&mut metrics, &report, samples_per_sec, trainer.state().train_secs, data_wait_secs)?;
         if let Some(l) = log {
             let scalars = StepScalars {
                 step: report.step,
