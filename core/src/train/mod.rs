@@ -298,7 +298,7 @@ impl Trainer {
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
         // Data-parallel ranks shard one draw for the whole batch, made on the CPU.
-        let on = if self.replicas.is_empty() { self.model.device().clone() } else { Device::Cpu };
+        let on = if self.world() == 1 { self.model.device().clone() } else { Device::Cpu };
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, &on)?;
         self.step_with_noise(batch, &noise)
     }
@@ -306,6 +306,9 @@ impl Trainer {
     /// [`Trainer::step`] with the flow times and noise given instead of drawn from the
     /// step's stream (a benchmark repeats one batch and its noise).
     pub fn step_with_noise(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
+        if !self.rank_pools.is_empty() {
+            return self.step_cpu_ranks(batch, noise);
+        }
         if !self.replicas.is_empty() {
             return self.step_parallel(batch, noise);
         }
@@ -409,9 +412,10 @@ impl Trainer {
         Ok(())
     }
 
-    /// Data parallel on this CPU: `ranks` ranks (this trainer and `ranks - 1` replicas),
-    /// each on its own thread pool of `threads_per_rank` threads, averaging in memory
-    /// ([`parallel::LocalReduce`]). On a small model this beats one rank whose every op is
+    /// Data parallel on this CPU: `ranks` ranks, each on its own thread pool of
+    /// `threads_per_rank` threads, computing the gradients of its shard of every batch
+    /// with the one set of weights (in one process the ranks share them: no replica, no
+    /// second optimizer); their mean takes one AdamW step. On a small model this beats one rank whose every op is
     /// split across the cores: the ops are too short for their split to pay (measured on
     /// the tiny-sim step: 0.39 s on one 2-thread rank, 0.23 s on two 1-thread ranks;
     /// docs/benchmarks.md). Steps equal one rank's on the whole batch (the same noise
@@ -441,14 +445,77 @@ impl Trainer {
                     })
             })
             .collect::<Result<Vec<_>>>()?;
-        self.replicate(&vec![Device::Cpu; ranks - 1], Box::new(parallel::LocalReduce::new(ranks)))?;
+        if !self.replicas.is_empty() {
+            return Err(ModarError::Batch("CPU ranks on a trainer that already has replicas".into()));
+        }
         self.rank_pools = pools;
         Ok(())
     }
 
-    /// Ranks taking part in each step (1 without replicas).
+    /// Ranks taking part in each step (1 without replicas or CPU ranks).
     pub fn world(&self) -> usize {
-        1 + self.replicas.len()
+        if self.rank_pools.is_empty() { 1 + self.replicas.len() } else { self.rank_pools.len() }
+    }
+
+    /// A step on the CPU ranks of [`Trainer::replicate_on_cpu`]: each rank's pool computes
+    /// its shard's gradients against the shared weights, concurrently; their mean (the
+    /// action term normalised over the whole batch, as in [`Trainer::step_parallel`]) takes
+    /// the one optimizer step.
+    fn step_cpu_ranks(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
+        let world = self.rank_pools.len();
+        let b = batch.batch_size()?;
+        if b % world != 0 {
+            return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
+        }
+        let shard = b / world;
+        let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
+        let action_norm = labeled.max(1.0) / world as f32;
+        let this = &*self;
+        let results: Vec<_> = std::thread::scope(|scope| {
+            let handles: Vec<_> = this
+                .rank_pools
+                .iter()
+                .enumerate()
+                .map(|(rank, pool)| {
+                    // The rank's work runs on its pool: its ops' parallel loops stay on its
+                    // threads, and its allocator heap lives as long as the pool.
+                    scope.spawn(move || {
+                        pool.install(|| {
+                            let part = batch.shard(rank * shard, shard)?.to_device(&Device::Cpu)?;
+                            let noise = noise.shard(rank * shard, shard, &Device::Cpu)?;
+                            this.gradients(&part, &noise, Some(action_norm))
+                        })
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch("a training rank panicked".into()))))
+                .collect()
+        });
+        let mut loss = 0f32;
+        let mut per_stream: BTreeMap<Stream, f32> = BTreeMap::new();
+        let mut sum: Vec<Option<Tensor>> = vec![None; self.vars.len()];
+        for r in results {
+            let (l, ps, g) = r?;
+            loss += l;
+            for (s, v) in ps {
+                *per_stream.entry(s).or_default() += v;
+            }
+            for (acc, gi) in sum.iter_mut().zip(g) {
+                if let Some(gi) = gi {
+                    *acc = Some(match acc.take() {
+                        Some(a) => (a + gi)?,
+                        None => gi,
+                    });
+                }
+            }
+        }
+        let k = 1.0 / world as f64;
+        let mean =
+            sum.into_iter().map(|g| g.map(|g| g.affine(k, 0.0)).transpose()).collect::<candle_core::Result<_>>()?;
+        per_stream.values_mut().for_each(|v| *v /= world as f32);
+        self.apply(mean, b, loss / world as f32, per_stream)
     }
 
     fn step_parallel(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
@@ -465,7 +532,6 @@ impl Trainer {
         let action_norm = labeled.max(1.0) / world as f32;
         let reduce = self.reduce.take().ok_or_else(|| ModarError::Batch("data parallel without a reduction".into()))?;
         let mut replicas = std::mem::take(&mut self.replicas);
-        let pools = std::mem::take(&mut self.rank_pools);
         let results: Vec<Result<StepReport>> = {
             let mut ranks: Vec<&mut Trainer> = vec![&mut *self];
             ranks.extend(replicas.iter_mut());
@@ -475,8 +541,8 @@ impl Trainer {
                     .into_iter()
                     .enumerate()
                     .map(|(rank, trainer)| {
-                        let (noise, batch, pool) = (noise, batch, pools.get(rank));
-                        let mut work = move || -> Result<StepReport> {
+                        let (noise, batch) = (noise, batch);
+                        scope.spawn(move || -> Result<StepReport> {
                             let dev = trainer.model.device().clone();
                             let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
                             let noise = noise.shard(rank * shard, shard, &dev)?;
@@ -501,12 +567,6 @@ impl Trainer {
                             let loss = rest[rest.len() - 1];
                             let per_stream = per_stream.keys().copied().zip(rest.iter().copied()).collect();
                             trainer.apply(g, b, loss, per_stream)
-                        };
-                        // A CPU rank runs on its own pool: its ops' parallel loops stay on its
-                        // threads, and its allocator heap lives as long as the pool.
-                        scope.spawn(move || match pool {
-                            Some(p) => p.install(work),
-                            None => work(),
                         })
                     })
                     .collect();
@@ -518,7 +578,6 @@ impl Trainer {
         };
         self.replicas = replicas;
         self.reduce = Some(reduce);
-        self.rank_pools = pools;
         let mut results = results.into_iter();
         let report = results.next().ok_or_else(|| ModarError::Batch("no rank 0".into()))??;
         for r in results {
