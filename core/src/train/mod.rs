@@ -293,7 +293,8 @@ impl Trainer {
 
     /// One optimizer step on `batch`. A non-finite loss or gradient returns
     /// [`ModarError::NonFinite`] and leaves weights, EMA and moments untouched. With
-    /// replicas ([`Trainer::replicate`]) the batch is split across them (data parallel).
+    /// replicas ([`Trainer::replicate`]) or CPU ranks ([`Trainer::replicate_on_cpu`]) the
+    /// batch is split across them (data parallel).
     pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
         let b = batch.batch_size()?;
         let mut rng = step_rng(self.state.seed, self.state.step);
@@ -415,10 +416,10 @@ impl Trainer {
     /// Data parallel on this CPU: `ranks` ranks, each on its own thread pool of
     /// `threads_per_rank` threads, computing the gradients of its shard of every batch
     /// with the one set of weights (in one process the ranks share them: no replica, no
-    /// second optimizer); their mean takes one AdamW step. On a small model this beats one rank whose every op is
-    /// split across the cores: the ops are too short for their split to pay (measured on
-    /// the tiny-sim step: 0.39 s on one 2-thread rank, 0.23 s on two 1-thread ranks;
-    /// docs/benchmarks.md). Steps equal one rank's on the whole batch (the same noise
+    /// second optimizer); their mean takes one AdamW step. On a small model this beats
+    /// one rank whose every op is split across the cores: the ops are too short for their
+    /// split to pay (measured on the tiny-sim step: 0.39 s on one 2-thread rank, 0.25 s
+    /// on two 1-thread ranks; docs/benchmarks.md). Steps equal one rank's on the whole batch (the same noise
     /// draws, the action term over the whole batch's labeled samples) up to float rounding.
     pub fn replicate_on_cpu(&mut self, ranks: usize, threads_per_rank: usize) -> Result<()> {
         if !matches!(self.model.device(), Device::Cpu) {
@@ -433,6 +434,9 @@ impl Trainer {
                 "{ranks} CPU ranks: need at least 2, and batch_size {batch} must divide by them"
             )));
         }
+        if !self.replicas.is_empty() {
+            return Err(ModarError::Batch("CPU ranks on a trainer that already has replicas".into()));
+        }
         let pools = (0..ranks)
             .map(|r| {
                 rayon::ThreadPoolBuilder::new()
@@ -445,9 +449,6 @@ impl Trainer {
                     })
             })
             .collect::<Result<Vec<_>>>()?;
-        if !self.replicas.is_empty() {
-            return Err(ModarError::Batch("CPU ranks on a trainer that already has replicas".into()));
-        }
         self.rank_pools = pools;
         Ok(())
     }

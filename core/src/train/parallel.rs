@@ -4,7 +4,8 @@
 //! batch; after the backward pass every rank hands its gradients to a [`GradReduce`] and
 //! gets back the average over all ranks, so every rank takes the same AdamW step. The
 //! gradients travel as one flat buffer per rank (one collective per step, not one per
-//! tensor). [`LocalReduce`] averages in memory (CPU ranks in one process, and the tests);
+//! tensor). [`LocalReduce`] averages in memory (replicas that are threads of one process:
+//! the tests; CPU ranks share their weights instead, `Trainer::replicate_on_cpu`);
 //! with the `cuda` feature [`nccl::NcclReduce`] all-reduces over NCCL between GPUs.
 
 use std::sync::{Barrier, Mutex};
