@@ -86,6 +86,31 @@ fn loss_pass_reports_every_stream_and_trains_down() {
     assert!(last < first / 2.0, "{first} -> {last}\n{out}");
 }
 
+/// `--cpu-ranks 2` through the binary: the generated batch of 2 is one labeled and one
+/// actionless sample, so each rank holds one kind, and the steps must still be one rank's
+/// (the action term normalised over the whole batch). A count that does not split the
+/// batch is refused, naming the flag.
+#[test]
+fn cpu_ranks_train_like_one_rank_and_a_bad_count_is_refused() {
+    let losses = |ranks: &str| -> Vec<f32> {
+        let (ok, out, err) =
+            run_modar(&["loss", "--preset", "tiny", "--batch", "2", "--train-steps", "3", "--cpu-ranks", ranks]);
+        assert!(ok, "{err}");
+        let line = out.lines().find(|l| l.starts_with("step 3:")).unwrap_or_else(|| panic!("{out}"));
+        line.split(|c: char| c == '(' || c == ',' || c == ')')
+            .filter_map(|part| part.split_whitespace().last()?.parse().ok())
+            .collect()
+    };
+    let (one, two) = (losses("1"), losses("2"));
+    assert_eq!(one.len(), 6, "{one:?}");
+    for (a, b) in one.iter().zip(&two) {
+        assert!((a - b).abs() <= 1e-3 * a.abs().max(1.0), "one rank {one:?} against two {two:?}");
+    }
+    let (ok, _, err) =
+        run_modar(&["loss", "--preset", "tiny", "--batch", "2", "--train-steps", "1", "--cpu-ranks", "3"]);
+    assert!(!ok && err.contains("--cpu-ranks 3") && err.contains("batch size 2"), "{err}");
+}
+
 #[test]
 fn sample_runs_every_phase_of_the_plan() {
     let (ok, out, err) = run_modar(&["sample", "--preset", "tiny", "--steps", "2"]);
