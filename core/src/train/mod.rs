@@ -106,6 +106,29 @@ fn loaded(
     Ok(model)
 }
 
+/// How a data-parallel step splits its batch across `world` ranks.
+struct Split {
+    /// The whole batch's samples.
+    b: usize,
+    /// Samples per rank.
+    shard: usize,
+    /// What each rank's action term divides its sum by: the whole batch's labeled samples
+    /// over the ranks, not its shard's own, so the mean over ranks is one rank's loss on
+    /// the whole batch even when the shards hold different counts.
+    action_norm: f32,
+}
+
+impl Split {
+    fn of(batch: &Batch, world: usize) -> Result<Self> {
+        let b = batch.batch_size()?;
+        if b % world != 0 {
+            return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
+        }
+        let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
+        Ok(Self { b, shard: b / world, action_norm: labeled.max(1.0) / world as f32 })
+    }
+}
+
 /// Learning rate after `samples` training samples: linear warmup, then constant, then
 /// (with `decay_samples`) linear decay to zero from `decay_start_samples`, zero after it.
 pub fn learning_rate(t: &TrainConfig, samples: u64) -> f64 {
@@ -463,14 +486,8 @@ impl Trainer {
     /// action term normalised over the whole batch, as in [`Trainer::step_parallel`]) takes
     /// the one optimizer step.
     fn step_cpu_ranks(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
-        let world = self.rank_pools.len();
-        let b = batch.batch_size()?;
-        if b % world != 0 {
-            return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
-        }
-        let shard = b / world;
-        let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
-        let action_norm = labeled.max(1.0) / world as f32;
+        let world = self.world();
+        let Split { b, shard, action_norm } = Split::of(batch, world)?;
         let this = &*self;
         let results: Vec<_> = std::thread::scope(|scope| {
             let handles: Vec<_> = this
@@ -521,16 +538,7 @@ impl Trainer {
 
     fn step_parallel(&mut self, batch: &Batch, noise: &TrainingNoise) -> Result<StepReport> {
         let world = self.world();
-        let b = batch.batch_size()?;
-        if b % world != 0 {
-            return Err(ModarError::Batch(format!("batch {b} does not split evenly across {world} ranks")));
-        }
-        let shard = b / world;
-        // The action term divides by the labeled samples of the whole batch, not a shard's:
-        // each rank divides its sum by a 1/world share of them, so the mean over ranks is
-        // one rank's loss on the whole batch even when the shards hold different counts.
-        let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
-        let action_norm = labeled.max(1.0) / world as f32;
+        let Split { b, shard, action_norm } = Split::of(batch, world)?;
         let reduce = self.reduce.take().ok_or_else(|| ModarError::Batch("data parallel without a reduction".into()))?;
         let mut replicas = std::mem::take(&mut self.replicas);
         let results: Vec<Result<StepReport>> = {
@@ -542,7 +550,6 @@ impl Trainer {
                     .into_iter()
                     .enumerate()
                     .map(|(rank, trainer)| {
-                        let (noise, batch) = (noise, batch);
                         scope.spawn(move || -> Result<StepReport> {
                             let dev = trainer.model.device().clone();
                             let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
