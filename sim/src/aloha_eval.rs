@@ -37,9 +37,9 @@ pub fn camera_size(policy: &ModelPolicy, checkpoint: &std::path::Path, task: &st
             checkpoint.display()
         ))
     })?;
-    let mut env = AlohaEnv::new(task, Some((info.width, info.height)))?;
+    let mut env = AlohaEnv::new(task, None)?;
     env.reset(0);
-    let top = env.top_camera()?;
+    let top = env.top_camera_at((info.width, info.height))?;
     let same_pose = top.world_from_camera.iter().zip(&info.world_from_camera).all(|(a, b)| (a - b).abs() < 1e-6);
     if !same_pose || (top.fy - info.fy).abs() > 1e-6 * top.fy {
         return Err(SimError::Policy(format!(
