@@ -363,26 +363,21 @@ impl AlohaEnv {
     /// right, y down, z forward), at the renderer's size.
     pub fn top_camera(&self) -> Result<modar_core::data::episode::CameraInfo> {
         let (_, w, h) = self.renderer.as_ref().ok_or_else(|| SimError::Render("opened without a renderer".into()))?;
-        self.top_camera_at((*w, *h))
-    }
-
-    /// The `top` camera as it would render at `(width, height)`: no renderer needed.
-    pub fn top_camera_at(&self, (w, h): (usize, usize)) -> Result<modar_core::data::episode::CameraInfo> {
         let cam = self.top.ok_or_else(|| err(self.scene.task, "no camera `top`"))?;
         let fovy = self.scene.model.cam_fovy()[cam];
-        let fy = (h as f64 / 2.0) / (fovy.to_radians() / 2.0).tan();
+        let fy = (*h as f64 / 2.0) / (fovy.to_radians() / 2.0).tan();
         let p = self.data.cam_xpos()[cam];
         let m = self.data.cam_xmat()[cam];
         // MuJoCo's camera looks along -z with y up: OpenCV's axes are (x, -y, -z)
         let world_from_camera =
             [m[0], -m[1], -m[2], p[0], m[3], -m[4], -m[5], p[1], m[6], -m[7], -m[8], p[2], 0.0, 0.0, 0.0, 1.0];
         Ok(modar_core::data::episode::CameraInfo {
-            width: w,
-            height: h,
+            width: *w,
+            height: *h,
             fx: fy,
             fy,
-            cx: w as f64 / 2.0,
-            cy: h as f64 / 2.0,
+            cx: *w as f64 / 2.0,
+            cy: *h as f64 / 2.0,
             world_from_camera,
         })
     }
@@ -522,11 +517,5 @@ mod tests {
             }
         }
         assert!(centres[1] > centres[0] + 30.0, "the cube moved +0.2 m in x: image columns {centres:?}");
-        // the camera an evaluation checks a checkpoint against, read without a renderer,
-        // is the one this renderer records
-        let mut bare = AlohaEnv::new("aloha_transfer_cube", None).unwrap();
-        bare.reset(0);
-        assert_eq!(bare.top_camera_at((640, 480)).unwrap(), env.top_camera().unwrap());
-        assert!(bare.top_camera().is_err(), "top_camera needs the renderer's size");
     }
 }

@@ -27,19 +27,19 @@ impl AlohaPolicy {
     }
 }
 
-/// The camera size (width, height) a checkpoint must be evaluated at: that of the ALOHA
-/// `top` camera episodes it was trained on. Refused, naming the checkpoint, where they
-/// came from another camera.
-pub fn camera_size(policy: &ModelPolicy, checkpoint: &std::path::Path, task: &str) -> Result<(usize, usize)> {
+/// The environment a checkpoint is evaluated in: `task` rendered by the ALOHA `top` camera
+/// at the size of the episodes it was trained on. Refused, naming the checkpoint, where
+/// they came from another camera.
+pub fn env_for(policy: &ModelPolicy, checkpoint: &std::path::Path, task: &str) -> Result<AlohaEnv> {
     let info = policy.trained_camera().ok_or_else(|| {
         SimError::Policy(format!(
             "{}: the checkpoint records no camera; ALOHA evaluation needs a model trained on `modar sim record --task {task}` episodes",
             checkpoint.display()
         ))
     })?;
-    let mut env = AlohaEnv::new(task, None)?;
+    let mut env = AlohaEnv::new(task, Some((info.width, info.height)))?;
     env.reset(0);
-    let top = env.top_camera_at((info.width, info.height))?;
+    let top = env.top_camera()?;
     let same_pose = top.world_from_camera.iter().zip(&info.world_from_camera).all(|(a, b)| (a - b).abs() < 1e-6);
     if !same_pose || (top.fy - info.fy).abs() > 1e-6 * top.fy {
         return Err(SimError::Policy(format!(
@@ -49,7 +49,7 @@ pub fn camera_size(policy: &ModelPolicy, checkpoint: &std::path::Path, task: &st
             info.width
         )));
     }
-    Ok((info.width, info.height))
+    Ok(env)
 }
 
 /// One evaluated episode.

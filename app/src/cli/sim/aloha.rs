@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use modar_sim::aloha::{AlohaEnv, MAX_REWARD};
-use modar_sim::aloha_eval::{AlohaObserver, AlohaPolicy, camera_size, evaluate_episode};
+use modar_sim::aloha_eval::{AlohaObserver, AlohaPolicy, env_for, evaluate_episode};
 
 use super::super::bar;
 use super::policy::{PolicyOverrides, model_policy};
@@ -100,21 +100,20 @@ pub(super) fn eval(a: &AlohaEval) -> Result<()> {
         if a.checkpoints.is_empty() { vec![None] } else { a.checkpoints.iter().map(Some).collect() };
     let mut rows = Vec::new();
     for (k, path) in policies.iter().enumerate() {
-        let (mut policy, size, settings) = match path {
-            None => (AlohaPolicy::Expert, (160, 120), serde_json::json!({})),
+        let (mut policy, mut env, settings) = match path {
+            None => (AlohaPolicy::Expert, AlohaEnv::new(a.task, Some((160, 120)))?, serde_json::json!({})),
             Some(p) => {
                 let m = model_policy(p, a.task, None, None, a.overrides)?;
-                let size = camera_size(&m, p, a.task)?;
+                let env = env_for(&m, p, a.task)?;
                 let settings = serde_json::json!({
                     "context_tau": m.context_tau(),
                     "action_samples": m.action_samples(),
                     "action_consensus": m.action_consensus().name(),
                     "replan_every": m.replan_every(),
                 });
-                (AlohaPolicy::Model(Box::new(m)), size, settings)
+                (AlohaPolicy::Model(Box::new(m)), env, settings)
             }
         };
-        let mut env = AlohaEnv::new(a.task, Some(size))?;
         let prefix = if policies.len() == 1 {
             String::new()
         } else {
