@@ -86,6 +86,22 @@ pub fn describe(device: &Device) -> String {
     }
 }
 
+/// One `rayon` pool of `threads_per_rank` threads per CPU rank (threads named
+/// `modar-{what}{r}-{i}`): a rank's parallel loops (our kernels', the GEMMs') stay on its own
+/// threads, and its allocator heap lives as long as the pool. The training step's ranks
+/// and a split inference's ([`crate::sampling::SampleRanks`]) run on these.
+pub fn cpu_rank_pools(ranks: usize, threads_per_rank: usize, what: &'static str) -> Result<Vec<rayon::ThreadPool>> {
+    (0..ranks)
+        .map(|r| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads_per_rank.max(1))
+                .thread_name(move |i| format!("modar-{what}{r}-{i}"))
+                .build()
+                .map_err(|e| ModarError::Device { device: "cpu".into(), reason: format!("rank {r}'s threads: {e}") })
+        })
+        .collect()
+}
+
 /// The dtype of a model's activations: `f32`, or `bf16` mixed precision (f32 weights,
 /// statistics, losses and Euler state; see `Wam::with_compute_dtype`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -8,7 +8,10 @@ use std::collections::BTreeMap;
 use candle_core::Device;
 use common::{fast_alloc, max_abs_diff, randomize};
 use modar_core::data::synthetic;
-use modar_core::sampling::{DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, sample, sample_given};
+use modar_core::sampling::{
+    DenoiseObserver, DenoiseStep, NoObserver, SampleOptions, SampleRanks, sample, sample_given, sample_policy,
+    sample_split,
+};
 use modar_core::{Config, Formulation, Modality, ModarError, Stream, Wam};
 
 /// (step, global step, tau, x_hat dims) of one event.
@@ -202,6 +205,47 @@ fn cached_and_uncached_sampling_agree_for_every_formulation() {
             assert!(d < 1e-4, "{f:?} {s}: cached and uncached differ by {d}");
         }
     }
+}
+
+#[test]
+fn a_batch_split_across_cpu_ranks_samples_what_the_whole_batch_does() {
+    fast_alloc();
+    let (two, three) = (SampleRanks::new(2, 1).unwrap(), SampleRanks::new(3, 1).unwrap());
+    for f in Formulation::ALL {
+        let m = model(f);
+        // 5 distinct observations: uneven shards (3 + 2, and 2 + 2 + 1)
+        let obs = synthetic::batch(m.config(), 5, 4, &Device::Cpu).unwrap().obs;
+        // context noise on, so its draws must line up across the shards too
+        let opts = SampleOptions { context_tau: 0.5, ..SampleOptions::from_config(&m, 11) };
+        let whole = sample(&m, &obs, opts, &mut NoObserver).unwrap();
+        for ranks in [&two, &three] {
+            let split = sample_split(&m, &obs, opts, ranks).unwrap();
+            assert_eq!(split.evaluations, whole.evaluations);
+            for s in m.config().streams() {
+                assert_eq!(split.streams[&s].dims(), whole.streams[&s].dims(), "{f:?} {s}");
+                let d = max_abs_diff(&split.streams[&s], &whole.streams[&s]);
+                assert!(d < 1e-4, "{f:?} {s}: {} ranks differ from one batch by {d}", ranks.len());
+            }
+        }
+        // another seed is another sample: the shards do not all draw the same noise
+        let other = sample_split(&m, &obs, SampleOptions { seed: 12, ..opts }, &two).unwrap();
+        assert!(max_abs_diff(&other.streams[&Stream::Actions], &whole.streams[&Stream::Actions]) > 1e-3);
+    }
+    // a policy's 8 draws of one observation: the same executed chunk with or without ranks
+    let m = model(Formulation::ModAr);
+    let obs = synthetic::batch(m.config(), 1, 5, &Device::Cpu).unwrap().obs;
+    let opts = SampleOptions::from_config(&m, 3);
+    let medoid = modar_core::config::ActionConsensus::Medoid;
+    let (one, all) = sample_policy(&m, &obs, 8, medoid, opts, &mut NoObserver, None).unwrap();
+    let (split, split_all) = sample_policy(&m, &obs, 8, medoid, opts, &mut NoObserver, Some(&two)).unwrap();
+    assert!(max_abs_diff(&one, &split) < 1e-4);
+    assert!(max_abs_diff(&all.streams[&Stream::Actions], &split_all.streams[&Stream::Actions]) < 1e-4);
+    // an observer that wants events sees the whole inference, unsplit
+    let mut rec = Recorder::default();
+    sample_policy(&m, &obs, 8, medoid, opts, &mut rec, Some(&two)).unwrap();
+    assert_eq!(rec.done.len(), m.config().streams().len());
+    assert!(rec.steps.values().flatten().all(|e| e.3[0] == 8), "events carry all 8 draws");
+    assert!(SampleRanks::new(0, 1).is_err());
 }
 
 /// (phase, layer, weight dims, key segments, weights) of one attention event.

@@ -11,7 +11,7 @@ use modar_core::config::ActionConsensus;
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::dino::Dinov2;
 use modar_core::dino::pca::DinoPca;
-use modar_core::sampling::{NoObserver, SampleOptions, sample_policy};
+use modar_core::sampling::{NoObserver, SampleOptions, SampleRanks, sample_policy};
 use modar_core::stream::{Modality, Stream};
 
 use crate::env::Action;
@@ -57,6 +57,8 @@ pub struct ModelPolicy {
     camera: Option<crate::scene::HeadCamera>,
     /// Those episodes' camera as the checkpoint stores it.
     trained_camera: Option<modar_core::data::episode::CameraInfo>,
+    /// CPU ranks the action samples are split across (`None`: one batch on every core).
+    ranks: Option<std::sync::Arc<SampleRanks>>,
 }
 
 impl ModelPolicy {
@@ -106,6 +108,7 @@ impl ModelPolicy {
             futures: None,
             camera,
             trained_camera: ckpt.camera.clone(),
+            ranks: None,
         })
     }
 
@@ -158,8 +161,15 @@ impl ModelPolicy {
         };
         self.calls += 1;
         // k draws in one batch -> the executed chunk [T, D] (k = 1: the one draw, unchanged)
-        let (chunk, sample) =
-            sample_policy(&self.model, &obs, self.action_samples, self.consensus, opts, &mut NoObserver)?;
+        let (chunk, sample) = sample_policy(
+            &self.model,
+            &obs,
+            self.action_samples,
+            self.consensus,
+            opts,
+            &mut NoObserver,
+            self.ranks.as_deref(),
+        )?;
         self.futures = sample
             .streams
             .get(&Stream::Modality(Modality::Rgb))
@@ -196,6 +206,13 @@ impl ModelPolicy {
     /// Computes DINO features of every live frame with `dino`.
     pub fn with_dino(mut self, dino: LiveDino) -> Self {
         self.dino = Some(dino);
+        self
+    }
+
+    /// Splits each inference's action samples across `ranks` (the same draws, up to float
+    /// rounding; faster for a small model on a few cores).
+    pub fn with_cpu_ranks(mut self, ranks: std::sync::Arc<SampleRanks>) -> Self {
+        self.ranks = Some(ranks);
         self
     }
 

@@ -5,8 +5,11 @@
 //! the tiny-sim step (batch 16, 2 cores) one rank with both threads takes 0.39 s and two
 //! ranks of one thread each on 8 samples 0.23 s (docs/benchmarks.md).
 
+use std::sync::Arc;
+
 use anyhow::{Result, bail};
 use candle_core::Device;
+use modar_core::sampling::SampleRanks;
 use modar_core::train::Trainer;
 
 /// How many CPU ranks: `auto` (the default) or a count.
@@ -54,6 +57,32 @@ fn plan(ranks: CpuRanks, dev: &Device, batch: usize, threads: usize) -> Result<(
     Ok((n, (threads / n).max(1)))
 }
 
+/// Ranks and threads per rank for inference on `dev`: `auto` takes one rank per thread on
+/// the CPU (a policy's action samples split across them; one sample runs unsplit).
+fn plan_sampling(ranks: CpuRanks, dev: &Device, threads: usize) -> Result<(usize, usize)> {
+    let on_cpu = matches!(dev, Device::Cpu);
+    let n = match ranks {
+        CpuRanks::Auto if !on_cpu => 1,
+        CpuRanks::Auto => threads.max(1),
+        CpuRanks::Count(n) if n > 1 && !on_cpu => {
+            bail!("--cpu-ranks {n}: the model is on {}; CPU ranks sample on the CPU", modar_core::device::describe(dev))
+        }
+        CpuRanks::Count(n) => n,
+    };
+    Ok((n, (threads / n).max(1)))
+}
+
+/// The CPU ranks a policy's action samples split across on `dev` (`None`: one batch on
+/// every thread). Like [`prepare`], call it before the process's first tensor op.
+pub fn prepare_sampling(ranks: CpuRanks, dev: &Device) -> Result<Option<Arc<SampleRanks>>> {
+    let (n, per_rank) = plan_sampling(ranks, dev, candle_core::utils::get_num_threads())?;
+    if n < 2 {
+        return Ok(None);
+    }
+    crate::elementwise_on_calling_thread();
+    Ok(Some(Arc::new(SampleRanks::new(n, per_rank)?)))
+}
+
 /// Decides the ranks for a run and, with more than one, makes candle's elementwise ops
 /// run on the calling rank's thread. Call before the first tensor op of the process:
 /// candle sizes its elementwise thread pool once, at first use, and two ranks sharing one
@@ -91,6 +120,17 @@ mod tests {
         assert_eq!(plan(CpuRanks::Auto, &cpu, 16, 1).unwrap(), (1, 1));
         assert_eq!(plan(CpuRanks::Count(1), &cpu, 16, 2).unwrap(), (1, 2));
         assert_eq!(plan(CpuRanks::Count(2), &cpu, 16, 8).unwrap(), (2, 4));
+    }
+
+    #[test]
+    fn inference_takes_a_rank_per_thread_on_the_cpu_only() {
+        let cpu = Device::Cpu;
+        assert_eq!(plan_sampling(CpuRanks::Auto, &cpu, 2).unwrap(), (2, 1));
+        assert_eq!(plan_sampling(CpuRanks::Auto, &cpu, 1).unwrap(), (1, 1));
+        assert_eq!(plan_sampling(CpuRanks::Count(1), &cpu, 4).unwrap(), (1, 4));
+        assert_eq!(plan_sampling(CpuRanks::Count(2), &cpu, 8).unwrap(), (2, 4));
+        // More ranks than threads: one thread each (the samples still split).
+        assert_eq!(plan_sampling(CpuRanks::Count(4), &cpu, 2).unwrap(), (4, 1));
     }
 
     #[test]

@@ -166,6 +166,11 @@ pub struct SamplingArgs {
     /// `mean` (default: the checkpoint's sampling.action_consensus, medoid).
     #[arg(long, value_parser = action_consensus)]
     pub action_consensus: Option<modar_core::config::ActionConsensus>,
+    /// On the CPU, split each inference's action samples across this many single-threaded
+    /// ranks (`auto`: one per thread); 1 runs them as one batch whose ops use every core.
+    /// The same draws either way, up to float rounding; on small models ranks are faster.
+    #[arg(long, default_value = "auto")]
+    pub cpu_ranks: cpu_ranks::CpuRanks,
 }
 
 /// Parses a `--context-tau` value: a flow time in [0, 1] (clap reports the flag).

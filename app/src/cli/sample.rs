@@ -37,6 +37,14 @@ pub struct SampleArgs {
     /// their keys and values (same result, slower; for checking and benchmarking).
     #[arg(long)]
     no_kv_cache: bool,
+    /// On the CPU, split the batch's rows across this many single-threaded ranks (`auto`:
+    /// one per thread; 1: one batch whose ops use every core, and the per-phase times).
+    #[arg(long, default_value = "auto")]
+    cpu_ranks: super::cpu_ranks::CpuRanks,
+    /// Time this many inferences after a warm-up one and print their median (without it:
+    /// one inference, cold, as a first request is).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    reps: Option<u32>,
 }
 
 /// Wall time per sampling phase (streams denoised together share their phase's time).
@@ -63,6 +71,11 @@ impl modar_core::sampling::DenoiseObserver for PhaseTimer {
 
 pub fn run(args: &SampleArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    // before the first tensor op (`cpu_ranks::prepare_sampling`); one row does not split
+    let ranks = match args.batch {
+        1 => None,
+        _ => super::cpu_ranks::prepare_sampling(args.cpu_ranks, &args.model.device.open()?)?,
+    };
     let (model, tasks) = load_model(&args.model.spec()?)?;
     let cfg = model.config().clone();
     let dev = model.device().clone();
@@ -79,24 +92,55 @@ pub fn run(args: &SampleArgs) -> Result<()> {
         opts.steps_per_stream = steps;
     }
     opts.kv_cache = !args.no_kv_cache;
+    let once = |timer: &mut PhaseTimer| match &ranks {
+        Some(ranks) => modar_core::sampling::sample_split(&model, &obs, opts, ranks),
+        None => modar_core::sampling::sample(&model, &obs, opts, timer),
+    };
     let mut timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
-    let t = Instant::now();
-    let out = modar_core::sampling::sample(&model, &obs, opts, &mut timer)?;
-    let total = t.elapsed().as_secs_f64();
+    if args.reps.is_some() {
+        once(&mut timer)?;
+    }
+    // the phases of the last inference timed
+    let timed = |timer: &mut PhaseTimer| {
+        *timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
+        let t = Instant::now();
+        once(timer).map(|out| (out, t.elapsed().as_secs_f64()))
+    };
+    let (mut out, first) = timed(&mut timer)?;
+    let mut times = vec![first];
+    for _ in 1..args.reps.unwrap_or(1) {
+        let (o, secs) = timed(&mut timer)?;
+        out = o;
+        times.push(secs);
+    }
+    times.sort_by(f64::total_cmp);
+    let total = times[times.len() / 2];
     println!(
-        "{} preset, {} formulation, batch {}, {} steps per stream, KV cache {}",
+        "{} preset, {} formulation, batch {}, {} steps per stream, KV cache {}{}",
         cfg.preset,
         cfg.objective.formulation.name(),
         args.batch,
         opts.steps_per_stream,
-        if opts.kv_cache { "on" } else { "off" }
+        if opts.kv_cache { "on" } else { "off" },
+        match &ranks {
+            Some(r) =>
+                format!(", rows split across {} CPU ranks (--cpu-ranks 1 times each phase)", r.len().min(args.batch)),
+            None => String::new(),
+        }
     );
     for (streams, secs, steps) in timer.phases.values() {
         let names: Vec<&str> = streams.iter().map(|s| s.name()).collect();
         println!("  {:<36} {:>3} steps  {:>8.3} s", names.join(" + "), steps, secs);
     }
     println!("network evaluations: {}", out.evaluations);
-    println!("total: {total:.3} s");
+    match args.reps {
+        None => println!("total: {total:.3} s"),
+        Some(n) => println!(
+            "total: {total:.3} s (median of {n} after a warm-up; {:.3}-{:.3} s)",
+            times[0],
+            times[times.len() - 1]
+        ),
+    }
     if args.episode.is_some() {
         // Beside each error, that of predicting the training data's mean (with the
         // checkpoint's statistics), the baseline a trained model must beat, and that of

@@ -65,6 +65,8 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         sink: args.sink.optional(),
         urdf: args.urdf.clone(),
         device: args.device,
+        // before the first tensor op (`cpu_ranks::prepare_sampling`)
+        ranks: super::cpu_ranks::prepare_sampling(args.sampling.cpu_ranks, &args.device.open()?)?,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&stop);

@@ -71,6 +71,11 @@ impl Observation {
         })
     }
 
+    /// Rows `start..start + len` of the batch.
+    pub fn rows(&self, start: usize, len: usize) -> Result<Self> {
+        self.map(|t| t.narrow(0, start, len))
+    }
+
     /// `f` applied to every tensor of the observation.
     pub(crate) fn map(&self, f: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Self> {
         let mut frames = BTreeMap::new();

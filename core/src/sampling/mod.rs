@@ -90,15 +90,89 @@ fn names(modalities: &[Modality]) -> String {
     modalities.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(", ")
 }
 
-/// A finished stream's tokens as context at flow time `tau`: unchanged at 1, else
-/// interpolated towards fresh noise from `rng` (the training's context copies).
-fn context_tokens(x: &Tensor, tau: f64, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-    if tau >= 1.0 {
-        return Ok(x.clone());
+/// The random draws of one inference, for a batch of `full` rows of which this call
+/// computes `rows`: the initial noise of every phase (`noise`) and the context noise
+/// (`context`). Each draw is made for all `full` rows and narrowed to `rows`, so a batch
+/// split across ranks ([`SampleRanks`]) draws, row for row, what the whole batch would.
+struct Draws {
+    noise: ChaCha8Rng,
+    context: ChaCha8Rng,
+    full: usize,
+    rows: std::ops::Range<usize>,
+}
+
+impl Draws {
+    fn new(seed: u64, full: usize, rows: std::ops::Range<usize>) -> Self {
+        Self {
+            noise: ChaCha8Rng::seed_from_u64(seed),
+            context: ChaCha8Rng::seed_from_u64(seed ^ CONTEXT_NOISE_STREAM),
+            full,
+            rows,
+        }
     }
-    let eps: Vec<f32> = (0..x.elem_count()).map(|_| StandardNormal.sample(rng)).collect();
-    let eps = Tensor::from_vec(eps, x.shape(), x.device())?;
-    Ok(((x * tau)? + (eps * (1.0 - tau))?)?)
+
+    /// `per_row` standard normals for each of the batch's `full` rows from `rng`, of which
+    /// those of `rows`.
+    fn gaussian(rng: &mut ChaCha8Rng, full: usize, rows: &std::ops::Range<usize>, per_row: usize) -> Vec<f32> {
+        let all: Vec<f32> = (0..full * per_row).map(|_| StandardNormal.sample(rng)).collect();
+        if rows.len() == full {
+            return all;
+        }
+        all[rows.start * per_row..rows.end * per_row].to_vec()
+    }
+
+    /// A phase's initial noise for one stream, `[rows, tokens, dim]`.
+    fn initial(&mut self, tokens: usize, dim: usize, device: &candle_core::Device) -> Result<Tensor> {
+        let v = Self::gaussian(&mut self.noise, self.full, &self.rows, tokens * dim);
+        Ok(Tensor::from_vec(v, (self.rows.len(), tokens, dim), device)?)
+    }
+
+    /// A finished stream's tokens `x` (`[rows, ..]`) as context at flow time `tau`:
+    /// unchanged at 1, else interpolated towards fresh noise (the training's context copies).
+    fn context(&mut self, x: &Tensor, tau: f64) -> Result<Tensor> {
+        if tau >= 1.0 {
+            return Ok(x.clone());
+        }
+        let per_row = x.elem_count() / self.rows.len().max(1);
+        let eps = Self::gaussian(&mut self.context, self.full, &self.rows, per_row);
+        let eps = Tensor::from_vec(eps, x.shape(), x.device())?;
+        Ok(((x * tau)? + (eps * (1.0 - tau))?)?)
+    }
+}
+
+/// CPU ranks for inference: one single-threaded (or `threads_per_rank`) pool per rank; a
+/// batch of `b` rows runs as up to `ranks` shards of about `b / ranks` rows side by side
+/// ([`sample_split`]), each with its own KV cache, against the one model. Why: at the
+/// tiny-sim shape an op lasts tens of microseconds and splitting each across the cores
+/// costs a hand-off and a barrier per op, while the shards need none until the end (the
+/// training step's CPU ranks, docs/architecture.md). The process must run candle's
+/// elementwise ops on the calling thread (`CANDLE_NUM_THREADS=1`), or the shards wait on
+/// each other in its one pool.
+pub struct SampleRanks {
+    pools: Vec<rayon::ThreadPool>,
+}
+
+impl std::fmt::Debug for SampleRanks {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SampleRanks({})", self.pools.len())
+    }
+}
+
+impl SampleRanks {
+    pub fn new(ranks: usize, threads_per_rank: usize) -> Result<Self> {
+        if ranks == 0 {
+            return Err(ModarError::config("--cpu-ranks", "must be at least 1"));
+        }
+        Ok(Self { pools: crate::device::cpu_rank_pools(ranks, threads_per_rank, "sample")? })
+    }
+
+    pub fn len(&self) -> usize {
+        self.pools.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.pools.is_empty()
+    }
 }
 
 /// Converts a stream's network-space tokens to modality space (physical units).
@@ -174,7 +248,8 @@ pub fn sample(
 /// initial noises of the one observation `obs` in one batch, then their action chunks'
 /// consensus `[horizon, action_dim]` (`samples` = 1: that draw), with the batch's whole
 /// [`Sample`] beside it: every draw's predicted futures (draw 0 first), for views of what a
-/// policy foresaw.
+/// policy foresaw. With `ranks` (and an observer that wants no events) the draws run
+/// split across them ([`sample_split`]).
 pub fn sample_policy(
     model: &Wam,
     obs: &Observation,
@@ -182,9 +257,14 @@ pub fn sample_policy(
     consensus: crate::config::ActionConsensus,
     opts: SampleOptions,
     observer: &mut dyn DenoiseObserver,
+    ranks: Option<&SampleRanks>,
 ) -> Result<(Tensor, Sample)> {
     let batch = if samples > 1 { obs.repeat_each(samples)? } else { obs.clone() };
-    let out = sample(model, &batch, opts, observer)?;
+    let out = match ranks {
+        // The observer sees one inference's events in order: it gets the unsplit batch.
+        Some(ranks) if !observer.enabled() => sample_split(model, &batch, opts, ranks)?,
+        _ => sample(model, &batch, opts, observer)?,
+    };
     let chunks = out
         .streams
         .get(&Stream::Actions)
@@ -207,6 +287,74 @@ pub fn sample_given(
     opts: SampleOptions,
     observer: &mut dyn DenoiseObserver,
 ) -> Result<Sample> {
+    let b = obs.batch_size()?;
+    sample_rows(model, obs, given, opts, observer, Draws::new(opts.seed, b, 0..b))
+}
+
+/// [`sample`] with the batch's rows split across `ranks` (a CPU model; no observer): each
+/// rank samples its shard on its own pool with its own KV cache, drawing the noise of its
+/// rows as the whole batch's draw would have it, so the result is [`sample`]'s up to float
+/// rounding. One rank, or one row, runs [`sample`].
+pub fn sample_split(model: &Wam, obs: &Observation, opts: SampleOptions, ranks: &SampleRanks) -> Result<Sample> {
+    let b = obs.batch_size()?;
+    let n = ranks.len().min(b);
+    if n < 2 {
+        return sample(model, obs, opts, &mut NoObserver);
+    }
+    if !matches!(model.device(), candle_core::Device::Cpu) {
+        return Err(ModarError::Device {
+            device: crate::device::describe(model.device()),
+            reason: "CPU ranks sample on the CPU".into(),
+        });
+    }
+    // Rows as even as they go: the first `b % n` shards take one more.
+    let shards: Vec<std::ops::Range<usize>> = (0..n)
+        .scan(0, |start, r| {
+            let len = b / n + usize::from(r < b % n);
+            let range = *start..*start + len;
+            *start += len;
+            Some(range)
+        })
+        .collect();
+    let none = BTreeMap::new();
+    let results: Vec<Result<Sample>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = ranks
+            .pools
+            .iter()
+            .zip(&shards)
+            .map(|(pool, rows)| {
+                let none = &none;
+                scope.spawn(move || {
+                    pool.install(|| {
+                        let part = obs.rows(rows.start, rows.len())?;
+                        let draws = Draws::new(opts.seed, b, rows.clone());
+                        sample_rows(model, &part, none, opts, &mut NoObserver, draws)
+                    })
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch("a sampling rank panicked".into()))))
+            .collect()
+    });
+    let parts = results.into_iter().collect::<Result<Vec<_>>>()?;
+    let mut streams = BTreeMap::new();
+    for s in parts[0].streams.keys() {
+        let pieces: Vec<&Tensor> = parts.iter().map(|p| &p.streams[s]).collect();
+        streams.insert(*s, Tensor::cat(&pieces, 0)?);
+    }
+    Ok(Sample { streams, evaluations: parts[0].evaluations })
+}
+
+fn sample_rows(
+    model: &Wam,
+    obs: &Observation,
+    given: &BTreeMap<Modality, Tensor>,
+    opts: SampleOptions,
+    observer: &mut dyn DenoiseObserver,
+    mut draws: Draws,
+) -> Result<Sample> {
     if opts.steps_per_stream == 0 {
         return Err(ModarError::config("sampling.steps_per_stream", "must be at least 1"));
     }
@@ -223,8 +371,9 @@ pub fn sample_given(
     if !(0.0..=1.0).contains(&opts.context_tau) {
         return Err(ModarError::config("sampling.context_tau", "must be in [0, 1]"));
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut context_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ CONTEXT_NOISE_STREAM);
+    if draws.rows.len() != b {
+        return Err(ModarError::Batch(format!("sampling {} rows of a batch of {b}", draws.rows.len())));
+    }
     let full = |v: f64| Tensor::full(v as f32, b, device);
     let mut prefix = Prefix::new(opts.kv_cache);
     let obs_tokens = model.embed_observation(obs)?.detach();
@@ -247,9 +396,7 @@ pub fn sample_given(
     for (phase, members) in formulation.sampling_phases(&order).into_iter().enumerate() {
         let mut x: BTreeMap<Stream, Tensor> = BTreeMap::new();
         for &s in &members {
-            let shape = (b, m.stream_tokens(s), m.token_dim(s));
-            let v: Vec<f32> = (0..shape.0 * shape.1 * shape.2).map(|_| StandardNormal.sample(&mut rng)).collect();
-            x.insert(s, Tensor::from_vec(v, shape, device)?);
+            x.insert(s, draws.initial(m.stream_tokens(s), m.token_dim(s), device)?);
         }
         let given_here: Vec<Modality> =
             members.iter().filter_map(|s| s.modality()).filter(|m| given.contains_key(m)).collect();
@@ -276,7 +423,7 @@ pub fn sample_given(
                     return Err(ModarError::Given(format!("{modality} has batch {frames}, the observation {b}")));
                 }
                 let clean = model.normalizer().normalize(s, &tokens::to_tokens(m, modality, &given[&modality])?)?;
-                let ctx = context_tokens(&clean, opts.context_tau, &mut context_rng)?;
+                let ctx = draws.context(&clean, opts.context_tau)?;
                 let seg = PrefixSegment {
                     role: Role::Context(modality),
                     tokens: model.embed(s, &ctx)?.detach(),
@@ -377,7 +524,7 @@ pub fn sample_given(
             }
             streams.insert(s, clean);
             if let Stream::Modality(modality) = s {
-                let ctx = context_tokens(&x[&s], opts.context_tau, &mut context_rng)?;
+                let ctx = draws.context(&x[&s], opts.context_tau)?;
                 let seg = PrefixSegment {
                     role: Role::Context(modality),
                     tokens: model.embed(s, &ctx)?.detach(),

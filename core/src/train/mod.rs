@@ -460,18 +460,7 @@ impl Trainer {
         if !self.replicas.is_empty() {
             return Err(ModarError::Batch("CPU ranks on a trainer that already has replicas".into()));
         }
-        let pools = (0..ranks)
-            .map(|r| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads_per_rank.max(1))
-                    .thread_name(move |i| format!("modar-rank{r}-{i}"))
-                    .build()
-                    .map_err(|e| ModarError::Device {
-                        device: "cpu".into(),
-                        reason: format!("rank {r}'s threads: {e}"),
-                    })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let pools = crate::device::cpu_rank_pools(ranks, threads_per_rank, "rank")?;
         self.rank_pools = pools;
         Ok(())
     }

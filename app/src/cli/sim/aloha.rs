@@ -103,7 +103,7 @@ pub(super) fn eval(a: &AlohaEval) -> Result<()> {
         let (mut policy, mut env, settings) = match path {
             None => (AlohaPolicy::Expert, AlohaEnv::new(a.task, Some((160, 120)))?, serde_json::json!({})),
             Some(p) => {
-                let m = model_policy(p, a.task, None, None, a.overrides)?;
+                let m = model_policy(p, a.task, None, None, &a.overrides)?;
                 let env = env_for(&m, p, a.task)?;
                 let settings = serde_json::json!({
                     "context_tau": m.context_tau(),

@@ -238,7 +238,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                             name,
                             Some(camera),
                             live.as_ref(),
-                            PolicyOverrides { context_tau, ..Default::default() },
+                            &PolicyOverrides { context_tau, ..Default::default() },
                         )
                     })
                     .transpose()?;
@@ -342,6 +342,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 action_samples: sampling.action_samples.map(|k| k as usize),
                 action_consensus: sampling.action_consensus,
                 replan_every,
+                // before the first tensor op (`cpu_ranks::prepare_sampling`); policies run on the CPU
+                ranks: super::cpu_ranks::prepare_sampling(sampling.cpu_ranks, &candle_core::Device::Cpu)?,
             };
             if task.starts_with("aloha_") {
                 let unsupported = [
@@ -405,7 +407,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     let mut policy: Box<dyn Policy> = match path {
                         None => Box::new(ExpertPolicy::default()),
                         Some(path) => {
-                            let p = model_policy(path, name, asked, live_dino.as_ref(), overrides)?;
+                            let p = model_policy(path, name, asked, live_dino.as_ref(), &overrides)?;
                             view = p.camera().unwrap_or(view);
                             used_tau = Some(p.context_tau());
                             used_samples = Some((p.action_samples(), p.action_consensus().name()));

@@ -38,12 +38,14 @@ pub(super) fn parse_handovers(s: &str) -> Result<Vec<usize>> {
 
 /// Command-line overrides of a checkpoint's closed-loop sampling defaults; `None` keeps
 /// the checkpoint's.
-#[derive(Debug, Default, Clone, Copy)]
+#[derive(Debug, Default, Clone)]
 pub(super) struct PolicyOverrides {
     pub context_tau: Option<f64>,
     pub action_samples: Option<usize>,
     pub action_consensus: Option<modar_core::config::ActionConsensus>,
     pub replan_every: Option<usize>,
+    /// CPU ranks the action samples split across (`--cpu-ranks`).
+    pub ranks: Option<std::sync::Arc<modar_core::sampling::SampleRanks>>,
 }
 
 /// Loads checkpoint `path` as the policy for task `name`: through the camera its episodes
@@ -54,7 +56,7 @@ pub(super) fn model_policy(
     name: &str,
     asked: Option<HeadCamera>,
     live_dino: Option<&modar_sim::model_policy::LiveDino>,
-    overrides: PolicyOverrides,
+    overrides: &PolicyOverrides,
 ) -> Result<modar_sim::model_policy::ModelPolicy> {
     let mut p = modar_sim::model_policy::ModelPolicy::load(path, name)?;
     if let (Some(a), Some(trained)) = (asked, p.camera())
@@ -87,6 +89,9 @@ pub(super) fn model_policy(
     }
     if let Some(n) = overrides.replan_every {
         p = p.replanning_every(n);
+    }
+    if let Some(ranks) = &overrides.ranks {
+        p = p.with_cpu_ranks(ranks.clone());
     }
     Ok(p)
 }

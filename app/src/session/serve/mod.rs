@@ -31,7 +31,7 @@ use modar_core::checkpoint::Checkpoint;
 use modar_core::config::{ActionConsensus, MAX_ACTION_SAMPLES};
 use modar_core::data::{LiveFrame, live_observation};
 use modar_core::device::DeviceChoice;
-use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, sample_policy};
+use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, SampleRanks, sample_policy};
 use modar_core::{Batch, Modality, Observation, Wam};
 use modar_views::rerun_log::{
     DENOISE_STEP, REQUEST, RerunObserver, log_action_chunk, log_robot_chunk, serve_blueprint,
@@ -71,6 +71,8 @@ pub struct ServeSpec {
     /// The robot drawn in the log (`None`: the bundled bimanual URDF).
     pub urdf: Option<PathBuf>,
     pub device: DeviceChoice,
+    /// CPU ranks each request's action samples split across (`None`: one batch).
+    pub ranks: Option<std::sync::Arc<SampleRanks>>,
 }
 
 /// What a finished [`serve`] did.
@@ -91,6 +93,7 @@ pub struct ServedPolicy {
     pub context_tau: f64,
     pub action_samples: usize,
     pub consensus: ActionConsensus,
+    pub ranks: Option<std::sync::Arc<SampleRanks>>,
 }
 
 impl ServedPolicy {
@@ -118,6 +121,7 @@ impl ServedPolicy {
             action_samples,
             model,
             tasks,
+            ranks: spec.ranks.clone(),
         })
     }
 
@@ -150,7 +154,8 @@ impl ServedPolicy {
     /// batch and their consensus. `[horizon, action_dim]` in the robot's joint units.
     pub fn act(&self, obs: &Observation, seed: u64, observer: &mut dyn DenoiseObserver) -> Result<Tensor> {
         let opts = SampleOptions { context_tau: self.context_tau, ..SampleOptions::from_config(&self.model, seed) };
-        Ok(sample_policy(&self.model, obs, self.action_samples, self.consensus, opts, observer)?.0)
+        Ok(sample_policy(&self.model, obs, self.action_samples, self.consensus, opts, observer, self.ranks.as_deref())?
+            .0)
     }
 }
 

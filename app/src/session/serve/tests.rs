@@ -32,6 +32,7 @@ fn spec(samples: usize) -> ServeSpec {
         sink: None,
         urdf: None,
         device: DeviceChoice::Cpu,
+        ranks: None,
     }
 }
 
