@@ -59,9 +59,29 @@ def objects(env):
 def camera_rgb(obs, physics, size):
     """The `top` camera: gym-aloha's observation (always 480x640), or the same camera
     rendered by its physics at `size` (the checkpoint's training camera)."""
-    if size == (480, 640):
+    if size == (480, 640) and obs["pixels"]["top"].size:
         return obs["pixels"]["top"]
     return physics.render(height=size[0], width=size[1], camera_id="top")
+
+
+def skip_unseen_renders(env):
+    """gym-aloha's task renders three 480x640 cameras (top, angle, front_close) at every
+    control step, 1.2 s of every 1.5 s an episode step takes here; the policy sees the top
+    camera once per replanning, rendered at request time from the same physics. Rendering
+    only reads the state (MuJoCo's scene update), so the episodes are unchanged without
+    them: the task's observation keeps its joint positions, velocities and object state
+    (its own getters) and an empty image. --render-every-step keeps gym-aloha's renders."""
+    task = env.unwrapped._env.task
+
+    def get_observation(physics):
+        return {
+            "qpos": task.get_qpos(physics),
+            "qvel": task.get_qvel(physics),
+            "env_state": task.get_env_state(physics),
+            "images": {"top": np.zeros((0, 0, 3), dtype=np.uint8)},
+        }
+
+    task.get_observation = get_observation
 
 
 def main():
@@ -74,6 +94,8 @@ def main():
     ap.add_argument("--native", action="store_true", help="send gym-aloha's 480x640 frames (the server resizes)")
     ap.add_argument("--json", help="write one JSON line per task here")
     ap.add_argument("--first-frame", help="write the first observation's RGB bytes here")
+    ap.add_argument("--render-every-step", action="store_true",
+                    help="keep gym-aloha's three 480x640 renders at every step (the same episodes, ~8x slower)")
     args = ap.parse_args()
     policy = websocket_client_policy.WebsocketClientPolicy(host=args.url)
     meta = policy.get_server_metadata()
@@ -87,6 +109,8 @@ def main():
             sys.exit(f"gym-aloha-eval: the served checkpoint was trained on {meta['tasks']}, not {name}")
         env = gym.make(ENVS[task], obs_type="pixels_agent_pos", max_episode_steps=args.steps)
         physics = env.unwrapped._env.physics
+        if not args.render_every_step:
+            skip_unseen_renders(env)
         start = time.time()
         episodes, latency = [], []
         for i in range(args.episodes):
@@ -135,6 +159,7 @@ def main():
             "image_size": list(size),
             "replan_every": replan,
             "control_dt": DT,
+            "renders": "every step" if args.render_every_step else "at requests",
             "successes": ok,
             "rate": ok / len(episodes),
             "wilson95": [lo, hi],
