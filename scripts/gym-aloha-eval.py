@@ -25,6 +25,7 @@ import math
 import os
 import sys
 import time
+import warnings
 
 # headless rendering (the machines this runs on have no display), as modar-sim renders
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -82,6 +83,9 @@ def skip_unseen_renders(env):
         }
 
     task.get_observation = get_observation
+    # gymnasium's checker would warn at every step that the empty image is not in the
+    # observation space the environment declares; nothing here reads it
+    warnings.filterwarnings("ignore", message=".*not within the observation space")
 
 
 def main():
