@@ -249,7 +249,8 @@ pub fn sample(
 /// consensus `[horizon, action_dim]` (`samples` = 1: that draw), with the batch's whole
 /// [`Sample`] beside it: every draw's predicted futures (draw 0 first), for views of what a
 /// policy foresaw. With `ranks` (and an observer that wants no events) the draws run
-/// split across them ([`sample_split`]).
+/// split across them ([`sample_split`]), which does not poll the observer's `cancelled`:
+/// an observer that cancels must be `enabled` to get the unsplit, cancellable path.
 pub fn sample_policy(
     model: &Wam,
     obs: &Observation,
