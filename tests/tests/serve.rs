@@ -404,7 +404,10 @@ fn gym_alohas_own_environment_runs_a_served_aloha_checkpoint() {
         .expect("running gym-aloha-eval.py");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let every: serde_json::Value = serde_json::from_str(std::fs::read_to_string(&every).unwrap().trim()).unwrap();
-    assert_eq!((&row["renders"], &every["renders"]), (&serde_json::json!("at requests"), &serde_json::json!("every step")));
+    assert_eq!(
+        (&row["renders"], &every["renders"]),
+        (&serde_json::json!("at requests"), &serde_json::json!("every step"))
+    );
     assert_eq!(row["per_episode"], every["per_episode"], "the same episodes with gym-aloha's renders");
     assert_eq!(row["image_size"], serde_json::json!([48, 64]), "rendered at the training camera's size");
     // the port's initial conditions for the same seeds (the expert's evaluation lists them)
