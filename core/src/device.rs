@@ -102,6 +102,25 @@ pub fn cpu_rank_pools(ranks: usize, threads_per_rank: usize, what: &'static str)
         .collect()
 }
 
+/// `work(rank)` for every rank at once, each on its own pool of `pools` (a thread per rank
+/// hands it over and waits), the results in rank order; a rank that panics is an error
+/// naming `what`.
+pub fn on_rank_pools<T: Send>(
+    pools: &[rayon::ThreadPool],
+    what: &str,
+    work: impl Fn(usize) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let work = &work;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> =
+            pools.iter().enumerate().map(|(rank, pool)| scope.spawn(move || pool.install(|| work(rank)))).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch(format!("a {what} rank panicked")))))
+            .collect()
+    })
+}
+
 /// The dtype of a model's activations: `f32`, or `bf16` mixed precision (f32 weights,
 /// statistics, losses and Euler state; see `Wam::with_compute_dtype`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

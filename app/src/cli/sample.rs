@@ -54,6 +54,12 @@ struct PhaseTimer {
     phases: std::collections::BTreeMap<usize, (Vec<Stream>, f64, usize)>,
 }
 
+impl PhaseTimer {
+    fn new() -> Self {
+        Self { last: Instant::now(), phases: Default::default() }
+    }
+}
+
 impl modar_core::sampling::DenoiseObserver for PhaseTimer {
     fn on_step(&mut self, step: &modar_core::sampling::DenoiseStep) {
         let now = Instant::now();
@@ -96,13 +102,13 @@ pub fn run(args: &SampleArgs) -> Result<()> {
         Some(ranks) => modar_core::sampling::sample_split(&model, &obs, opts, ranks),
         None => modar_core::sampling::sample(&model, &obs, opts, timer),
     };
-    let mut timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
+    let mut timer = PhaseTimer::new();
     if args.reps.is_some() {
         once(&mut timer)?;
     }
     // the phases of the last inference timed
     let timed = |timer: &mut PhaseTimer| {
-        *timer = PhaseTimer { last: Instant::now(), phases: Default::default() };
+        *timer = PhaseTimer::new();
         let t = Instant::now();
         once(timer).map(|out| (out, t.elapsed().as_secs_f64()))
     };

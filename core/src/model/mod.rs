@@ -71,8 +71,8 @@ impl Observation {
         })
     }
 
-    /// Rows `start..start + len` of the batch.
-    pub fn rows(&self, start: usize, len: usize) -> Result<Self> {
+    /// Rows `start..start + len` of the batch (as [`crate::Batch::shard`]).
+    pub fn shard(&self, start: usize, len: usize) -> Result<Self> {
         self.map(|t| t.narrow(0, start, len))
     }
 

@@ -318,28 +318,11 @@ pub fn sample_split(model: &Wam, obs: &Observation, opts: SampleOptions, ranks: 
         })
         .collect();
     let none = BTreeMap::new();
-    let results: Vec<Result<Sample>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranks
-            .pools
-            .iter()
-            .zip(&shards)
-            .map(|(pool, rows)| {
-                let none = &none;
-                scope.spawn(move || {
-                    pool.install(|| {
-                        let part = obs.rows(rows.start, rows.len())?;
-                        let draws = Draws::new(opts.seed, b, rows.clone());
-                        sample_rows(model, &part, none, opts, &mut NoObserver, draws)
-                    })
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch("a sampling rank panicked".into()))))
-            .collect()
-    });
-    let parts = results.into_iter().collect::<Result<Vec<_>>>()?;
+    let parts = crate::device::on_rank_pools(&ranks.pools[..n], "sampling", |rank| {
+        let rows = &shards[rank];
+        let part = obs.shard(rows.start, rows.len())?;
+        sample_rows(model, &part, &none, opts, &mut NoObserver, Draws::new(opts.seed, b, rows.clone()))
+    })?;
     let mut streams = BTreeMap::new();
     for s in parts[0].streams.keys() {
         let pieces: Vec<&Tensor> = parts.iter().map(|p| &p.streams[s]).collect();

@@ -478,33 +478,17 @@ impl Trainer {
         let world = self.world();
         let Split { b, shard, action_norm } = Split::of(batch, world)?;
         let this = &*self;
-        let results: Vec<_> = std::thread::scope(|scope| {
-            let handles: Vec<_> = this
-                .rank_pools
-                .iter()
-                .enumerate()
-                .map(|(rank, pool)| {
-                    // The rank's work runs on its pool: its ops' parallel loops stay on its
-                    // threads, and its allocator heap lives as long as the pool.
-                    scope.spawn(move || {
-                        pool.install(|| {
-                            let part = batch.shard(rank * shard, shard)?.to_device(&Device::Cpu)?;
-                            let noise = noise.shard(rank * shard, shard, &Device::Cpu)?;
-                            this.gradients(&part, &noise, Some(action_norm))
-                        })
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().unwrap_or_else(|_| Err(ModarError::Batch("a training rank panicked".into()))))
-                .collect()
-        });
+        // The rank's work runs on its pool: its ops' parallel loops stay on its threads,
+        // and its allocator heap lives as long as the pool.
+        let results = crate::device::on_rank_pools(&this.rank_pools, "training", |rank| {
+            let part = batch.shard(rank * shard, shard)?.to_device(&Device::Cpu)?;
+            let noise = noise.shard(rank * shard, shard, &Device::Cpu)?;
+            this.gradients(&part, &noise, Some(action_norm))
+        })?;
         let mut loss = 0f32;
         let mut per_stream: BTreeMap<Stream, f32> = BTreeMap::new();
         let mut sum: Vec<Option<Tensor>> = vec![None; self.vars.len()];
-        for r in results {
-            let (l, ps, g) = r?;
+        for (l, ps, g) in results {
             loss += l;
             for (s, v) in ps {
                 *per_stream.entry(s).or_default() += v;
