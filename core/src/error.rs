@@ -41,11 +41,13 @@ pub enum ModarError {
     /// The observer asked the sampler to stop before step `global_step`.
     #[error("sampling cancelled before denoising step {global_step}")]
     Cancelled { global_step: usize },
-    /// The requested compute device is not available (not built in, or not present).
     /// A video could not be read or written (FFmpeg missing or failing, a bad frame).
     #[error("video {path}: {reason}")]
     Video { path: PathBuf, reason: String },
-
+    /// A multi-node run could not form, or a node left it (`train::cluster`).
+    #[error("rendezvous {endpoint}: {reason}")]
+    Cluster { endpoint: String, reason: String },
+    /// The requested compute device is not available (not built in, or not present).
     #[error("device {device}: {reason}")]
     Device { device: String, reason: String },
     /// An error from candle.

@@ -322,3 +322,61 @@ fn cpu_ranks_step_like_one_trainer_when_the_labeled_samples_are_uneven() {
     let e = three.replicate_on_cpu(3, 1).unwrap_err().to_string();
     assert!(e.contains("3 CPU ranks") && e.contains("batch_size 4"), "{e}");
 }
+
+/// Two nodes meeting over TCP (threads here; processes or machines in use), each stepping
+/// on its half of every batch, take the same steps as one trainer on the whole batch, and
+/// exactly the same steps as each other; node 0 keeps the EMA and counts both nodes'
+/// samples.
+#[test]
+fn nodes_over_tcp_step_like_one_trainer_on_the_whole_batch() {
+    use modar_core::train::cluster::{Cluster, Endpoint, NodeSpec};
+    use modar_core::train::objective::TrainingNoise;
+    use modar_core::train::step_rng;
+    fast_alloc();
+    let cfg = micro();
+    // [labeled, actionless, labeled, actionless]: one labeled sample per node.
+    let batch = mixed_batch(&cfg, [0, 1, 2, 3]);
+    let tasks = vec!["lift".to_string()];
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = Endpoint::Tcp(format!("127.0.0.1:{port}"));
+    let noise = |step: u64| TrainingNoise::sample(&cfg, 4, &mut step_rng(cfg.train.seed, step), &Device::Cpu).unwrap();
+    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let reference: Vec<_> = (0..3).map(|s| one.step_with_noise(&batch, &noise(s)).unwrap()).collect();
+    let nodes: Vec<(Vec<modar_core::train::StepReport>, Checkpoint)> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..2)
+            .map(|rank| {
+                let (batch, tasks, endpoint, noise, cfg) = (&batch, tasks.clone(), endpoint.clone(), &noise, &cfg);
+                s.spawn(move || {
+                    let mut t = Trainer::new(cfg, None, tasks, &Device::Cpu).unwrap();
+                    let cluster = Cluster::join(NodeSpec::new(2, rank, endpoint).unwrap()).unwrap();
+                    t.join_nodes(rank, 2, Some(Box::new(cluster))).unwrap();
+                    let part = batch.shard(2 * rank, 2).unwrap();
+                    let reports = (0..3)
+                        .map(|s| t.step_with_noise(&part, &noise(s).shard(2 * rank, 2, &Device::Cpu).unwrap()).unwrap())
+                        .collect();
+                    (reports, t.checkpoint().unwrap())
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (a, b) in reference.iter().zip(&nodes[0].0) {
+        assert!((a.loss - b.loss).abs() < 1e-5 * a.loss.abs().max(1.0), "loss {} vs {}", a.loss, b.loss);
+        assert!((a.grad_norm - b.grad_norm).abs() < 1e-4 * a.grad_norm.max(1.0), "{} vs {}", a.grad_norm, b.grad_norm);
+    }
+    let want = one.checkpoint().unwrap();
+    let (c0, c1) = (&nodes[0].1, &nodes[1].1);
+    assert_sets_equal(&c0.weights, &c1.weights, "node 1's weights against node 0's");
+    assert_eq!((c0.state.samples_seen, c1.state.samples_seen), (want.state.samples_seen, want.state.samples_seen));
+    for (what, x, y) in
+        [("weights", &want.weights, &c0.weights), ("ema", want.ema.as_ref().unwrap(), c0.ema.as_ref().unwrap())]
+    {
+        for (name, t) in x {
+            let d = max_abs_diff(t, &y[name]);
+            assert!(d < 1e-5, "{what}/{name} differs by {d}");
+        }
+    }
+    // Node 1 keeps no EMA of its own: its checkpoint's EMA is the starting weights'.
+    let start = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap().checkpoint().unwrap();
+    assert_sets_equal(start.ema.as_ref().unwrap(), c1.ema.as_ref().unwrap(), "node 1's EMA");
+}

@@ -554,3 +554,58 @@ fn a_full_disk_stops_training_with_the_path_and_resume_continues() {
     drop(disk);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--nodes 2`: two processes meet through a rendezvous file and train one run. Node 0
+/// writes the run (its samples count both nodes' batches), node 1 writes nothing; a
+/// resumed node 0 hands its checkpoint to a node 1 started without any config.
+#[test]
+fn two_processes_train_one_run_through_a_rendezvous_file() {
+    let (dir, data, config) = setup("nodes");
+    let (out, elsewhere) = (dir.join("run"), dir.join("node-1-out"));
+    let rendezvous = format!("file:{}", dir.join("rendezvous").display());
+    let node = |rank: &str, steps: &str, out: &Path, first: bool| {
+        let mut cmd = Command::new(modar_bin());
+        cmd.args(["train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", steps]);
+        cmd.args(["--nodes", "2", "--node-rank", rank, "--rendezvous", &rendezvous, "--cpu-ranks", "1"]);
+        cmd.args(["--join-timeout", "120"]);
+        if rank == "0" {
+            cmd.args(if first { vec!["--config", config.to_str().unwrap()] } else { vec!["--resume"] });
+        }
+        cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+    };
+    for (steps, first) in [("6", true), ("8", false)] {
+        // Node 1 first: it waits for node 0's address to appear.
+        let one = node("1", steps, &elsewhere, first);
+        let zero = node("0", steps, &out, first);
+        let (zero, one) = (zero.wait_with_output().unwrap(), one.wait_with_output().unwrap());
+        let text = |o: &std::process::Output| {
+            format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+        };
+        assert!(zero.status.success(), "node 0: {}", text(&zero));
+        assert!(one.status.success(), "node 1: {}", text(&one));
+        assert!(text(&one).contains(&format!("node 1: done at step {steps}")), "{}", text(&one));
+        assert!(text(&zero).contains("all 2 nodes joined"), "{}", text(&zero));
+        let ckpt = Checkpoint::load(&periodic(&out).last().unwrap().1).unwrap();
+        let steps: u64 = steps.parse().unwrap();
+        assert_eq!(ckpt.state.step, steps);
+        // Each node steps on 2 of batch_size 4: the schedule counts both.
+        assert_eq!(ckpt.state.samples_seen, 4 * steps);
+    }
+    assert!(!elsewhere.exists(), "node 1 wrote its --out");
+    assert!(!dir.join("rendezvous").exists(), "the rendezvous file outlived the rendezvous");
+    // The two-node run is not node 0's run alone: node 1's gradients moved the weights.
+    let alone = dir.join("alone");
+    let (ok, _, err) = train(&config, &data, &alone, 6, &["--cpu-ranks", "1"]);
+    assert!(ok, "{err}");
+    let two = Checkpoint::load(&out.join("checkpoints").join("step-00000006.safetensors")).unwrap();
+    let one = Checkpoint::load(&periodic(&alone).last().unwrap().1).unwrap();
+    assert!(max_diff(&two.weights, &one.weights) > 1e-6);
+    // A launch missing its rendezvous, or a rank without nodes, says what to give.
+    let (ok, _, err) = train(&config, &data, &dir.join("x"), 2, &["--nodes", "2"]);
+    assert!(!ok && err.contains("--rendezvous tcp://HOST:PORT"), "{err}");
+    let (ok, _, err) = train(&config, &data, &dir.join("y"), 2, &["--node-rank", "1"]);
+    assert!(!ok && err.contains("--node-rank 1 needs --nodes 2"), "{err}");
+    let (ok, _, err) = train(&config, &data, &dir.join("z"), 2, &["--nodes", "2", "--rendezvous", "host:1"]);
+    assert!(!ok && err.contains("expected tcp://HOST:PORT"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

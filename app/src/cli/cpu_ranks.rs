@@ -99,7 +99,8 @@ pub fn prepare(ranks: CpuRanks, dev: &Device, batch: usize) -> Result<(usize, us
 pub fn replicate(trainer: &mut Trainer, (ranks, per_rank): (usize, usize)) -> Result<()> {
     if ranks > 1 {
         trainer.replicate_on_cpu(ranks, per_rank)?;
-        let batch = trainer.config().train.batch_size;
+        // A node of a multi-node run splits its share of the batch.
+        let batch = trainer.config().train.batch_size / trainer.nodes();
         eprintln!("data parallel on {ranks} CPU ranks, {} samples and {per_rank} thread(s) each", batch / ranks);
     }
     Ok(())

@@ -12,6 +12,7 @@
 //! at step n continues exactly as the uninterrupted run.
 
 mod adamw;
+pub mod cluster;
 pub mod objective;
 pub mod parallel;
 pub mod resample;
@@ -67,6 +68,12 @@ pub struct Trainer {
     /// Data-parallel ranks 1.. (see [`Trainer::replicate`]).
     replicas: Vec<Trainer>,
     reduce: Option<Box<dyn parallel::GradReduce>>,
+    /// This process's node in a multi-node run and the node count ([`Trainer::join_nodes`]).
+    node_rank: usize,
+    nodes: usize,
+    /// The average across nodes after each node's own step (CPU nodes; NCCL spans the
+    /// nodes' GPUs in `reduce` instead).
+    node_reduce: Option<Box<dyn parallel::GradReduce>>,
     /// One thread pool per rank when the ranks share this CPU ([`Trainer::replicate_on_cpu`]).
     rank_pools: Vec<rayon::ThreadPool>,
     tasks: Vec<String>,
@@ -127,6 +134,37 @@ impl Split {
         let labeled: f32 = batch.labeled.to_device(&Device::Cpu)?.sum_all()?.to_scalar()?;
         Ok(Self { b, shard: b / world, action_norm: labeled.max(1.0) / world as f32 })
     }
+}
+
+/// The mean over `reduce`'s ranks of rank `rank`'s gradients `g` (of `vars`), loss and
+/// per-stream losses. A variable no rank's loss reaches stays without a gradient (as on one
+/// device): the reduction carries a 0/1 flag per variable beside the dense gradients.
+#[allow(clippy::type_complexity)]
+fn dense_mean(
+    reduce: &dyn parallel::GradReduce,
+    rank: usize,
+    vars: &[Var],
+    g: Vec<Option<Tensor>>,
+    loss: f32,
+    per_stream: BTreeMap<Stream, f32>,
+) -> Result<(Vec<Option<Tensor>>, f32, BTreeMap<Stream, f32>)> {
+    let mut sums: Vec<f32> = g.iter().map(|gi| if gi.is_some() { 1.0 } else { 0.0 }).collect();
+    sums.extend(per_stream.values().copied());
+    sums.push(loss);
+    let dense = vars
+        .iter()
+        .zip(g)
+        .map(|(var, gi)| match gi {
+            Some(gi) => Ok(gi),
+            None => Ok(var.zeros_like()?),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let (g, means) = reduce.mean(rank, dense, &sums)?;
+    let (flags, rest) = means.split_at(g.len());
+    let g = g.into_iter().zip(flags).map(|(gi, &f)| (f > 0.0).then_some(gi)).collect();
+    let loss = rest[rest.len() - 1];
+    let per_stream = per_stream.keys().copied().zip(rest.iter().copied()).collect();
+    Ok((g, loss, per_stream))
 }
 
 /// Learning rate after `samples` training samples: linear warmup, then constant, then
@@ -283,6 +321,9 @@ impl Trainer {
             keeps_ema: true,
             replicas: Vec::new(),
             reduce: None,
+            node_rank: 0,
+            nodes: 1,
+            node_reduce: None,
             rank_pools: Vec::new(),
         })
     }
@@ -320,7 +361,9 @@ impl Trainer {
     /// batch is split across them (data parallel).
     pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
         let b = batch.batch_size()?;
-        let mut rng = step_rng(self.state.seed, self.state.step);
+        // Node 0 draws what a single-node run draws; every other node its own stream.
+        let salt = (self.node_rank as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let mut rng = step_rng(self.state.seed ^ salt, self.state.step);
         // Data-parallel ranks shard one draw for the whole batch, made on the CPU.
         let on = if self.world() == 1 { self.model.device().clone() } else { Device::Cpu };
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, &on)?;
@@ -371,6 +414,12 @@ impl Trainer {
         per_stream: BTreeMap<Stream, f32>,
     ) -> Result<StepReport> {
         let started = std::time::Instant::now();
+        let (g, loss, per_stream) = match &self.node_reduce {
+            Some(r) => dense_mean(&**r, 0, &self.vars, g, loss, per_stream)?,
+            None => (g, loss, per_stream),
+        };
+        // Every node's batch counts towards warmup.
+        let b = b * self.nodes;
         let t = self.config().train.clone();
         let step = self.state.step + 1;
         let mut sq = 0f64;
@@ -416,7 +465,7 @@ impl Trainer {
     /// the identical AdamW step; only rank 0 keeps the EMA (and writes checkpoints), so a
     /// checkpoint is the same as a single-device one.
     pub fn replicate(&mut self, devices: &[Device], reduce: Box<dyn parallel::GradReduce>) -> Result<()> {
-        if reduce.world() != devices.len() + 1 {
+        if reduce.local() != devices.len() + 1 {
             return Err(ModarError::Device {
                 device: format!("{} replicas", devices.len() + 1),
                 reason: format!("the gradient reduction spans {} ranks", reduce.world()),
@@ -429,6 +478,7 @@ impl Trainer {
             let mut r = Trainer::resume(&here, None, &label, dev)?;
             r.set_compute_dtype(self.model.compute_dtype());
             r.keeps_ema = false;
+            (r.node_rank, r.nodes) = (self.node_rank, self.nodes);
             replicas.push(r);
         }
         self.replicas = replicas;
@@ -451,10 +501,12 @@ impl Trainer {
                 reason: "CPU ranks need the model on the CPU".into(),
             });
         }
-        let batch = self.config().train.batch_size;
-        if ranks < 2 || batch % ranks != 0 {
+        // A node of a multi-node run ([`Trainer::join_nodes`] first) splits its share.
+        let batch = self.config().train.batch_size / self.nodes;
+        if ranks < 2 || !batch.is_multiple_of(ranks) {
+            let whose = if self.nodes > 1 { " per node" } else { "" };
             return Err(ModarError::Batch(format!(
-                "{ranks} CPU ranks: need at least 2, and batch_size {batch} must divide by them"
+                "{ranks} CPU ranks: need at least 2, and batch_size {batch}{whose} must divide by them"
             )));
         }
         if !self.replicas.is_empty() {
@@ -463,6 +515,45 @@ impl Trainer {
         let pools = crate::device::cpu_rank_pools(ranks, threads_per_rank, "rank")?;
         self.rank_pools = pools;
         Ok(())
+    }
+
+    /// Makes this trainer node `node_rank` of a run on `nodes` machines (or processes), each
+    /// stepping on its own batches. With `reduce` (one rank per node, e.g. a
+    /// [`cluster::Cluster`], or NCCL over one GPU per node) each node's step (over its own replicas or CPU ranks first)
+    /// is averaged across the nodes before the one AdamW step every node takes alike;
+    /// without it the replicas' reduction already spans every node's GPUs (NCCL). Warmup
+    /// and the schedule count every node's samples; node 0 alone keeps the EMA (it writes
+    /// the checkpoints), and its noise draws are a single-node run's.
+    pub fn join_nodes(
+        &mut self,
+        node_rank: usize,
+        nodes: usize,
+        reduce: Option<Box<dyn parallel::GradReduce>>,
+    ) -> Result<()> {
+        if let Some(r) = &reduce
+            && (r.world() != nodes || r.local() != 1)
+        {
+            return Err(ModarError::Batch(format!(
+                "{nodes} nodes, but the reduction spans {} ranks ({} of them here)",
+                r.world(),
+                r.local()
+            )));
+        }
+        if node_rank >= nodes {
+            return Err(ModarError::Batch(format!("node rank {node_rank} of {nodes} nodes")));
+        }
+        (self.node_rank, self.nodes) = (node_rank, nodes);
+        for r in &mut self.replicas {
+            (r.node_rank, r.nodes) = (node_rank, nodes);
+        }
+        self.keeps_ema = node_rank == 0;
+        self.node_reduce = reduce;
+        Ok(())
+    }
+
+    /// Nodes of the run ([`Trainer::join_nodes`]; 1 on one machine).
+    pub fn nodes(&self) -> usize {
+        self.nodes
     }
 
     /// Ranks taking part in each step (1 without replicas or CPU ranks).
@@ -528,25 +619,7 @@ impl Trainer {
                             let part = batch.shard(rank * shard, shard)?.to_device(&dev)?;
                             let noise = noise.shard(rank * shard, shard, &dev)?;
                             let (loss, per_stream, g) = trainer.gradients(&part, &noise, Some(action_norm))?;
-                            // A variable no rank's loss reaches stays without a gradient (as on
-                            // one device); the reduction carries a 0/1 flag per variable.
-                            let mut sums: Vec<f32> = g.iter().map(|gi| if gi.is_some() { 1.0 } else { 0.0 }).collect();
-                            sums.extend(per_stream.values().copied());
-                            sums.push(loss);
-                            let dense = trainer
-                                .vars
-                                .iter()
-                                .zip(g)
-                                .map(|(var, gi)| match gi {
-                                    Some(gi) => Ok(gi),
-                                    None => Ok(var.zeros_like()?),
-                                })
-                                .collect::<Result<Vec<_>>>()?;
-                            let (g, means) = reduce.mean(rank, dense, &sums)?;
-                            let (flags, rest) = means.split_at(g.len());
-                            let g = g.into_iter().zip(flags).map(|(gi, &f)| (f > 0.0).then_some(gi)).collect();
-                            let loss = rest[rest.len() - 1];
-                            let per_stream = per_stream.keys().copied().zip(rest.iter().copied()).collect();
+                            let (g, loss, per_stream) = dense_mean(reduce, rank, &trainer.vars, g, loss, per_stream)?;
                             trainer.apply(g, b, loss, per_stream)
                         })
                     })

@@ -17,10 +17,15 @@ use crate::error::{ModarError, Result};
 /// The mean over ranks of each rank's gradients (and of a few scalars, e.g. its losses).
 /// Called once per step by every rank, concurrently, from its own thread.
 pub trait GradReduce: Send + Sync + std::fmt::Debug {
-    /// Ranks taking part.
+    /// Ranks taking part, in every process of the run.
     fn world(&self) -> usize;
-    /// `grads` of rank `rank` (on its device) -> the mean over ranks, same shapes and
-    /// device; `scalars` likewise.
+    /// Ranks of this process (each calls [`GradReduce::mean`] with its index among them);
+    /// `world` unless the run spans processes.
+    fn local(&self) -> usize {
+        self.world()
+    }
+    /// `grads` of this process's rank `rank` (on its device) -> the mean over all ranks,
+    /// same shapes and device; `scalars` likewise.
     fn mean(&self, rank: usize, grads: Vec<Tensor>, scalars: &[f32]) -> Result<(Vec<Tensor>, Vec<f32>)>;
 }
 
@@ -94,12 +99,13 @@ impl GradReduce for LocalReduce {
     }
 }
 
-/// NCCL all-reduce between GPUs of one process (one communicator per GPU).
+/// NCCL all-reduce between GPUs (one communicator per GPU of this process), of one machine
+/// or, with [`nccl::NcclReduce::across_nodes`], of several.
 #[cfg(feature = "cuda")]
 pub mod nccl {
     use candle_core::backend::BackendStorage;
     use candle_core::{CudaStorage, Device, Storage, Tensor, op::BackpropOp};
-    use cudarc::nccl::{Comm, ReduceOp};
+    use cudarc::nccl::{Comm, Id, ReduceOp};
 
     use super::{GradReduce, flatten, unflatten};
     use crate::error::{ModarError, Result};
@@ -107,11 +113,13 @@ pub mod nccl {
     /// One NCCL communicator per rank's GPU; `mean` all-reduces with `ReduceOp::Avg`.
     pub struct NcclReduce {
         comms: Vec<Comm>,
+        /// GPUs in the whole run (`comms.len()` on one machine).
+        world: usize,
     }
 
     impl std::fmt::Debug for NcclReduce {
         fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-            write!(f, "NcclReduce({} ranks)", self.comms.len())
+            write!(f, "NcclReduce({} of {} ranks)", self.comms.len(), self.world)
         }
     }
 
@@ -135,12 +143,52 @@ pub mod nccl {
                 streams.push(cuda.cuda_stream());
             }
             let comms = Comm::from_devices(streams).map_err(nccl_err)?;
-            Ok(Self { comms })
+            let world = comms.len();
+            Ok(Self { comms, world })
+        }
+
+        /// A new NCCL unique id (node 0 makes it; every node needs its bytes).
+        pub fn unique_id() -> Result<Vec<u8>> {
+            let id = Id::new().map_err(nccl_err)?;
+            Ok(id.internal().iter().map(|&c| c as u8).collect())
+        }
+
+        /// Communicators for this machine's `devices` as ranks `first_rank..` of `world`
+        /// GPUs across machines, all of which join with the same `id` (from
+        /// [`NcclReduce::unique_id`] on node 0, handed round by the rendezvous,
+        /// `train::cluster`). NCCL then carries the gradients between the machines itself.
+        pub fn across_nodes(devices: &[Device], first_rank: usize, world: usize, id: &[u8]) -> Result<Self> {
+            let internal: [std::ffi::c_char; 128] = id
+                .try_into()
+                .map(|a: [u8; 128]| a.map(|b| b as std::ffi::c_char))
+                .map_err(|_| nccl_err(format!("an NCCL unique id is 128 bytes, got {}", id.len())))?;
+            let mut streams = Vec::with_capacity(devices.len());
+            for d in devices {
+                streams.push(d.as_cuda_device()?.cuda_stream());
+            }
+            // Several communicators of one thread start inside one group (NCCL's rule).
+            cudarc::nccl::result::group_start().map_err(nccl_err)?;
+            let mut made = Vec::with_capacity(streams.len());
+            for (i, stream) in streams.into_iter().enumerate() {
+                // NCCL creates each communicator on the thread's current device.
+                let bound = stream.context().bind_to_thread().map_err(nccl_err);
+                made.push(bound.and_then(|()| {
+                    Comm::from_rank(stream, first_rank + i, world, Id::uninit(internal)).map_err(nccl_err)
+                }));
+            }
+            let ended = cudarc::nccl::result::group_end().map_err(nccl_err);
+            let comms = made.into_iter().collect::<Result<Vec<_>>>()?;
+            ended?;
+            Ok(Self { comms, world })
         }
     }
 
     impl GradReduce for NcclReduce {
         fn world(&self) -> usize {
+            self.world
+        }
+
+        fn local(&self) -> usize {
             self.comms.len()
         }
 

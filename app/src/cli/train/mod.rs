@@ -3,6 +3,7 @@
 
 mod data;
 mod metrics;
+mod nodes;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -135,6 +136,9 @@ pub struct TrainArgs {
     /// Rerun, on a `train_step` timeline (none of these: metrics.jsonl only).
     #[command(flatten)]
     sink: super::inspect::SinkArgs,
+    /// One run across machines (or processes).
+    #[command(flatten)]
+    node: nodes::NodeArgs,
 }
 
 fn base_config(args: &TrainArgs) -> Result<Option<Config>> {
@@ -235,6 +239,10 @@ fn data_parallel(_: &mut Trainer, gpus: usize) -> Result<()> {
 pub fn train(args: &TrainArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
     let dev = args.device.open()?;
+    let node = args.node.spec()?;
+    if let Some(spec) = node.as_ref().filter(|s| s.node_rank > 0) {
+        return nodes::follow(args, spec.clone(), &dev);
+    }
     let dir = RunDir::new(&args.out);
     std::fs::create_dir_all(dir.checkpoints()).with_context(|| format!("creating {}", dir.checkpoints().display()))?;
     // One run per folder: a second `modar train --out` on it is refused, naming this one.
@@ -245,7 +253,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     }
     let latest = dir.latest()?;
     // CPU ranks are planned before the first tensor op (`cpu_ranks::prepare`).
-    let plan = |cfg: &Config| cpu_ranks::prepare(args.cpu_ranks, &dev, cfg.train.batch_size);
+    let per_node = node.as_ref().map_or(1, |s| s.nodes);
+    let plan = |cfg: &Config| cpu_ranks::prepare(args.cpu_ranks, &dev, cfg.train.batch_size / per_node);
     let mut ranks = (1, 1);
     let mut trainer = if args.resume {
         let path = latest.with_context(|| format!("--resume: {} holds no checkpoint", dir.checkpoints().display()))?;
@@ -304,7 +313,10 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         }
     };
     trainer.set_compute_dtype(args.precision.dtype());
-    if args.gpus > 1 {
+    if let Some(spec) = node {
+        let cluster = nodes::lead(spec, &trainer, args.steps)?;
+        nodes::link(&mut trainer, cluster, args.gpus)?;
+    } else if args.gpus > 1 {
         data_parallel(&mut trainer, args.gpus)?;
     }
     cpu_ranks::replicate(&mut trainer, ranks)?;
@@ -445,7 +457,9 @@ fn fresh(args: &TrainArgs, dev: &Device, planned: impl FnOnce(&Config) -> Result
 fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
     let t = trainer.config().train.clone();
     let mut metrics = Metrics::open(&run.dir.metrics(), trainer.state().step)?;
-    let prefetch = Prefetcher::spawn(run.train.clone(), t.batch_size, t.seed, trainer.state().step, 2);
+    // On several nodes each draws its share of the batch (node 0's data order is this).
+    let prefetch =
+        Prefetcher::spawn(run.train.clone(), t.batch_size / trainer.nodes(), t.seed, trainer.state().step, 2);
     let interactive = std::io::stderr().is_terminal();
     let bar = ProgressBar::new(steps).with_position(trainer.state().step);
     bar.set_style(
