@@ -11,7 +11,7 @@ use modar_core::Stream;
 use modar_core::data::synthetic;
 
 use super::ModelArgs;
-use crate::session::load_model;
+use crate::session::load_model_on;
 
 #[derive(Debug, Args)]
 pub struct SampleArgs {
@@ -78,11 +78,12 @@ impl modar_core::sampling::DenoiseObserver for PhaseTimer {
 pub fn run(args: &SampleArgs) -> Result<()> {
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     // before the first tensor op (`cpu_ranks::prepare_sampling`); one row does not split
+    let dev = args.model.device.open()?;
     let ranks = match args.batch {
         1 => None,
-        _ => super::cpu_ranks::prepare_sampling(args.cpu_ranks, &args.model.device.open()?)?,
+        _ => super::cpu_ranks::prepare_sampling(args.cpu_ranks, &dev)?,
     };
-    let (model, tasks) = load_model(&args.model.spec()?)?;
+    let (model, tasks) = load_model_on(&args.model.spec()?, &dev)?;
     let cfg = model.config().clone();
     let dev = model.device().clone();
     let batch = match &args.episode {

@@ -51,6 +51,7 @@ pub struct ServeArgs {
 }
 
 pub fn run(args: &ServeArgs) -> Result<()> {
+    let device = args.device.open()?;
     let spec = ServeSpec {
         checkpoint: args.checkpoint.clone(),
         host: args.host.clone(),
@@ -64,9 +65,9 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         action_consensus: args.sampling.action_consensus,
         sink: args.sink.optional(),
         urdf: args.urdf.clone(),
-        device: args.device,
         // before the first tensor op (`cpu_ranks::prepare_sampling`)
-        ranks: super::cpu_ranks::prepare_sampling(args.sampling.cpu_ranks, &args.device.open()?)?,
+        ranks: super::cpu_ranks::prepare_sampling(args.sampling.cpu_ranks, &device)?,
+        device,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&stop);

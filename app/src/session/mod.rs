@@ -102,10 +102,16 @@ impl ModelSpec {
 
 /// A model and its task names: the checkpoint's EMA weights, else random init (seed 0).
 pub fn load_model(spec: &ModelSpec) -> Result<(Wam, Vec<String>)> {
+    load_model_on(spec, &spec.device.open()?)
+}
+
+/// As [`load_model`] on `dev`, a device the caller has opened already (`spec.device` is
+/// not opened a second time).
+pub fn load_model_on(spec: &ModelSpec, dev: &candle_core::Device) -> Result<(Wam, Vec<String>)> {
     match &spec.checkpoint {
-        Some(path) => model_from_checkpoint(&Checkpoint::load(path)?, path, spec),
+        Some(path) => model_from_checkpoint_on(&Checkpoint::load(path)?, path, spec, dev),
         None => {
-            let model = Wam::new(&spec.config()?, 0, &spec.device.open()?)?;
+            let model = Wam::new(&spec.config()?, 0, dev)?;
             Ok((model.with_compute_dtype(spec.precision.dtype()), Vec::new()))
         }
     }
@@ -141,8 +147,17 @@ pub fn model_from_checkpoint(
     path: &std::path::Path,
     spec: &ModelSpec,
 ) -> Result<(Wam, Vec<String>)> {
-    let dev = spec.device.open()?;
+    model_from_checkpoint_on(ckpt, path, spec, &spec.device.open()?)
+}
+
+/// As [`model_from_checkpoint`] on `dev`, already opened.
+pub fn model_from_checkpoint_on(
+    ckpt: &Checkpoint,
+    path: &std::path::Path,
+    spec: &ModelSpec,
+    dev: &candle_core::Device,
+) -> Result<(Wam, Vec<String>)> {
     let cfg = spec.overrides(ckpt.config.clone())?;
-    let model = ckpt.model_as(&cfg, WeightSet::Ema, path, &dev)?;
+    let model = ckpt.model_as(&cfg, WeightSet::Ema, path, dev)?;
     Ok((model.with_compute_dtype(spec.precision.dtype()), ckpt.tasks.clone()))
 }

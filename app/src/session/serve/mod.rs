@@ -30,7 +30,6 @@ use candle_core::Tensor;
 use modar_core::checkpoint::Checkpoint;
 use modar_core::config::{ActionConsensus, MAX_ACTION_SAMPLES};
 use modar_core::data::{LiveFrame, live_observation};
-use modar_core::device::DeviceChoice;
 use modar_core::sampling::{DenoiseObserver, NoObserver, SampleOptions, SampleRanks, sample_policy};
 use modar_core::{Batch, Modality, Observation, Wam};
 use modar_views::rerun_log::{
@@ -41,7 +40,7 @@ use tungstenite::Message;
 
 use self::request::{Expect, Request};
 use self::wire::{NdArray, Wire, map};
-use super::{ModelSpec, Sink, lineage, model_from_checkpoint};
+use super::{ModelSpec, Sink, lineage, model_from_checkpoint_on};
 
 /// Largest message a client may send (a 4K RGB frame is 25 MB).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -70,7 +69,8 @@ pub struct ServeSpec {
     pub sink: Option<Sink>,
     /// The robot drawn in the log (`None`: the bundled bimanual URDF).
     pub urdf: Option<PathBuf>,
-    pub device: DeviceChoice,
+    /// Where the model runs (opened once: the CPU ranks are planned for it).
+    pub device: candle_core::Device,
     /// CPU ranks each request's action samples split across (`None`: one batch).
     pub ranks: Option<std::sync::Arc<SampleRanks>>,
 }
@@ -101,7 +101,7 @@ impl ServedPolicy {
     pub fn load(ckpt: &Checkpoint, spec: &ServeSpec) -> Result<Self> {
         let path = &spec.checkpoint;
         let (model, tasks) =
-            model_from_checkpoint(ckpt, path, &ModelSpec::new(Some(path.clone()), "tiny").with_device(spec.device))?;
+            model_from_checkpoint_on(ckpt, path, &ModelSpec::new(Some(path.clone()), "tiny"), &spec.device)?;
         let m = &model.config().model;
         anyhow::ensure!(
             !m.observation.contains(&Modality::Dino),

@@ -31,7 +31,7 @@ fn spec(samples: usize) -> ServeSpec {
         action_consensus: None,
         sink: None,
         urdf: None,
-        device: DeviceChoice::Cpu,
+        device: candle_core::Device::Cpu,
         ranks: None,
     }
 }
