@@ -134,3 +134,66 @@ fn shapes_from_the_file_are_checked_against_the_config_naming_both() {
     let e = window(&ep, Path::new("rgb-only.mcap"), 3, &cfg, 0).unwrap_err().to_string();
     assert!(e.contains("/camera/depth") && e.contains("no depth frames"), "{e}");
 }
+
+/// The dataset's cache keeps episodes fitted to the model (`fit_episode`): every window of
+/// a larger recording, with each kind of observation and target, is the raw episode's bit
+/// for bit, in a fraction of the memory; channels the model does not read are dropped.
+#[test]
+fn an_episode_fitted_to_the_model_gives_the_same_windows_in_less_memory() {
+    use modar_core::data::fit_episode;
+    fast_alloc();
+    let cfg = Config::tiny().model;
+    let mut big = cfg.clone();
+    (big.image_height, big.image_width) = (cfg.image_height + 8, cfg.image_width + 24);
+    let mut ep = episode(30, true, &big);
+    ep.meta.track_grids = vec![[cfg.grid_rows(), cfg.grid_cols()]];
+    let (q, bq) = (cfg.patches(), big.patches());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    use rand::Rng;
+    for f in &mut ep.frames {
+        f.rgb = Some((0..big.image_height * big.image_width * 3).map(|_| rng.random::<u8>()).collect());
+        f.depth = Some((0..big.image_height * big.image_width).map(|_| rng.random_range(0.2f32..3.0)).collect());
+        f.dino = Some((0..cfg.dino_dim * bq).map(|_| rng.random_range(-1f32..1.0)).collect());
+        f.tracks =
+            vec![(0..2 * q).flat_map(|_| [rng.random_range(0f32..50.0), rng.random_range(0f32..30.0), 1.0]).collect()];
+    }
+    let bytes = |e: &modar_core::data::episode::Episode| -> usize {
+        e.frames
+            .iter()
+            .map(|f| {
+                f.rgb.as_ref().map_or(0, Vec::len)
+                    + 4 * f.depth.as_ref().map_or(0, Vec::len)
+                    + 4 * f.dino.as_ref().map_or(0, Vec::len)
+            })
+            .sum()
+    };
+    let path = Path::new("big.mcap");
+    // (observed, predicted, the most the fitted frames may take of the raw ones' bytes)
+    let all = vec![Modality::Tracks, Modality::Dino, Modality::Depth, Modality::Rgb];
+    for (observation, modalities, most) in
+        [(cfg.observation.clone(), all, 0.7), (vec![Modality::Rgb], vec![Modality::Depth], 0.45)]
+    {
+        let mut m = cfg.clone();
+        (m.observation, m.modalities) = (observation, modalities.clone());
+        let fitted = fit_episode(ep.clone(), path, &m).unwrap();
+        for t in [0, 7, 29] {
+            let (a, b) = (window(&ep, path, t, &m, 1).unwrap(), window(&fitted, path, t, &m, 1).unwrap());
+            assert_eq!(a.obs, b.obs, "{modalities:?}, t {t}: observation");
+            assert_eq!(a.targets, b.targets, "{modalities:?}, t {t}: targets");
+            assert_eq!((a.actions, a.proprio), (b.actions, b.proprio));
+        }
+        assert_eq!(fitted.meta.image_size(), Some((cfg.image_height, cfg.image_width)));
+        let share = bytes(&fitted) as f64 / bytes(&ep) as f64;
+        assert!(share < most, "{modalities:?}: {share:.2} of the raw episode's bytes");
+        if !modalities.contains(&Modality::Tracks) {
+            assert!(
+                fitted.frames.iter().all(|f| f.tracks.is_empty() && f.dino.is_none()),
+                "unread channels are dropped"
+            );
+        }
+    }
+    // A frame that cannot be resized is refused naming the file, channel and frame.
+    ep.frames[4].rgb = Some(vec![0; 5]);
+    let e = fit_episode(ep, path, &cfg).unwrap_err().to_string();
+    assert!(e.contains("big.mcap") && e.contains("/camera/rgb") && e.contains("frame 4"), "{e}");
+}

@@ -215,8 +215,11 @@ impl Dataset {
         if let Some(ep) = self.cache.lock().unwrap_or_else(|e| e.into_inner()).get(i) {
             return Ok(ep);
         }
-        // Decoded outside the lock, so the prefetch thread and a validation pass overlap.
-        let ep = Arc::new(read_episode(&self.episodes[i].path)?);
+        // Decoded outside the lock, so the prefetch thread and a validation pass overlap;
+        // kept at the model's size (the 120x160 ALOHA recordings a 112x112 model reads
+        // take 35 MB per episode instead of 54 MB, and no window resizes a frame again).
+        let path = &self.episodes[i].path;
+        let ep = Arc::new(crate::data::window::fit_episode(read_episode(path)?, path, &self.cfg)?);
         self.cache.lock().unwrap_or_else(|e| e.into_inner()).put(i, ep.clone(), self.cache_budget);
         Ok(ep)
     }

@@ -12,4 +12,4 @@ mod window;
 
 pub use dataset::{Dataset, EpisodeEntry, Prefetcher, episode_batch, frame_batch, index_dir, task_names};
 pub(crate) use window::resize_rgb;
-pub use window::{LiveFrame, Window, collate, live_observation, resize_plane, resize_rgb8, window};
+pub use window::{LiveFrame, Window, collate, fit_episode, live_observation, resize_plane, resize_rgb8, window};

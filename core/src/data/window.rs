@@ -206,6 +206,68 @@ fn first_len(ep: &Episode, get: impl Fn(&crate::data::episode::Frame) -> Option<
     ep.frames.iter().enumerate().find_map(|(i, f)| get(f).map(|v| (i, v.len())))
 }
 
+/// `ep` brought to the model's observation once: rgb and depth at the model's image size,
+/// DINO features at its patch grid, track points in the model's pixels, and the channels
+/// the model reads neither as input nor as target dropped; the metadata's camera (size and
+/// intrinsics) and DINO shape follow. [`window`] of the result equals [`window`] of `ep`
+/// bit for bit (the same resampling, done once per frame instead of once per window that
+/// reads the frame), and the result takes a fraction of the memory: it is what the
+/// dataset's episode cache keeps. A frame that cannot be resized is refused as [`window`]
+/// refuses it, when the episode is fitted instead of when the frame is first read.
+pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Episode> {
+    check_shapes(&ep, path, cfg)?;
+    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
+    let cam = ep.meta.image_size().unwrap_or((0, 0));
+    let (oh, ow) = (cfg.image_height, cfg.image_width);
+    let grid = (cfg.grid_rows(), cfg.grid_cols());
+    let (sx, sy) = (ow as f32 / cam.1.max(1) as f32, oh as f32 / cam.0.max(1) as f32);
+    let dino = ep.meta.dino_shape;
+    let has_camera = ep.meta.camera.is_some();
+    for (i, f) in ep.frames.iter_mut().enumerate() {
+        let bad = |what: &str| err(path, what, i, "cannot be resized to the model's size");
+        f.rgb = match f.rgb.take() {
+            Some(v) if uses(Modality::Rgb) => Some(resize_rgb8(&v, cam, (oh, ow)).ok_or_else(|| bad("/camera/rgb"))?),
+            _ => None,
+        };
+        f.depth = match f.depth.take() {
+            Some(v) if uses(Modality::Depth) => {
+                Some(resize_plane(&v, cam, (oh, ow)).ok_or_else(|| bad("/camera/depth"))?)
+            }
+            _ => None,
+        };
+        f.dino = match (f.dino.take(), dino) {
+            (Some(v), Some([_, r, cc])) if uses(Modality::Dino) => {
+                Some(resize_features(&v, (r, cc), grid).ok_or_else(|| bad("/features/dino"))?)
+            }
+            _ => None,
+        };
+        if uses(Modality::Tracks) {
+            // Without a camera in the metadata the window scales them (by its fallback).
+            for grid_points in f.tracks.iter_mut().filter(|_| has_camera) {
+                for p in grid_points.chunks_exact_mut(3) {
+                    (p[0], p[1]) = (p[0] * sx, p[1] * sy);
+                }
+            }
+        } else {
+            f.tracks.clear();
+        }
+    }
+    let m = &mut ep.meta;
+    if let Some(c) = m.camera.as_mut()
+        && (c.height, c.width) != (oh, ow)
+    {
+        let (kx, ky) = (ow as f64 / c.width.max(1) as f64, oh as f64 / c.height.max(1) as f64);
+        (c.width, c.height) = (ow, oh);
+        (c.fx, c.cx, c.fy, c.cy) = (c.fx * kx, c.cx * kx, c.fy * ky, c.cy * ky);
+    }
+    if let Some([c, _, _]) = m.dino_shape
+        && uses(Modality::Dino)
+    {
+        m.dino_shape = Some([c, grid.0, grid.1]);
+    }
+    Ok(ep)
+}
+
 /// The window at frame `t` of `ep` for a model of shape `cfg`; `path` names the episode in errors.
 pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32) -> Result<Window> {
     let n = ep.frames.len();
