@@ -146,7 +146,8 @@ fn an_episode_fitted_to_the_model_gives_the_same_windows_in_less_memory() {
     let mut big = cfg.clone();
     (big.image_height, big.image_width) = (cfg.image_height + 8, cfg.image_width + 24);
     let mut ep = episode(30, true, &big);
-    ep.meta.track_grids = vec![[cfg.grid_rows(), cfg.grid_cols()]];
+    // Two grids recorded, the model's second: only it is kept.
+    ep.meta.track_grids = vec![[2, 3], [cfg.grid_rows(), cfg.grid_cols()]];
     let (q, bq) = (cfg.patches(), big.patches());
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     use rand::Rng;
@@ -154,8 +155,10 @@ fn an_episode_fitted_to_the_model_gives_the_same_windows_in_less_memory() {
         f.rgb = Some((0..big.image_height * big.image_width * 3).map(|_| rng.random::<u8>()).collect());
         f.depth = Some((0..big.image_height * big.image_width).map(|_| rng.random_range(0.2f32..3.0)).collect());
         f.dino = Some((0..cfg.dino_dim * bq).map(|_| rng.random_range(-1f32..1.0)).collect());
-        f.tracks =
-            vec![(0..2 * q).flat_map(|_| [rng.random_range(0f32..50.0), rng.random_range(0f32..30.0), 1.0]).collect()];
+        let mut points = |n: usize| -> Vec<f32> {
+            (0..n).flat_map(|_| [rng.random_range(0f32..50.0), rng.random_range(0f32..30.0), 1.0]).collect()
+        };
+        f.tracks = vec![points(2 * 6), points(2 * q)];
     }
     let bytes = |e: &modar_core::data::episode::Episode| -> usize {
         e.frames
@@ -185,6 +188,8 @@ fn an_episode_fitted_to_the_model_gives_the_same_windows_in_less_memory() {
         assert_eq!(fitted.meta.image_size(), Some((cfg.image_height, cfg.image_width)));
         let share = bytes(&fitted) as f64 / bytes(&ep) as f64;
         assert!(share < most, "{modalities:?}: {share:.2} of the raw episode's bytes");
+        let kept = if modalities.contains(&Modality::Tracks) { 1 } else { 0 };
+        assert!(fitted.frames.iter().all(|f| f.tracks.len() == kept), "the model's track grid alone is kept");
         if !modalities.contains(&Modality::Tracks) {
             assert!(
                 fitted.frames.iter().all(|f| f.tracks.is_empty() && f.dino.is_none()),

@@ -467,9 +467,14 @@ fn data_bench(path: &std::path::Path, cfg: &Config, batch: usize, steps: u64) ->
     }
     let secs = t.elapsed().as_secs_f64();
     println!(
-        "{} episodes indexed in {open_secs:.3} s ({lab} labeled + {act} actionless windows); {steps} batches of {batch}: {:.1} windows/s",
+        "{} episodes indexed in {open_secs:.3} s ({lab} labeled + {act} actionless windows); {steps} batches of {batch}: {:.1} windows/s; {}",
         ds.episodes().len(),
-        (steps as f64 * batch as f64) / secs
+        (steps as f64 * batch as f64) / secs,
+        if ds.caches_fitted() {
+            "episodes cached at the model's size"
+        } else {
+            "raw episodes cached (at the model's size they would exceed the cache, MODAR_EPISODE_CACHE_MB)"
+        }
     );
     Ok(())
 }

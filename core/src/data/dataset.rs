@@ -103,6 +103,38 @@ pub struct Dataset {
     actionless: Vec<(usize, usize)>,
     cache: Mutex<EpisodeCache>,
     cache_budget: usize,
+    /// Whether the cache keeps episodes fitted to the model ([`fits_fitted`]).
+    fitted: bool,
+}
+
+/// Bytes one frame of an episode fitted to `cfg` holds (`window::fit_episode`).
+fn fitted_frame_bytes(cfg: &ModelConfig) -> usize {
+    use crate::Modality;
+    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
+    let pixels = cfg.image_height * cfg.image_width;
+    let q = cfg.grid_rows() * cfg.grid_cols();
+    [
+        (Modality::Rgb, 3 * pixels),
+        (Modality::Depth, 4 * pixels),
+        (Modality::Dino, 4 * cfg.dino_dim * q),
+        (Modality::Tracks, 4 * 3 * q * cfg.future_times.len()),
+    ]
+    .into_iter()
+    .filter(|(x, _)| uses(*x))
+    .map(|(_, b)| b)
+    .sum::<usize>()
+        + 4 * (cfg.proprio_dim + cfg.action_dim)
+}
+
+/// Whether every episode of `entries`, fitted to `cfg`, fits in `budget` bytes. Then the
+/// cache keeps fitted episodes: each is decoded and resized once for the whole run, and no
+/// window resizes a frame again. When they do not fit, fitting a whole episode at every
+/// miss would cost more than the few frames a window resizes, so the cache keeps the raw
+/// episodes as before (measured on the D = 1,250 set of 3,750 episodes, cold: 63.5 windows/s
+/// raw against 42.6 fitted; on ALOHA's 100, warm: 71.8 raw against 188.7 fitted).
+fn fits_fitted(entries: &[EpisodeEntry], cfg: &ModelConfig, budget: usize) -> bool {
+    let frames: usize = entries.iter().map(|e| e.frames).sum();
+    frames.saturating_mul(fitted_frame_bytes(cfg)) <= budget
 }
 
 fn bad(path: &Path, reason: impl std::fmt::Display) -> ModarError {
@@ -188,14 +220,16 @@ impl Dataset {
             let pool = if e.labeled { &mut labeled } else { &mut actionless };
             pool.extend((0..e.frames).map(|t| (i, t)));
         }
+        let budget = cache_budget();
         Ok(Self {
+            cache: Mutex::default(),
+            cache_budget: budget,
+            fitted: fits_fitted(&episodes, cfg, budget),
             cfg: cfg.clone(),
             episodes,
             tasks,
             labeled,
             actionless,
-            cache: Mutex::default(),
-            cache_budget: cache_budget(),
         })
     }
 
@@ -205,6 +239,10 @@ impl Dataset {
     /// Task names; a task's id is its index here.
     pub fn tasks(&self) -> &[String] {
         &self.tasks
+    }
+    /// Whether the episode cache keeps episodes fitted to the model (they all fit in it).
+    pub fn caches_fitted(&self) -> bool {
+        self.fitted
     }
     /// Windows in the (labeled, actionless) pools.
     pub fn pool_sizes(&self) -> (usize, usize) {
@@ -216,10 +254,11 @@ impl Dataset {
             return Ok(ep);
         }
         // Decoded outside the lock, so the prefetch thread and a validation pass overlap;
-        // kept at the model's size (the 120x160 ALOHA recordings a 112x112 model reads
-        // take 35 MB per episode instead of 54 MB, and no window resizes a frame again).
+        // kept at the model's size when the whole set fits so (the 120x160 ALOHA
+        // recordings a 112x112 model reads: 35 MB per episode instead of 54 MB).
         let path = &self.episodes[i].path;
-        let ep = Arc::new(crate::data::window::fit_episode(read_episode(path)?, path, &self.cfg)?);
+        let raw = read_episode(path)?;
+        let ep = Arc::new(if self.fitted { crate::data::window::fit_episode(raw, path, &self.cfg)? } else { raw });
         self.cache.lock().unwrap_or_else(|e| e.into_inner()).put(i, ep.clone(), self.cache_budget);
         Ok(ep)
     }
@@ -344,6 +383,30 @@ pub fn frame_batch(
 mod tests {
     use super::*;
     use crate::data::episode::{FORMAT_VERSION, Frame};
+
+    /// The cache keeps fitted episodes only when all of them fit: the tiny preset's
+    /// 56x56 rgb + depth + DINO + tracks frame, counted from the config.
+    #[test]
+    fn episodes_are_cached_fitted_only_when_the_whole_set_fits() {
+        let cfg = crate::Config::tiny().model;
+        let per_frame = fitted_frame_bytes(&cfg);
+        let pixels = cfg.image_height * cfg.image_width;
+        assert!(per_frame > 7 * pixels && per_frame < 7 * pixels + 4 * (cfg.dino_dim + 12) * cfg.patches() + 200);
+        let entry = |frames| EpisodeEntry {
+            path: "e.mcap".into(),
+            task: "t".into(),
+            labeled: true,
+            frames,
+            camera: None,
+            joint_names: vec![],
+        };
+        let set = vec![entry(40), entry(60)];
+        assert!(fits_fitted(&set, &cfg, 100 * per_frame));
+        assert!(!fits_fitted(&set, &cfg, 100 * per_frame - 1));
+        let mut rgb_only = cfg.clone();
+        (rgb_only.observation, rgb_only.modalities) = (vec![crate::Modality::Rgb], vec![crate::Modality::Rgb]);
+        assert_eq!(fitted_frame_bytes(&rgb_only), 3 * pixels + 4 * (cfg.proprio_dim + cfg.action_dim));
+    }
 
     fn episode(bytes: usize) -> Arc<Episode> {
         let meta = EpisodeMeta {

@@ -223,6 +223,8 @@ pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Ep
     let (sx, sy) = (ow as f32 / cam.1.max(1) as f32, oh as f32 / cam.0.max(1) as f32);
     let dino = ep.meta.dino_shape;
     let has_camera = ep.meta.camera.is_some();
+    let track_grid =
+        if uses(Modality::Tracks) { ep.meta.track_grids.iter().position(|g| *g == [grid.0, grid.1]) } else { None };
     for (i, f) in ep.frames.iter_mut().enumerate() {
         let bad = |what: &str| err(path, what, i, "cannot be resized to the model's size");
         f.rgb = match f.rgb.take() {
@@ -241,18 +243,21 @@ pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Ep
             }
             _ => None,
         };
-        if uses(Modality::Tracks) {
-            // Without a camera in the metadata the window scales them (by its fallback).
-            for grid_points in f.tracks.iter_mut().filter(|_| has_camera) {
-                for p in grid_points.chunks_exact_mut(3) {
+        // Only the model's track grid is kept (a recording may carry several).
+        match track_grid {
+            Some(g) if g < f.tracks.len() => {
+                let mut points = f.tracks.swap_remove(g);
+                // Without a camera in the metadata the window scales them (by its fallback).
+                for p in points.chunks_exact_mut(3).filter(|_| has_camera) {
                     (p[0], p[1]) = (p[0] * sx, p[1] * sy);
                 }
+                f.tracks = vec![points];
             }
-        } else {
-            f.tracks.clear();
+            _ => f.tracks.clear(),
         }
     }
     let m = &mut ep.meta;
+    m.track_grids = track_grid.map(|_| vec![[grid.0, grid.1]]).unwrap_or_default();
     if let Some(c) = m.camera.as_mut()
         && (c.height, c.width) != (oh, ow)
     {
@@ -323,7 +328,9 @@ pub fn window(ep: &Episode, path: &Path, t: usize, cfg: &ModelConfig, task: u32)
                 ));
             }
             let (sx, sy) = (ow as f32 / cam.1.max(1) as f32, oh as f32 / cam.0.max(1) as f32);
-            for p in ep.frames[t].tracks[g].chunks_exact(3) {
+            let points =
+                ep.frames[t].tracks.get(g).ok_or_else(|| err(path, "/tracks", t, "no tracks at this frame"))?;
+            for p in points.chunks_exact(3) {
                 all.extend([p[0] * sx, p[1] * sy, p[2]]);
             }
         } else {
