@@ -468,7 +468,7 @@ impl Trainer {
         if reduce.local() != devices.len() + 1 {
             return Err(ModarError::Device {
                 device: format!("{} replicas", devices.len() + 1),
-                reason: format!("the gradient reduction spans {} ranks", reduce.world()),
+                reason: format!("the gradient reduction has {} ranks in this process", reduce.local()),
             });
         }
         let here = self.checkpoint()?;
@@ -519,11 +519,11 @@ impl Trainer {
 
     /// Makes this trainer node `node_rank` of a run on `nodes` machines (or processes), each
     /// stepping on its own batches. With `reduce` (one rank per node, e.g. a
-    /// [`cluster::Cluster`], or NCCL over one GPU per node) each node's step (over its own replicas or CPU ranks first)
-    /// is averaged across the nodes before the one AdamW step every node takes alike;
-    /// without it the replicas' reduction already spans every node's GPUs (NCCL). Warmup
-    /// and the schedule count every node's samples; node 0 alone keeps the EMA (it writes
-    /// the checkpoints), and its noise draws are a single-node run's.
+    /// [`cluster::Cluster`], or NCCL over one GPU per node) each node's step (over its own
+    /// replicas or CPU ranks first) is averaged across the nodes before the one AdamW step
+    /// every node takes alike; without it the replicas' reduction already spans every
+    /// node's GPUs (NCCL). Warmup and the schedule count every node's samples; node 0 alone
+    /// keeps the EMA (it writes the checkpoints), and its noise draws are a single-node run's.
     pub fn join_nodes(
         &mut self,
         node_rank: usize,
