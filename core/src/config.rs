@@ -656,6 +656,10 @@ fn merge_tables(base: &mut toml::Table, over: toml::Table) {
 }
 
 impl ModelConfig {
+    /// Whether the model reads modality `m` at all: as an input or as a predicted target.
+    pub fn reads(&self, m: Modality) -> bool {
+        self.observation.contains(&m) || self.modalities.contains(&m)
+    }
     /// Patch grid rows.
     pub fn grid_rows(&self) -> usize {
         self.image_height / self.patch

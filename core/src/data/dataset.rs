@@ -110,7 +110,6 @@ pub struct Dataset {
 /// Bytes one frame of an episode fitted to `cfg` holds (`window::fit_episode`).
 fn fitted_frame_bytes(cfg: &ModelConfig) -> usize {
     use crate::Modality;
-    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
     let pixels = cfg.image_height * cfg.image_width;
     let q = cfg.grid_rows() * cfg.grid_cols();
     [
@@ -120,7 +119,7 @@ fn fitted_frame_bytes(cfg: &ModelConfig) -> usize {
         (Modality::Tracks, 4 * 3 * q * cfg.future_times.len()),
     ]
     .into_iter()
-    .filter(|(x, _)| uses(*x))
+    .filter(|(x, _)| cfg.reads(*x))
     .map(|(_, b)| b)
     .sum::<usize>()
         + 4 * (cfg.proprio_dim + cfg.action_dim)

@@ -133,8 +133,7 @@ fn area_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
 /// tensor shape error deep in the model).
 pub fn check_shapes(ep: &Episode, path: &Path, cfg: &ModelConfig) -> Result<()> {
     let m = &ep.meta;
-    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
-    if uses(Modality::Dino)
+    if cfg.reads(Modality::Dino)
         && let Some([c, r, cc]) = m.dino_shape
         && c != cfg.dino_dim
     {
@@ -153,7 +152,7 @@ pub fn check_shapes(ep: &Episode, path: &Path, cfg: &ModelConfig) -> Result<()> 
     for (needed, has, channel) in
         [(Modality::Rgb, m.has_rgb, "/camera/rgb"), (Modality::Depth, m.has_depth, "/camera/depth")]
     {
-        if uses(needed) && !has {
+        if cfg.reads(needed) && !has {
             return Err(err(
                 path,
                 channel,
@@ -216,29 +215,33 @@ fn first_len(ep: &Episode, get: impl Fn(&crate::data::episode::Frame) -> Option<
 /// refuses it, when the episode is fitted instead of when the frame is first read.
 pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Episode> {
     check_shapes(&ep, path, cfg)?;
-    let uses = |x: Modality| cfg.observation.contains(&x) || cfg.modalities.contains(&x);
     let cam = ep.meta.image_size().unwrap_or((0, 0));
     let (oh, ow) = (cfg.image_height, cfg.image_width);
     let grid = (cfg.grid_rows(), cfg.grid_cols());
     let (sx, sy) = (ow as f32 / cam.1.max(1) as f32, oh as f32 / cam.0.max(1) as f32);
     let dino = ep.meta.dino_shape;
     let has_camera = ep.meta.camera.is_some();
-    let track_grid =
-        if uses(Modality::Tracks) { ep.meta.track_grids.iter().position(|g| *g == [grid.0, grid.1]) } else { None };
+    let track_grid = if cfg.reads(Modality::Tracks) {
+        ep.meta.track_grids.iter().position(|g| *g == [grid.0, grid.1])
+    } else {
+        None
+    };
     for (i, f) in ep.frames.iter_mut().enumerate() {
         let bad = |what: &str| err(path, what, i, "cannot be resized to the model's size");
         f.rgb = match f.rgb.take() {
-            Some(v) if uses(Modality::Rgb) => Some(resize_rgb8(&v, cam, (oh, ow)).ok_or_else(|| bad("/camera/rgb"))?),
+            Some(v) if cfg.reads(Modality::Rgb) => {
+                Some(resize_rgb8(&v, cam, (oh, ow)).ok_or_else(|| bad("/camera/rgb"))?)
+            }
             _ => None,
         };
         f.depth = match f.depth.take() {
-            Some(v) if uses(Modality::Depth) => {
+            Some(v) if cfg.reads(Modality::Depth) => {
                 Some(resize_plane(&v, cam, (oh, ow)).ok_or_else(|| bad("/camera/depth"))?)
             }
             _ => None,
         };
         f.dino = match (f.dino.take(), dino) {
-            (Some(v), Some([_, r, cc])) if uses(Modality::Dino) => {
+            (Some(v), Some([_, r, cc])) if cfg.reads(Modality::Dino) => {
                 Some(resize_features(&v, (r, cc), grid).ok_or_else(|| bad("/features/dino"))?)
             }
             _ => None,
@@ -248,8 +251,10 @@ pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Ep
             Some(g) if g < f.tracks.len() => {
                 let mut points = f.tracks.swap_remove(g);
                 // Without a camera in the metadata the window scales them (by its fallback).
-                for p in points.chunks_exact_mut(3).filter(|_| has_camera) {
-                    (p[0], p[1]) = (p[0] * sx, p[1] * sy);
+                if has_camera {
+                    for p in points.chunks_exact_mut(3) {
+                        (p[0], p[1]) = (p[0] * sx, p[1] * sy);
+                    }
                 }
                 f.tracks = vec![points];
             }
@@ -266,7 +271,7 @@ pub fn fit_episode(mut ep: Episode, path: &Path, cfg: &ModelConfig) -> Result<Ep
         (c.fx, c.cx, c.fy, c.cy) = (c.fx * kx, c.cx * kx, c.fy * ky, c.cy * ky);
     }
     if let Some([c, _, _]) = m.dino_shape
-        && uses(Modality::Dino)
+        && cfg.reads(Modality::Dino)
     {
         m.dino_shape = Some([c, grid.0, grid.1]);
     }
