@@ -200,7 +200,18 @@ fn reduce_tokens(v: &[f32], dims: &Dims, dev: &Device) -> candle_core::Result<Te
     let (b, n, d) = (dims.b, dims.n, dims.d);
     match &dims.rows {
         Rows::PerToken => Tensor::from_slice(v, (b, n, d), dev),
-        Rows::PerSample => Tensor::from_slice(v, (b, n, d), dev)?.sum_keepdim(1),
+        Rows::PerSample => {
+            let mut out = vec![0f32; b * d];
+            out.par_chunks_mut(d.max(1)).enumerate().for_each(|(bi, o)| {
+                for row in v[bi * n * d..(bi + 1) * n * d].chunks_exact(d.max(1)) {
+                    wide(
+                        #[inline(always)]
+                        || o.iter_mut().zip(row).for_each(|(o, r)| *o += r),
+                    )
+                }
+            });
+            Tensor::from_vec(out, (b, 1, d), dev)
+        }
         Rows::Segments(s) => {
             let count = s.count();
             let mut out = vec![0f32; b * count * d];
@@ -284,8 +295,7 @@ impl CustomOp3 for LnModulate {
         let dx = Tensor::from_vec(dx, x.shape(), dev)?;
         let dshift = match dims.rows {
             Rows::PerToken => grad.clone(),
-            Rows::PerSample => grad.sum_keepdim(1)?,
-            Rows::Segments(_) => reduce_tokens(g, &dims, dev)?,
+            Rows::PerSample | Rows::Segments(_) => reduce_tokens(g, &dims, dev)?,
         };
         let dscale = reduce_tokens(&dscale, &dims, dev)?;
         debug_assert_eq!(dshift.dims3()?, dims.m_shape());

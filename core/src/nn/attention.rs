@@ -20,6 +20,7 @@ use candle_core::{CpuStorage, CustomOp3, D, DType, Device, InplaceOp3, Layout, S
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::cpu::F32s;
 use crate::nn::rope::RopeTables;
 
 /// Upper bound on the bytes of one chunk's `[chunk, N, N]` probability tensor.
@@ -71,18 +72,19 @@ fn as_tensor(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
 
 /// A run of consecutive query rows that share one mask row, and the keys that row sees.
 #[derive(Debug)]
-struct Run {
-    start: usize,
-    len: usize,
-    keys: Keys,
+pub(crate) struct Run {
+    pub start: usize,
+    pub len: usize,
+    pub keys: Keys,
 }
 
 #[derive(Debug)]
-enum Keys {
+pub(crate) enum Keys {
     /// Every key, with nothing added to the scores.
     All,
-    /// Only these keys (u32 indices), with nothing added; every other key is skipped.
-    Some(Tensor),
+    /// Only these keys (as a u32 index tensor, and as indices), with nothing added; every
+    /// other key is skipped.
+    Some(Tensor, Vec<usize>),
     /// Every key, with the mask's rows added (values other than 0 and skipped, or a row
     /// that sees nothing, which the softmax makes uniform).
     Masked,
@@ -134,7 +136,8 @@ fn runs_of(mask: &[f32], nq: usize, nk: usize, device: &Device) -> candle_core::
                 Keys::All
             } else {
                 let n = visible.len();
-                Keys::Some(Tensor::from_vec(visible, n, device)?)
+                let list = visible.iter().map(|&j| j as usize).collect();
+                Keys::Some(Tensor::from_vec(visible, n, device)?, list)
             };
             Ok(Run { start, len, keys })
         })
@@ -150,9 +153,14 @@ impl Attention {
     /// The runs of query rows to compute (`nq` queries over `nk` keys): from the mask on
     /// the CPU in f32, else (and without a mask) one run of every row.
     fn runs(&self, q: &Tensor, nq: usize, nk: usize) -> candle_core::Result<Runs> {
+        self.runs_for(crate::nn::composed::fused(q), q.device(), nq, nk)
+    }
+
+    /// [`Attention::runs`] for queries on `device`, `cpu_f32` when they are f32 on the CPU.
+    fn runs_for(&self, cpu_f32: bool, device: &Device, nq: usize, nk: usize) -> candle_core::Result<Runs> {
         let whole = |keys| Ok(Arc::new(vec![Run { start: 0, len: nq, keys }]));
         let Some(mask) = &self.mask else { return whole(Keys::All) };
-        if !crate::nn::composed::fused(q) || mask.dtype() != DType::F32 || mask.dims() != [nq, nk] {
+        if !cpu_f32 || mask.dtype() != DType::F32 || mask.dims() != [nq, nk] {
             return whole(Keys::Masked);
         }
         let mut cache = RUNS.lock().map_err(|_| candle_core::Error::Msg("attention: runs cache poisoned".into()))?;
@@ -160,7 +168,7 @@ impl Attention {
             return Ok(runs.clone());
         }
         let m = mask.contiguous()?;
-        let runs = Arc::new(runs_of(crate::nn::cpu::F32s::of("attention", &m)?.slice()?, nq, nk, q.device())?);
+        let runs = Arc::new(runs_of(crate::nn::cpu::F32s::of("attention", &m)?.slice()?, nq, nk, device)?);
         if cache.len() >= CACHED_MASKS {
             cache.remove(0);
         }
@@ -172,7 +180,7 @@ impl Attention {
     fn run_inputs(&self, run: &Run, k: &Tensor, v: &Tensor) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
         Ok(match &run.keys {
             Keys::All => (k.clone(), v.clone(), None),
-            Keys::Some(idx) => (k.index_select(idx, 1)?, v.index_select(idx, 1)?, None),
+            Keys::Some(idx, _) => (k.index_select(idx, 1)?, v.index_select(idx, 1)?, None),
             Keys::Masked => {
                 let rows = |m: &Tensor| match run.start == 0 && m.dim(0).ok() == Some(run.len) {
                     true => Ok(m.clone()),
@@ -340,7 +348,7 @@ impl Attention {
                 // The keys' gradients gather every run's share (a run saw all keys, or some).
                 let add = |acc: Option<Tensor>, part: Tensor| -> candle_core::Result<Option<Tensor>> {
                     Ok(Some(match (&run.keys, acc) {
-                        (Keys::Some(idx), acc) => {
+                        (Keys::Some(idx, _), acc) => {
                             let base = match acc {
                                 Some(a) => a,
                                 None => Tensor::zeros(kc.shape(), kc.dtype(), kc.device())?,
@@ -392,13 +400,44 @@ struct QkvAttention {
 }
 
 impl QkvAttention {
-    /// Rotated q, k and v `[B, heads, N, head_dim]` of an untracked `qkv`.
-    fn heads_of(&self, qkv: &Tensor) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-        let (b, n, w3) = qkv.dims3()?;
-        let t = qkv.reshape((b, n, 3, self.heads, w3 / 3 / self.heads))?.permute((2, 0, 3, 1, 4))?;
-        let q = crate::nn::rope::rotate_untracked(&t.get(0)?, &self.rope, false)?;
-        let k = crate::nn::rope::rotate_untracked(&t.get(1)?, &self.rope, false)?;
-        Ok((q, k, t.get(2)?.contiguous()?))
+    /// Runs the slice kernels of `nn::packed` on a contiguous f32 `qkv` `[B, N, 3 x width]`.
+    fn packed<R>(&self, shape: &Shape, f: impl FnOnce(&crate::nn::packed::Packed) -> R) -> candle_core::Result<R> {
+        let (b, n, w3) = shape.dims3()?;
+        let (heads, d) = (self.heads, w3 / 3 / self.heads.max(1));
+        let (tn, half) = self.rope.cos.dims2()?;
+        if tn != n || 2 * half != d {
+            candle_core::bail!(
+                "qkv attention: {n} tokens of {heads} heads x {d} against RoPE tables of {tn} x {half} pairs"
+            );
+        }
+        let runs = self.attn.runs_for(true, &Device::Cpu, n, n)?;
+        let name = candle_core::CustomOp1::name(self);
+        let mask = match (&self.attn.mask, runs.iter().any(|r| matches!(r.keys, Keys::Masked))) {
+            (Some(m), true) => Some(m.to_dtype(DType::F32)?.contiguous()?),
+            _ => None,
+        };
+        let mask_values = mask.as_ref().map(|m| F32s::of(name, m)).transpose()?;
+        let mask = mask_values.as_ref().map(|m| m.slice()).transpose()?;
+        if mask.is_some_and(|m| m.len() != n * n) {
+            candle_core::bail!(
+                "qkv attention: the mask must be [{n}, {n}], got {:?}",
+                self.attn.mask.as_ref().map(|m| m.dims())
+            );
+        }
+        let (cos, sin) = (self.rope.cos.contiguous()?, self.rope.sin.contiguous()?);
+        let (cos, sin) = (F32s::of(name, &cos)?, F32s::of(name, &sin)?);
+        let op = crate::nn::packed::Packed {
+            b,
+            n,
+            heads,
+            d,
+            cos: cos.slice()?,
+            sin: sin.slice()?,
+            runs: &runs,
+            mask,
+            scale: self.attn.scale as f32,
+        };
+        Ok(f(&op))
     }
 }
 
@@ -408,26 +447,19 @@ impl candle_core::CustomOp1 for QkvAttention {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let qkv = as_tensor(s, l)?;
-        let (b, n, w3) = qkv.dims3()?;
-        let (q, k, v) = self.heads_of(&qkv)?;
-        let out = self.attn.forward(&q, &k, &v)?.transpose(1, 2)?.reshape((b, n, w3 / 3))?;
-        let shape = out.shape().clone();
-        Ok((CpuStorage::F32(out.flatten_all()?.to_vec1::<f32>()?), shape))
+        let (b, n, w3) = l.shape().dims3()?;
+        let values = crate::nn::cpu::f32_slice(self.name(), s, l)?;
+        let out = self.packed(l.shape(), |op| op.forward(values))?;
+        Ok((CpuStorage::F32(out), Shape::from((b, n, w3 / 3))))
     }
 
     fn bwd(&self, qkv: &Tensor, out: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let qkv = qkv.detach();
-        let (b, n, w3) = qkv.dims3()?;
-        let (h, w) = (self.heads, w3 / 3);
-        let (q, k, v) = self.heads_of(&qkv)?;
-        let to_heads = |t: &Tensor| t.detach().reshape((b, n, h, w / h))?.transpose(1, 2)?.contiguous();
-        let (dq, dk, dv) = self.attn.backward(&q, &k, &v, &to_heads(out)?, &to_heads(grad)?)?;
-        // A rotation's transpose is the rotation by the opposite angle.
-        let dq = crate::nn::rope::rotate_untracked(&dq, &self.rope, true)?;
-        let dk = crate::nn::rope::rotate_untracked(&dk, &self.rope, true)?;
-        let d = Tensor::stack(&[dq, dk, dv], 0)?.permute((1, 3, 0, 2, 4))?.contiguous()?;
-        Ok(Some(d.reshape((b, n, w3))?))
+        let name = self.name();
+        let (qkv, out, grad) = (qkv.detach().contiguous()?, out.detach().contiguous()?, grad.detach().contiguous()?);
+        let (q, o, g) = (F32s::of(name, &qkv)?, F32s::of(name, &out)?, F32s::of(name, &grad)?);
+        let (q, o, g) = (q.slice()?, o.slice()?, g.slice()?);
+        let d = self.packed(qkv.shape(), |op| op.backward(q, o, g))?;
+        Ok(Some(Tensor::from_vec(d, qkv.shape(), qkv.device())?))
     }
 }
 
@@ -633,7 +665,13 @@ mod tests {
                 let keys = match &r.keys {
                     Keys::All => "all".to_string(),
                     Keys::Masked => "masked".to_string(),
-                    Keys::Some(idx) => format!("{}", idx.dim(0).unwrap()),
+                    Keys::Some(idx, list) => {
+                        assert_eq!(
+                            idx.to_vec1::<u32>().unwrap().iter().map(|&j| j as usize).collect::<Vec<_>>(),
+                            *list
+                        );
+                        format!("{}", list.len())
+                    }
                 };
                 (r.start, r.len, keys)
             })
@@ -674,9 +712,19 @@ mod tests {
             (0..n).map(|i| [(i % 11) as f32, (i % 3) as f32, (i / 3 % 5) as f32]).collect();
         let rope = RopeTables::new(&pos, [2, 0, 2], 1e4, &dev).unwrap();
         let mask = segment_mask(n);
+        // A causal mask with a soft band: the dense masked path (one run, tiled), adding
+        // values that are neither 0 nor skipped.
+        let causal: Vec<f32> = (0..n * n)
+            .map(|i| match (i / n, i % n) {
+                (r, c) if c > r => -1e9,
+                (r, c) if r - c < 3 => -0.5,
+                _ => 0.0,
+            })
+            .collect();
+        let causal = Tensor::from_vec(causal, (n, n), &dev).unwrap();
         let qkv = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, n, 3 * h * hd), &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1.0, (b, n, h * hd), &dev).unwrap();
-        for m in [None, Some(&mask)] {
+        for m in [None, Some(&mask), Some(&causal)] {
             let ours = qkv_attention(&qkv, h, &rope, m).unwrap();
             let t = qkv.reshape((b, n, 3, h, hd)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
             let q = crate::nn::composed::rotate_pairs(&t.get(0).unwrap(), &rope.cos, &rope.sin).unwrap();

@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::nn::cpu::{F32s, f32_slice};
+use crate::nn::gemm::{Mat, Threads, gemm_into, product};
 
 /// `x + bias` over the last dim: x `[rows, out]`, bias `[out]`. Differentiable in both.
 /// Fused on the CPU in f32, `composed::add_bias` elsewhere.
@@ -124,41 +125,10 @@ fn affine(
     if wk != k || b.len() != out || bs.rank() != 1 {
         candle_core::bail!("{op}: x {:?}, weight {:?}, bias {:?} do not fit", xs, ws, bs);
     }
-    // The bias in every row, then the product accumulated onto it.
-    let mut dst = vec![0f32; rows * out];
-    dst.par_chunks_mut(out * ROWS_PER_TASK).for_each(|rs| rs.chunks_exact_mut(out).for_each(|r| r.copy_from_slice(b)));
-    if rows > 0 && out > 0 && k > 0 {
-        let threads = candle_core::utils::get_num_threads();
-        let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-        #[allow(unsafe_code)]
-        // SAFETY: dst is rows x out (row stride out), x is rows x k (row stride k) and
-        // w is out x k, read as its transpose k x out (column stride k, row stride 1):
-        // every index the GEMM touches lies inside the slices, checked above, and dst
-        // is a fresh buffer nothing else aliases.
-        unsafe {
-            gemm::gemm(
-                rows,
-                out,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                out as isize,
-                true,
-                x.as_ptr(),
-                1,
-                k as isize,
-                w.as_ptr(),
-                k as isize,
-                1,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                parallelism,
-            );
-        }
-    }
+    // The bias in every row (no zero-fill first), then the product accumulated onto it.
+    let mut dst = Vec::with_capacity(rows * out);
+    (0..rows).for_each(|_| dst.extend_from_slice(b));
+    gemm_into(rows, out, k, &mut dst, out, Mat::rows(x, k), Mat::transposed(w, k), true, Threads::Pool);
     Ok((dst, Shape::from((rows, out))))
 }
 
@@ -206,19 +176,23 @@ impl CustomOp3 for Affine {
         let op = self.name();
         let grad = grad.contiguous()?;
         let db = column_sum(op, &grad, bias.dim(0)?)?;
+        let (Ok((rows, k)), Ok((out, _))) = (x.dims2(), weight.dims2()) else {
+            candle_core::bail!("{op}: x {:?} and weight {:?} must be matrices", x.dims(), weight.dims())
+        };
+        let (g, w, xv) = (F32s::of(op, &grad)?, F32s::of(op, weight)?, F32s::of(op, x)?);
+        let (g, w) = (g.slice()?, w.slice()?);
+        // dx = grad W and dW = grad^T x (or grad^T gelu(z)), straight into fresh buffers.
+        let dx = || product(rows, k, out, Mat::rows(g, out), Mat::rows(w, k), Threads::Pool);
+        let dw = |input: &[f32]| product(out, k, rows, Mat::transposed(g, out), Mat::rows(input, k), Threads::Pool);
+        let tensor = |v: Vec<f32>, shape: &Shape| Tensor::from_vec(v, shape, x.device());
         if !self.gelu {
-            let dx = grad.matmul(weight)?;
-            let dw = grad.t()?.matmul(x)?;
-            return Ok((Some(dx), Some(dw), Some(db)));
+            let dw = tensor(dw(xv.slice()?), weight.shape())?;
+            return Ok((Some(tensor(dx(), x.shape())?), Some(dw), Some(db)));
         }
-        let zv = F32s::of(op, x)?;
-        let h = Tensor::from_vec(crate::nn::gelu::gelu_values(zv.slice()?), x.shape(), x.device())?;
-        let dw = grad.t()?.matmul(&h)?;
-        drop(h);
-        let dh = grad.matmul(weight)?;
-        let dz = crate::nn::gelu::gelu_grad_values(zv.slice()?, F32s::of(op, &dh)?.slice()?);
-        let dz = Tensor::from_vec(dz, x.shape(), x.device())?;
-        Ok((Some(dz), Some(dw), Some(db)))
+        let zv = xv.slice()?;
+        let dw = tensor(dw(&crate::nn::gelu::gelu_values(zv)), weight.shape())?;
+        let dz = crate::nn::gelu::gelu_grad_values(zv, &dx());
+        Ok((Some(tensor(dz, x.shape())?), Some(dw), Some(db)))
     }
 }
 

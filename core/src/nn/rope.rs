@@ -69,17 +69,17 @@ impl RopeTables {
     }
 }
 
-/// Rotates a contiguous f32 CPU `x` `[B, heads, N, head_dim]` by `tables` (or by the
-/// opposite angles with `inverse`), recording nothing for autograd: for ops that carry
-/// their own backward (`nn::attention::qkv_attention`).
-pub(crate) fn rotate_untracked(x: &Tensor, tables: &RopeTables, inverse: bool) -> candle_core::Result<Tensor> {
-    let (_, _, n, d) = x.dims4()?;
-    let (tn, half) = tables.cos.dims2()?;
-    if tn != n || 2 * half != d {
-        candle_core::bail!("rope: input {:?} against tables of {tn} tokens x {half} pairs", x.dims());
+/// One token's `[2 * half]` channels rotated in place, pair by pair (`inverse`: by the
+/// opposite angles, the rotation's transpose).
+#[inline(always)]
+pub(crate) fn rotate_row(row: &mut [f32], cos: &[f32], sin: &[f32], inverse: bool) {
+    let sign = if inverse { -1.0 } else { 1.0 };
+    for ((p, c), s) in row.chunks_exact_mut(2).zip(cos).zip(sin) {
+        let s = sign * s;
+        let (x0, x1) = (p[0], p[1]);
+        p[0] = x0 * c - x1 * s;
+        p[1] = x0 * s + x1 * c;
     }
-    let op = Rotate { cos: tables.cos.contiguous()?, sin: tables.sin.contiguous()?, n, half, inverse };
-    x.contiguous()?.apply_op1_no_bwd(&op)
 }
 
 /// Rotation of interleaved pairs by the tables' angles (or by their negatives).
@@ -102,21 +102,12 @@ impl CustomOp1 for Rotate {
         let (cos, sin) = (F32s::of("rope", &self.cos)?, F32s::of("rope", &self.sin)?);
         let (cos, sin) = (cos.slice()?, sin.slice()?);
         let (n, half) = (self.n, self.half);
-        let sign = if self.inverse { -1.0 } else { 1.0 };
-        let mut out = vec![0f32; x.len()];
-        // One row per (sample, head, token); token = row % N picks the angles.
-        out.par_chunks_mut(2 * half).zip(x.par_chunks(2 * half)).enumerate().for_each(|(r, (o, xr))| {
+        let mut out = x.to_vec();
+        out.par_chunks_mut(2 * half).enumerate().for_each(|(r, o)| {
             let t = (r % n) * half;
-            let (cos, sin) = (&cos[t..t + half], &sin[t..t + half]);
             crate::nn::simd::wide(
                 #[inline(always)]
-                || {
-                    for (((o, x), c), s) in o.chunks_exact_mut(2).zip(xr.chunks_exact(2)).zip(cos).zip(sin) {
-                        let s = sign * s;
-                        o[0] = x[0] * c - x[1] * s;
-                        o[1] = x[0] * s + x[1] * c;
-                    }
-                },
+                || rotate_row(o, &cos[t..t + half], &sin[t..t + half], self.inverse),
             )
         });
         Ok((CpuStorage::F32(out), l.shape().clone()))

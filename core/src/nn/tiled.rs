@@ -18,6 +18,7 @@ use candle_core::{D, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
+use crate::nn::gemm::{Mat, Threads::One, gemm_into};
 use crate::nn::softmax::row_in_place;
 
 /// Query rows per task. Each task packs its keys and values for the GEMMs again, so fewer,
@@ -188,7 +189,7 @@ fn run(
             if n > 0 {
                 let kh = &k[i * n * d..(i + 1) * n * d];
                 // K^T: element (dim c, key j) is kh[j * d + c].
-                gemm_into(rows, n, d, &mut sc[col..], keys, qt, d, kh, 1, d, false);
+                gemm_into(rows, n, d, &mut sc[col..], keys, Mat::rows(qt, d), Mat::transposed(kh, d), false, One);
             }
             col += n;
         }
@@ -205,73 +206,14 @@ fn run(
         for &(_, v, n) in parts {
             if n > 0 {
                 let vh = &v[i * n * d..(i + 1) * n * d];
-                gemm_into(rows, d, n, o, d, &sc[col..], keys, vh, d, 1, written);
+                let p = Mat { data: &sc[col..], rs: keys, cs: 1 };
+                gemm_into(rows, d, n, o, d, p, Mat::rows(vh, d), written, One);
                 written = true;
             }
             col += n;
         }
     });
     (out, keep.then_some(probs))
-}
-
-/// `dst[r * dst_rs + c] (+)= sum_j lhs[r * lhs_rs + j] * rhs[j * rhs_rs + c * rhs_cs]` for
-/// r < m, c < n, j < k (unit column stride for dst and lhs), single-threaded (the caller
-/// parallelises over tasks). `accumulate` adds to dst instead of overwriting it.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: &[f32],
-    lhs_rs: usize,
-    rhs: &[f32],
-    rhs_rs: usize,
-    rhs_cs: usize,
-    accumulate: bool,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    // Every index the GEMM touches is inside its slice; this is what makes the call sound.
-    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm_into: dst too short");
-    assert!(k == 0 || (m - 1) * lhs_rs + k <= lhs.len(), "gemm_into: lhs too short");
-    assert!(k == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(), "gemm_into: rhs too short");
-    if k == 0 {
-        if !accumulate {
-            for r in 0..m {
-                dst[r * dst_rs..r * dst_rs + n].fill(0.0);
-            }
-        }
-        return;
-    }
-    #[allow(unsafe_code)]
-    // SAFETY: the asserts above bound every element the GEMM reads (lhs, rhs) and writes
-    // (dst) by the slices' lengths; dst is borrowed mutably, so nothing else aliases it.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.as_ptr(),
-            1,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
 }
 
 #[cfg(test)]
