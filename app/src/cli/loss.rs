@@ -26,7 +26,8 @@ pub struct LossArgs {
     /// Seed for weights, batch and noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// AdamW steps on the fixed batch (0 = one forward/backward pass only).
+    /// AdamW steps on the fixed batch, timed one by one after one more, untimed, as a
+    /// warm-up; the median is printed (0 = one forward/backward pass only).
     #[arg(long, default_value_t = 0)]
     train_steps: usize,
     /// Learning rate for --train-steps (constant: no warmup); the rest of the recipe is
@@ -78,19 +79,28 @@ pub fn run(args: &LossArgs) -> Result<()> {
         return Ok(());
     }
     cpu_ranks::replicate(&mut trainer, ranks)?;
+    // One untimed warm-up step (first-touch allocations), then each step timed: the median,
+    // as the PyTorch peer reports (a mean on a VM that drifts is one slow step's hostage).
+    trainer.step_with_noise(&batch, &noise)?;
     // The peak memory of the steps alone, not of the single-rank initial pass above.
     let peak_known = reset_peak_rss();
-    let t = Instant::now();
-    let mut optimizer_secs = 0.0;
+    let (mut secs, mut optimizer_secs) = (Vec::with_capacity(args.train_steps), 0.0);
     for step in 1..=args.train_steps {
+        let t = Instant::now();
         let report = trainer.step_with_noise(&batch, &noise)?;
+        secs.push(t.elapsed().as_secs_f64());
         optimizer_secs += report.optimizer_secs;
         if step % 50 == 0 || step == args.train_steps {
             print_loss(&format!("step {step}"), report.loss, &report.per_stream);
         }
     }
     let n = args.train_steps as f64;
-    let secs = t.elapsed().as_secs_f64() / n;
+    let mean = secs.iter().sum::<f64>() / n;
+    secs.sort_by(f64::total_cmp);
+    let median = match secs.len() % 2 {
+        1 => secs[secs.len() / 2],
+        _ => (secs[secs.len() / 2 - 1] + secs[secs.len() / 2]) / 2.0,
+    };
     let on = match ranks {
         (1, _) => String::new(),
         (r, t) => format!(" on {r} CPU ranks of {t} thread(s)"),
@@ -100,9 +110,11 @@ pub fn run(args: &LossArgs) -> Result<()> {
         _ => String::new(),
     };
     println!(
-        "train step (forward + backward + clip, AdamW, EMA): {secs:.3} s at batch {}{on} (optimizer {:.3} s){peak}",
+        "train step (forward + backward + clip, AdamW, EMA): {median:.3} s at batch {}{on} (optimizer {:.3} s){peak}; \
+         median of {} after a warm-up, mean {mean:.3} s",
         args.batch,
-        optimizer_secs / n
+        optimizer_secs / n,
+        secs.len()
     );
     Ok(())
 }

@@ -191,7 +191,8 @@ impl CustomOp3 for Affine {
         }
         let zv = xv.slice()?;
         let dw = tensor(dw(&crate::nn::gelu::gelu_values(zv)), weight.shape())?;
-        let dz = crate::nn::gelu::gelu_grad_values(zv, &dx());
+        let mut dz = dx();
+        crate::nn::gelu::gelu_grad_in_place(zv, &mut dz);
         Ok((Some(tensor(dz, x.shape())?), Some(dw), Some(db)))
     }
 }

@@ -39,23 +39,35 @@ fn gelu_derivative(x: f32) -> f32 {
 const PAR_CHUNK: usize = 1 << 14;
 
 /// `f(x[i], y[i])` for every element (`y` None: `f(x[i], 0)`), in parallel chunks
-/// compiled for the widest vectors (`f` must be `#[inline(always)]`).
+/// compiled for the widest vectors (`f` must be `#[inline(always)]`), into a buffer that
+/// is not zero-filled first.
 #[inline(always)]
 fn par_map(x: &[f32], y: Option<&[f32]>, f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     use rayon::prelude::*;
-    let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).enumerate().for_each(|(c, (o, xs))| {
-        crate::nn::simd::wide(
-            #[inline(always)]
-            || match y {
-                Some(y) => {
-                    let ys = &y[c * PAR_CHUNK..c * PAR_CHUNK + xs.len()];
-                    o.iter_mut().zip(xs.iter().zip(ys)).for_each(|(o, (&x, &y))| *o = f(x, y))
-                }
-                None => o.iter_mut().zip(xs).for_each(|(o, &x)| *o = f(x, 0.0)),
-            },
-        )
-    });
+    let mut out = Vec::<f32>::with_capacity(x.len());
+    out.spare_capacity_mut()[..x.len()].par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).enumerate().for_each(
+        |(c, (o, xs))| {
+            crate::nn::simd::wide(
+                #[inline(always)]
+                || match y {
+                    Some(y) => {
+                        let ys = &y[c * PAR_CHUNK..c * PAR_CHUNK + xs.len()];
+                        o.iter_mut().zip(xs.iter().zip(ys)).for_each(|(o, (&x, &y))| {
+                            o.write(f(x, y));
+                        })
+                    }
+                    None => o.iter_mut().zip(xs).for_each(|(o, &x)| {
+                        o.write(f(x, 0.0));
+                    }),
+                },
+            )
+        },
+    );
+    // SAFETY: the chunks above cover the first x.len() slots and wrote every one of them.
+    #[allow(unsafe_code)]
+    unsafe {
+        out.set_len(x.len())
+    };
     out
 }
 
@@ -69,14 +81,15 @@ pub(crate) fn gelu_values(x: &[f32]) -> Vec<f32> {
     )
 }
 
-/// `g * gelu'(x)` elementwise.
-pub(crate) fn gelu_grad_values(x: &[f32], g: &[f32]) -> Vec<f32> {
-    par_map(
-        x,
-        Some(g),
-        #[inline(always)]
-        |x, g| g * gelu_derivative(x),
-    )
+/// `g * gelu'(x)` elementwise, written over `g`.
+pub(crate) fn gelu_grad_in_place(x: &[f32], g: &mut [f32]) {
+    use rayon::prelude::*;
+    g.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).for_each(|(gs, xs)| {
+        crate::nn::simd::wide(
+            #[inline(always)]
+            || gs.iter_mut().zip(xs).for_each(|(g, &x)| *g *= gelu_derivative(x)),
+        )
+    });
 }
 
 struct Gelu;
