@@ -404,6 +404,9 @@ impl QkvAttention {
     fn packed<R>(&self, shape: &Shape, f: impl FnOnce(&crate::nn::packed::Packed) -> R) -> candle_core::Result<R> {
         let (b, n, w3) = shape.dims3()?;
         let (heads, d) = (self.heads, w3 / 3 / self.heads.max(1));
+        if heads == 0 || w3 != 3 * heads * d {
+            candle_core::bail!("qkv attention: {w3} channels are not 3 x {heads} heads x head_dim");
+        }
         let (tn, half) = self.rope.cos.dims2()?;
         if tn != n || 2 * half != d {
             candle_core::bail!(
