@@ -130,8 +130,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Sorts `secs` and returns the middle value.
-fn median(secs: &mut [f64]) -> f64 {
+/// Sorts `secs` and returns the middle value (the upper one of an even count).
+pub(super) fn median(secs: &mut [f64]) -> f64 {
     secs.sort_by(f64::total_cmp);
     secs[secs.len() / 2]
 }

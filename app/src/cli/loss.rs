@@ -96,11 +96,7 @@ pub fn run(args: &LossArgs) -> Result<()> {
     }
     let n = args.train_steps as f64;
     let mean = secs.iter().sum::<f64>() / n;
-    secs.sort_by(f64::total_cmp);
-    let median = match secs.len() % 2 {
-        1 => secs[secs.len() / 2],
-        _ => (secs[secs.len() / 2 - 1] + secs[secs.len() / 2]) / 2.0,
-    };
+    let median = super::bench::median(&mut secs);
     let on = match ranks {
         (1, _) => String::new(),
         (r, t) => format!(" on {r} CPU ranks of {t} thread(s)"),

@@ -120,8 +120,7 @@ pub fn run(args: &SampleArgs) -> Result<()> {
         out = o;
         times.push(secs);
     }
-    times.sort_by(f64::total_cmp);
-    let total = times[times.len() / 2];
+    let total = super::bench::median(&mut times);
     println!(
         "{} preset, {} formulation, batch {}, {} steps per stream, KV cache {}{}",
         cfg.preset,

@@ -200,24 +200,18 @@ fn reduce_tokens(v: &[f32], dims: &Dims, dev: &Device) -> candle_core::Result<Te
     let (b, n, d) = (dims.b, dims.n, dims.d);
     match &dims.rows {
         Rows::PerToken => Tensor::from_slice(v, (b, n, d), dev),
-        Rows::PerSample => {
-            let mut out = vec![0f32; b * d];
-            out.par_chunks_mut(d.max(1)).enumerate().for_each(|(bi, o)| {
-                for row in v[bi * n * d..(bi + 1) * n * d].chunks_exact(d.max(1)) {
-                    wide(
-                        #[inline(always)]
-                        || o.iter_mut().zip(row).for_each(|(o, r)| *o += r),
-                    )
-                }
-            });
-            Tensor::from_vec(out, (b, 1, d), dev)
-        }
-        Rows::Segments(s) => {
-            let count = s.count();
+        Rows::PerSample | Rows::Segments(_) => {
+            // Per sample: one segment, every token in one run.
+            let whole = [vec![(0, n)]];
+            let runs: &[Vec<(usize, usize)>] = match &dims.rows {
+                Rows::Segments(s) => &s.runs,
+                _ => &whole,
+            };
+            let count = runs.len();
             let mut out = vec![0f32; b * count * d];
-            out.par_chunks_mut(d).enumerate().for_each(|(slot, o)| {
+            out.par_chunks_mut(d.max(1)).enumerate().for_each(|(slot, o)| {
                 let (bi, seg) = (slot / count, slot % count);
-                for &(start, len) in &s.runs[seg] {
+                for &(start, len) in &runs[seg] {
                     for t in start..start + len {
                         let row = &v[(bi * n + t) * d..(bi * n + t + 1) * d];
                         wide(

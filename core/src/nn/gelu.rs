@@ -101,15 +101,7 @@ impl CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice("gelu", s, l)?;
-        Ok((
-            CpuStorage::F32(par_map(
-                x,
-                None,
-                #[inline(always)]
-                |v, _| gelu_scalar(v),
-            )),
-            l.shape().clone(),
-        ))
+        Ok((CpuStorage::F32(gelu_values(x)), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {

@@ -58,34 +58,36 @@ impl Packed<'_> {
 
     /// Head `h` of sample `b` out of `qkv`, q and k rotated.
     fn head(&self, qkv: &[f32], b: usize, h: usize) -> Head {
-        let (n, d, w, half) = (self.n, self.d, self.width(), self.d / 2);
-        let take = |part: usize, rotate: bool| {
-            let mut out = Vec::with_capacity(n * d);
-            for t in 0..n {
-                let at = (b * n + t) * 3 * w + part * w + h * d;
-                out.extend_from_slice(&qkv[at..at + d]);
-                if rotate {
-                    let (cos, sin) = (&self.cos[t * half..(t + 1) * half], &self.sin[t * half..(t + 1) * half]);
-                    rotate_row(&mut out[t * d..], cos, sin, false);
-                }
-            }
-            out
-        };
-        wide(
-            #[inline(always)]
-            || Head { q: take(0, true), k: take(1, true), v: take(2, false) },
-        )
+        let (stride, w) = (3 * self.width(), self.width());
+        let (mut q, mut k) = (self.rows_of(qkv, stride, b, h * self.d), self.rows_of(qkv, stride, b, w + h * self.d));
+        self.rotate(&mut q, false);
+        self.rotate(&mut k, false);
+        Head { q, k, v: self.rows_of(qkv, stride, b, 2 * w + h * self.d) }
     }
 
-    /// Head `h` of sample `b`, `[n, d]`, of a `[b, n, width]` tensor.
-    fn rows_of(&self, x: &[f32], b: usize, h: usize) -> Vec<f32> {
-        let (n, d, w) = (self.n, self.d, self.width());
+    /// The `[n, d]` block at column `col` of sample `b`'s rows (`stride` apart) in `x`.
+    fn rows_of(&self, x: &[f32], stride: usize, b: usize, col: usize) -> Vec<f32> {
+        let (n, d) = (self.n, self.d);
         let mut out = Vec::with_capacity(n * d);
         for t in 0..n {
-            let at = (b * n + t) * w + h * d;
+            let at = (b * n + t) * stride + col;
             out.extend_from_slice(&x[at..at + d]);
         }
         out
+    }
+
+    /// Every token's `[d]` row of `x` `[n, d]` rotated by its RoPE angles (`inverse`: back).
+    fn rotate(&self, x: &mut [f32], inverse: bool) {
+        let half = self.d / 2;
+        wide(
+            #[inline(always)]
+            || {
+                for (t, row) in x.chunks_exact_mut(self.d.max(1)).enumerate() {
+                    let (cos, sin) = (&self.cos[t * half..(t + 1) * half], &self.sin[t * half..(t + 1) * half]);
+                    rotate_row(row, cos, sin, inverse);
+                }
+            },
+        )
     }
 
     fn keys<'h>(&self, run: &Run, head: &'h Head) -> RunKeys<'h> {
@@ -156,16 +158,24 @@ impl Packed<'_> {
 
     /// softmax(q k^T * scale + mask) v per head, `[b, n, width]`.
     pub fn forward(&self, qkv: &[f32]) -> Vec<f32> {
-        let heads: Vec<Vec<f32>> = (0..self.b * self.heads)
+        let heads: Vec<[Vec<f32>; 1]> = (0..self.b * self.heads)
             .into_par_iter()
-            .map(|i| self.head_forward(qkv, i / self.heads, i % self.heads))
+            .map(|i| [self.head_forward(qkv, i / self.heads, i % self.heads)])
             .collect();
+        self.interleave(&heads)
+    }
+
+    /// Per-(sample, head) blocks of `P` parts, each `[n, d]`, as `[b, n, P x width]`: a
+    /// token's row holds part 0 of every head, then part 1, ...
+    fn interleave<const P: usize>(&self, heads: &[[Vec<f32>; P]]) -> Vec<f32> {
         let (n, d) = (self.n, self.d);
-        let mut out = Vec::with_capacity(self.b * n * self.width());
+        let mut out = Vec::with_capacity(self.b * n * P * self.width());
         for b in 0..self.b {
             for t in 0..n {
-                for head in &heads[b * self.heads..(b + 1) * self.heads] {
-                    out.extend_from_slice(&head[t * d..(t + 1) * d]);
+                for part in 0..P {
+                    for head in &heads[b * self.heads..(b + 1) * self.heads] {
+                        out.extend_from_slice(&head[part][t * d..(t + 1) * d]);
+                    }
                 }
             }
         }
@@ -174,9 +184,10 @@ impl Packed<'_> {
 
     /// The gradients of head `h`'s rotated-back q, k and v, each `[n, d]`.
     fn head_backward(&self, qkv: &[f32], out: &[f32], grad: &[f32], b: usize, h: usize) -> [Vec<f32>; 3] {
-        let (n, d, half) = (self.n, self.d, self.d / 2);
+        let (n, d) = (self.n, self.d);
         let head = self.head(qkv, b, h);
-        let (go, o) = (self.rows_of(grad, b, h), self.rows_of(out, b, h));
+        let (w, col) = (self.width(), h * self.d);
+        let (go, o) = (self.rows_of(grad, w, b, col), self.rows_of(out, w, b, col));
         let delta: Vec<f32> = go.chunks_exact(d).zip(o.chunks_exact(d)).map(|(g, o)| lane_dot(g, o)).collect();
         drop(o);
         let (mut dq, mut dk, mut dv) = (vec![0f32; n * d], vec![0f32; n * d], vec![0f32; n * d]);
@@ -223,16 +234,8 @@ impl Packed<'_> {
             }
         }
         // A rotation's transpose is the rotation by the opposite angle.
-        wide(
-            #[inline(always)]
-            || {
-                for t in 0..n {
-                    let (cos, sin) = (&self.cos[t * half..(t + 1) * half], &self.sin[t * half..(t + 1) * half]);
-                    rotate_row(&mut dq[t * d..(t + 1) * d], cos, sin, true);
-                    rotate_row(&mut dk[t * d..(t + 1) * d], cos, sin, true);
-                }
-            },
-        );
+        self.rotate(&mut dq, true);
+        self.rotate(&mut dk, true);
         [dq, dk, dv]
     }
 
@@ -243,17 +246,6 @@ impl Packed<'_> {
             .into_par_iter()
             .map(|i| self.head_backward(qkv, out, grad, i / self.heads, i % self.heads))
             .collect();
-        let (n, d) = (self.n, self.d);
-        let mut dqkv = Vec::with_capacity(self.b * n * 3 * self.width());
-        for b in 0..self.b {
-            for t in 0..n {
-                for part in 0..3 {
-                    for head in &heads[b * self.heads..(b + 1) * self.heads] {
-                        dqkv.extend_from_slice(&head[part][t * d..(t + 1) * d]);
-                    }
-                }
-            }
-        }
-        dqkv
+        self.interleave(&heads)
     }
 }
