@@ -6,6 +6,11 @@
 //! output buffer that the product then overwrites: at the tiny-sim training step that
 //! zero-filling was ~10 % of the step's time. [`product`] writes into fresh, unfilled
 //! memory; [`gemm_into`] into (or onto) a slice the caller owns.
+//!
+//! With the `mkl` feature the same calls go to Intel MKL's `sgemm` (every operand that
+//! has a unit stride in one direction, which is all of this crate's), as candle's own
+//! matmul does under that feature; without it, the fused ops would bypass the library the
+//! feature was built for.
 
 /// A row-major view of a matrix inside a slice: element `(r, c)` is `data[r * rs + c * cs]`.
 #[derive(Clone, Copy)]
@@ -114,6 +119,11 @@ unsafe fn raw(
 ) {
     assert!(lhs.holds(m, k), "gemm: lhs too short for {m} x {k}");
     assert!(rhs.holds(k, n), "gemm: rhs too short for {k} x {n}");
+    #[cfg(feature = "mkl")]
+    // SAFETY: as for the gemm crate's call below; `mkl::sgemm` checks its own layouts.
+    if unsafe { mkl::sgemm(m, n, k, dst, dst_rs, lhs, rhs, accumulate, threads) } {
+        return;
+    }
     // SAFETY: the asserts bound every element read from lhs and rhs by their slices; the
     // caller vouches for dst.
     unsafe {
@@ -138,6 +148,88 @@ unsafe fn raw(
             false,
             threads.parallelism(),
         )
+    }
+}
+
+/// Intel MKL's column-major `sgemm`, reached by computing `dst^T = rhs^T lhs^T`: a
+/// row-major `dst` is its transpose stored column-major with leading dimension `dst_rs`.
+#[cfg(feature = "mkl")]
+#[allow(unsafe_code)]
+mod mkl {
+    use super::{Mat, Threads};
+    use std::ffi::{c_char, c_float, c_int};
+
+    unsafe extern "C" {
+        #[allow(clippy::too_many_arguments)]
+        fn sgemm_(
+            transa: *const c_char,
+            transb: *const c_char,
+            m: *const c_int,
+            n: *const c_int,
+            k: *const c_int,
+            alpha: *const c_float,
+            a: *const c_float,
+            lda: *const c_int,
+            b: *const c_float,
+            ldb: *const c_int,
+            beta: *const c_float,
+            c: *mut c_float,
+            ldc: *const c_int,
+        );
+        fn MKL_Set_Num_Threads_Local(threads: c_int) -> c_int;
+    }
+
+    /// `x^T` (for `x` an `r x c` view) as a BLAS operand: its transpose flag and leading
+    /// dimension, or `None` when neither stride is 1.
+    fn transposed_operand(x: Mat, r: usize, c: usize) -> Option<(u8, usize)> {
+        if x.cs == 1 && (r <= 1 || x.rs >= c) {
+            // x row-major: x^T is column-major as stored.
+            Some((b'N', if r <= 1 { c.max(1) } else { x.rs }))
+        } else if x.rs == 1 && (c <= 1 || x.cs >= r) {
+            // x column-major: x^T is the transpose of what is stored.
+            Some((b'T', if c <= 1 { r.max(1) } else { x.cs }))
+        } else {
+            None
+        }
+    }
+
+    /// Safety: as `super::raw`. Returns false (having done nothing) for a layout BLAS
+    /// cannot describe or dimensions past `c_int`.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn sgemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        dst: *mut f32,
+        dst_rs: usize,
+        lhs: Mat,
+        rhs: Mat,
+        accumulate: bool,
+        threads: Threads,
+    ) -> bool {
+        let (Some((ta, lda)), Some((tb, ldb))) = (transposed_operand(rhs, k, n), transposed_operand(lhs, m, k)) else {
+            return false;
+        };
+        let fits = |v: usize| c_int::try_from(v).is_ok();
+        if ![m, n, k, lda, ldb, dst_rs].into_iter().all(fits) || (m > 1 && dst_rs < n) {
+            return false;
+        }
+        let (m, n, k) = (m as c_int, n as c_int, k as c_int);
+        let (lda, ldb, ldc) = (lda as c_int, ldb as c_int, dst_rs.max(n as usize) as c_int);
+        let (alpha, beta) = (1.0f32, if accumulate { 1.0f32 } else { 0.0 });
+        let (ta, tb) = (ta as c_char, tb as c_char);
+        let nthreads = match threads {
+            Threads::One => 1,
+            Threads::Pool => candle_core::utils::get_num_threads(),
+        };
+        // SAFETY: the operands' extents were checked by the caller (`Mat::holds`); with
+        // beta = 0 BLAS never reads dst, so unfilled memory is fine.
+        unsafe {
+            let before = MKL_Set_Num_Threads_Local(nthreads as c_int);
+            sgemm_(&ta, &tb, &n, &m, &k, &alpha, rhs.data.as_ptr(), &lda, lhs.data.as_ptr(), &ldb, &beta, dst, &ldc);
+            MKL_Set_Num_Threads_Local(before);
+        }
+        true
     }
 }
 
@@ -179,6 +271,16 @@ mod tests {
             assert!(close(row, &twice), "row {r}");
             assert!(dst[2 * r * (n + 3) + n..2 * r * (n + 3) + n + 3].iter().all(|&x| x == 7.0), "past row {r}");
         }
+        // A row times a matrix, a matrix times a column, and a view with no unit stride
+        // (every other element of `a`: BLAS cannot describe it, the gemm crate can).
+        let row = naive(1, n, k, Mat::rows(&a, k), Mat::rows(&b, n));
+        assert!(close(&product(1, n, k, Mat::rows(&a, k), Mat::rows(&b, n), Threads::One), &row));
+        let col = naive(m, 1, k, Mat::rows(&a, k), Mat { data: &b, rs: n, cs: 1 });
+        assert!(close(&product(m, 1, k, Mat::rows(&a, k), Mat { data: &b, rs: n, cs: 1 }, Threads::One), &col));
+        let (m2, k2) = (3, 4);
+        let every_other = Mat { data: &a, rs: 2 * k2 + 1, cs: 2 };
+        let want2 = naive(m2, n, k2, every_other, Mat::rows(&b, n));
+        assert!(close(&product(m2, n, k2, every_other, Mat::rows(&b, n), Threads::Pool), &want2));
         // An empty inner dimension is a zero product.
         assert_eq!(product(2, 3, 0, Mat::rows(&[], 0), Mat::rows(&[], 3), Threads::One), vec![0.0; 6]);
     }

@@ -37,6 +37,13 @@ use crate::stream::Stream;
 /// Salt of the per-step noise stream (kept apart from the data order's).
 const NOISE_SALT: u64 = 0x6e6f_6973_6500_0001;
 
+/// The seed of node `rank` of a multi-node run, for its data order and its training noise
+/// alike: node 0's is `seed` itself (what a single-machine run draws), every other node's
+/// its own stream.
+pub fn node_seed(seed: u64, rank: usize) -> u64 {
+    seed ^ (rank as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)
+}
+
 /// What one optimizer step did.
 #[derive(Debug, Clone)]
 pub struct StepReport {
@@ -361,9 +368,7 @@ impl Trainer {
     /// batch is split across them (data parallel).
     pub fn step(&mut self, batch: &Batch) -> Result<StepReport> {
         let b = batch.batch_size()?;
-        // Node 0 draws what a single-node run draws; every other node its own stream.
-        let salt = (self.node_rank as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-        let mut rng = step_rng(self.state.seed ^ salt, self.state.step);
+        let mut rng = step_rng(node_seed(self.state.seed, self.node_rank), self.state.step);
         // Data-parallel ranks shard one draw for the whole batch, made on the CPU.
         let on = if self.world() == 1 { self.model.device().clone() } else { Device::Cpu };
         let noise = TrainingNoise::sample(self.config(), b, &mut rng, &on)?;
@@ -554,6 +559,11 @@ impl Trainer {
     /// Nodes of the run ([`Trainer::join_nodes`]; 1 on one machine).
     pub fn nodes(&self) -> usize {
         self.nodes
+    }
+
+    /// This machine's node of the run (0 on one machine).
+    pub fn node_rank(&self) -> usize {
+        self.node_rank
     }
 
     /// Ranks taking part in each step (1 without replicas or CPU ranks).

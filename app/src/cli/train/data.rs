@@ -43,14 +43,22 @@ pub(super) fn episodes(
     Ok((entries, val))
 }
 
-pub(super) fn open_data(data: &Path, val_data: Option<&Path>, cfg: &Config, tasks: &[String]) -> Result<Data> {
+/// The episodes opened, and `val_batches` validation batches drawn (none on a node that
+/// never validates).
+pub(super) fn open_data(
+    data: &Path,
+    val_data: Option<&Path>,
+    cfg: &Config,
+    tasks: &[String],
+    val_batches: usize,
+) -> Result<Data> {
     let (train, val) = episodes(data, val_data, cfg)?;
     anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
     let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
     let mut batches = Vec::new();
-    if !val.is_empty() {
+    if !val.is_empty() && val_batches > 0 {
         let ds = Dataset::from_entries(val.clone(), tasks.to_vec(), &cfg.model)?;
-        for k in 0..cfg.train.val_batches as u64 {
+        for k in 0..val_batches as u64 {
             batches.push(ds.batch(cfg.train.batch_size, cfg.train.seed ^ 0x7661_6c69_6400, k, &Device::Cpu)?);
         }
     }

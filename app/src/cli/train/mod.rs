@@ -16,7 +16,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use modar_core::Batch;
 use modar_core::checkpoint::{Checkpoint, write_atomic};
-use modar_core::data::{Dataset, Prefetcher, task_names};
+use modar_core::data::{Dataset, task_names};
 use modar_core::device::{DeviceChoice, Precision};
 use modar_core::model::NormStats;
 use modar_core::train::resample::ObservationChange;
@@ -334,7 +334,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             );
         }
     }
-    let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks())?;
+    let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks(), cfg.train.val_batches)?;
     let (train_ds, val, n_val) = (data.train, data.val_batches, data.val_entries.len());
     let (lab, act) = train_ds.pool_sizes();
     println!(
@@ -458,8 +458,7 @@ fn run_loop(trainer: &mut Trainer, run: &Run, steps: u64) -> Result<()> {
     let t = trainer.config().train.clone();
     let mut metrics = Metrics::open(&run.dir.metrics(), trainer.state().step)?;
     // On several nodes each draws its share of the batch (node 0's data order is this).
-    let prefetch =
-        Prefetcher::spawn(run.train.clone(), t.batch_size / trainer.nodes(), t.seed, trainer.state().step, 2);
+    let prefetch = nodes::prefetcher(run.train.clone(), trainer);
     let interactive = std::io::stderr().is_terminal();
     let bar = ProgressBar::new(steps).with_position(trainer.state().step);
     bar.set_style(

@@ -9,15 +9,16 @@
 //! all machines on GPU nodes, `cluster::Cluster` over TCP on CPU nodes.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::Args;
 use modar_core::checkpoint::Checkpoint;
-use modar_core::data::Prefetcher;
-use modar_core::train::Trainer;
+use modar_core::data::{Dataset, Prefetcher};
 use modar_core::train::cluster::{Cluster, Endpoint, NodeSpec};
+use modar_core::train::{Trainer, node_seed};
 use serde::{Deserialize, Serialize};
 
 use super::TrainArgs;
@@ -67,9 +68,12 @@ struct Start {
     steps: u64,
 }
 
-/// The data-order seed of node `rank` (node 0's is the single-machine run's).
-pub fn data_seed(seed: u64, rank: usize) -> u64 {
-    seed ^ (rank as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)
+/// The batches of this node of the run: its share of each step's batch, in its own order
+/// (`node_seed`; node 0's is a single-machine run's), from the trainer's step on.
+pub fn prefetcher(train: Arc<Dataset>, trainer: &Trainer) -> Prefetcher {
+    let t = &trainer.config().train;
+    let seed = node_seed(t.seed, trainer.node_rank());
+    Prefetcher::spawn(train, t.batch_size / trainer.nodes(), seed, trainer.state().step, 2)
 }
 
 /// Node 0: waits for the other nodes, sends them `trainer`'s state and the step count.
@@ -153,7 +157,8 @@ pub fn follow(args: &TrainArgs, spec: NodeSpec, dev: &Device) -> Result<()> {
     trainer.set_compute_dtype(args.precision.dtype());
     link(&mut trainer, cluster, args.gpus)?;
     cpu_ranks::replicate(&mut trainer, ranks)?;
-    let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks())?;
+    // The same train/validation split as node 0's, but no validation batches: node 0 validates.
+    let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks(), 0)?;
     let t = &cfg.train;
     let first = trainer.state().step;
     eprintln!(
@@ -162,8 +167,7 @@ pub fn follow(args: &TrainArgs, spec: NodeSpec, dev: &Device) -> Result<()> {
         t.batch_size / nodes,
         data.train.episodes().len()
     );
-    let prefetch =
-        Prefetcher::spawn(data.train.clone(), t.batch_size / nodes, data_seed(t.seed, rank), trainer.state().step, 2);
+    let prefetch = prefetcher(data.train.clone(), &trainer);
     let every = (start.steps / 20).max(1);
     let t0 = Instant::now();
     while trainer.state().step < start.steps {
