@@ -214,23 +214,46 @@ mod mkl {
         if ![m, n, k, lda, ldb, dst_rs].into_iter().all(fits) || (m > 1 && dst_rs < n) {
             return false;
         }
-        let (m, n, k) = (m as c_int, n as c_int, k as c_int);
-        let (lda, ldb, ldc) = (lda as c_int, ldb as c_int, dst_rs.max(n as usize) as c_int);
+        let (lda, ldb, ldc) = (lda as c_int, ldb as c_int, dst_rs.max(n) as c_int);
         let (alpha, beta) = (1.0f32, if accumulate { 1.0f32 } else { 0.0 });
         let (ta, tb) = (ta as c_char, tb as c_char);
-        let nthreads = match threads {
+        // One MKL thread per call, several calls on rayon's threads (blocks of dst's rows):
+        // on this project's AMD machine MKL's own OpenMP team scaled 1.7x on 2 cores where
+        // row blocks scale as the gemm crate does, and it would compete with rayon's threads.
+        let threads = match threads {
             Threads::One => 1,
             Threads::Pool => candle_core::utils::get_num_threads(),
         };
-        // SAFETY: the operands' extents were checked by the caller (`Mat::holds`); with
-        // beta = 0 BLAS never reads dst, so unfilled memory is fine.
-        unsafe {
-            let before = MKL_Set_Num_Threads_Local(nthreads as c_int);
-            sgemm_(&ta, &tb, &n, &m, &k, &alpha, rhs.data.as_ptr(), &lda, lhs.data.as_ptr(), &ldb, &beta, dst, &ldc);
-            MKL_Set_Num_Threads_Local(before);
+        let blocks = if m >= 2 * MIN_ROWS_PER_BLOCK { threads.min(m / MIN_ROWS_PER_BLOCK).max(1) } else { 1 };
+        let per = m.div_ceil(blocks);
+        let dst_at = dst as usize;
+        let block = |b: usize| {
+            let r0 = b * per;
+            if r0 >= m {
+                return;
+            }
+            let (rows, n, k) = (per.min(m - r0) as c_int, n as c_int, k as c_int);
+            // SAFETY: the operands' extents were checked by the caller (`Mat::holds`), and
+            // rows r0.. of lhs start at r0 * rs; the blocks write disjoint rows of dst; with
+            // beta = 0 BLAS never reads dst, so unfilled memory is fine.
+            unsafe {
+                let (a, c) = (lhs.data.as_ptr().add(r0 * lhs.rs), (dst_at as *mut f32).add(r0 * dst_rs));
+                let before = MKL_Set_Num_Threads_Local(1);
+                sgemm_(&ta, &tb, &n, &rows, &k, &alpha, rhs.data.as_ptr(), &lda, a, &ldb, &beta, c, &ldc);
+                MKL_Set_Num_Threads_Local(before);
+            }
+        };
+        if blocks == 1 {
+            block(0);
+        } else {
+            use rayon::prelude::*;
+            (0..blocks).into_par_iter().for_each(block);
         }
         true
     }
+
+    /// Rows of dst below which a product is not split across threads.
+    const MIN_ROWS_PER_BLOCK: usize = 16;
 }
 
 #[cfg(test)]
@@ -281,6 +304,18 @@ mod tests {
         let every_other = Mat { data: &a, rs: 2 * k2 + 1, cs: 2 };
         let want2 = naive(m2, n, k2, every_other, Mat::rows(&b, n));
         assert!(close(&product(m2, n, k2, every_other, Mat::rows(&b, n), Threads::Pool), &want2));
+        // Enough rows to split across threads (the MKL build's row blocks), lhs transposed,
+        // accumulated onto every other row of a buffer.
+        let (m3, k3) = (45, 9);
+        let a3: Vec<f32> = (0..m3 * k3).map(|i| ((i * 29 % 13) as f32 - 6.0) / 4.0).collect();
+        let want3 = naive(m3, n, k3, Mat::transposed(&a3, m3), Mat::rows(&b, n));
+        let mut dst3 = vec![1.0; 2 * m3 * n];
+        gemm_into(m3, n, k3, &mut dst3, 2 * n, Mat::transposed(&a3, m3), Mat::rows(&b, n), true, Threads::Pool);
+        for r in 0..m3 {
+            let plus_one: Vec<f32> = want3[r * n..(r + 1) * n].iter().map(|x| x + 1.0).collect();
+            assert!(close(&dst3[2 * r * n..2 * r * n + n], &plus_one), "row {r}");
+            assert!(dst3[2 * r * n + n..2 * (r + 1) * n].iter().all(|&x| x == 1.0), "past row {r}");
+        }
         // An empty inner dimension is a zero product.
         assert_eq!(product(2, 3, 0, Mat::rows(&[], 0), Mat::rows(&[], 3), Threads::One), vec![0.0; 6]);
     }
