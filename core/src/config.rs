@@ -191,8 +191,15 @@ impl ActionConsensus {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    /// Samples per step, split into equal labeled and actionless halves.
+    /// Samples per step, split between the labeled and actionless pools by
+    /// `labeled_fraction` (all from one pool when the other is empty).
     pub batch_size: usize,
+    /// Share of each batch drawn from the action-labeled pool when there is actionless
+    /// data too (rounded to whole samples; default 0.5, equal halves). A run on more
+    /// actionless data that keeps as many labeled samples per step as an all-labeled run
+    /// raises `batch_size` with this, or this alone.
+    #[serde(skip_serializing_if = "is_half")]
+    pub labeled_fraction: f64,
     /// AdamW peak learning rate.
     pub lr: f64,
     pub beta1: f64,
@@ -264,10 +271,15 @@ fn is_zero_f64(v: &f64) -> bool {
     *v == 0.0
 }
 
+fn is_half(v: &f64) -> bool {
+    *v == 0.5
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             batch_size: 48,
+            labeled_fraction: 0.5,
             lr: 1e-4,
             beta1: 0.9,
             beta2: 0.95,
@@ -587,6 +599,12 @@ impl Config {
                 return Err(ModarError::config(field, format!("{v} must be finite and >= 0")));
             }
         }
+        if !(0.0..=1.0).contains(&t.labeled_fraction) {
+            return Err(ModarError::config(
+                "train.labeled_fraction",
+                format!("{} must be in [0, 1] (the share of each batch with actions)", t.labeled_fraction),
+            ));
+        }
         if !(0.0..1.0).contains(&t.val_fraction) {
             return Err(ModarError::config("train.val_fraction", format!("{} must be in [0, 1)", t.val_fraction)));
         }
@@ -793,6 +811,13 @@ mod tests {
         assert!(err("[objective.tau.dino]\nmu = 0.0\nsigma = -1.0").contains("objective.tau.dino"));
         assert!(err("[model.experts.tracks]\nblocks = 1\nwidth = 100").contains("model.experts.tracks.width"));
         assert!(err("[objective]\nformulation = \"magic\"").contains("magic"));
+        assert!(err("[train]\nlabeled_fraction = 1.5").contains("train.labeled_fraction"));
+        // The default share is left out of a written config, another one kept.
+        let mut cfg = Config::tiny();
+        assert!(!cfg.to_toml_string().unwrap().contains("labeled_fraction"));
+        cfg.train.labeled_fraction = 0.75;
+        let back = Config::from_toml_str(&cfg.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back.train.labeled_fraction, 0.75);
     }
 
     #[test]

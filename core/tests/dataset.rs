@@ -1,4 +1,4 @@
-//! A folder of episodes as training data: pools, equal halves, determinism, prefetch.
+//! A folder of episodes as training data: pools, their shares of a batch, determinism, prefetch.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -33,6 +33,16 @@ fn pools_come_in_equal_halves_reproducibly() {
     seen.sort();
     seen.dedup();
     assert_eq!(seen.len(), 50);
+    // An odd batch gives the labeled pool the extra sample; a labeled fraction moves the
+    // split.
+    let flags: Vec<bool> = ds.episodes().iter().map(|e| e.labeled).collect();
+    let labeled = |idx: &[(usize, usize)]| idx.iter().filter(|&&(e, _)| flags[e]).count();
+    assert_eq!(labeled(&ds.step_indices(5, 7, 3)), 3);
+    let ds = ds.with_labeled_fraction(0.75);
+    let idx = ds.step_indices(8, 7, 3);
+    assert_eq!(labeled(&idx), 6);
+    assert!(idx[..6].iter().all(|&(e, _)| flags[e]) && !flags[idx[7].0]);
+    assert_eq!(labeled(&ds.with_labeled_fraction(1.0).step_indices(8, 7, 3)), 8);
 }
 
 #[test]

@@ -105,6 +105,8 @@ pub struct Dataset {
     cache_budget: usize,
     /// Whether the cache keeps episodes fitted to the model ([`fits_fitted`]).
     fitted: bool,
+    /// Share of a batch from the labeled pool when both pools have windows.
+    labeled_fraction: f64,
 }
 
 /// Bytes one frame of an episode fitted to `cfg` holds (`window::fit_episode`).
@@ -229,6 +231,7 @@ impl Dataset {
             tasks,
             labeled,
             actionless,
+            labeled_fraction: 0.5,
         })
     }
 
@@ -269,13 +272,24 @@ impl Dataset {
         window(&ep, &self.episodes[i].path, t, &self.cfg, task)
     }
 
-    /// The (episode, frame) pairs of training step `step`: half from each pool (all from
-    /// the labeled pool when there is no actionless data, and vice versa). Each pool is
-    /// walked in a permutation fixed by (seed, epoch), so runs are reproducible and every
-    /// window is seen once per epoch.
+    /// Draws `fraction` (in [0, 1], `train.labeled_fraction`) of each training batch from
+    /// the labeled pool when both pools have windows; 0.5 until set.
+    pub fn with_labeled_fraction(mut self, fraction: f64) -> Self {
+        self.labeled_fraction = fraction.clamp(0.0, 1.0);
+        self
+    }
+
+    /// The (episode, frame) pairs of training step `step`: the labeled fraction of the
+    /// batch from the labeled pool, rounded half up, the rest from the actionless pool
+    /// (all from the labeled pool when there is no actionless data, and vice versa). Each
+    /// pool is walked in a permutation fixed by (seed, epoch), so runs are reproducible and
+    /// every window is seen once per epoch.
     pub fn step_indices(&self, batch: usize, seed: u64, step: u64) -> Vec<(usize, usize)> {
         let (n_lab, n_act) = match (self.labeled.is_empty(), self.actionless.is_empty()) {
-            (false, false) => (batch.div_ceil(2), batch / 2),
+            (false, false) => {
+                let n = ((batch as f64 * self.labeled_fraction).round() as usize).min(batch);
+                (n, batch - n)
+            }
             (false, true) => (batch, 0),
             (true, _) => (0, batch),
         };

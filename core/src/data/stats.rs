@@ -17,7 +17,7 @@ use crate::model::{Moments, NormStats, STATS_VERSION};
 
 /// Count, mean and sum of squared deviations per dimension (f64, so millions of samples stay
 /// exact enough).
-#[derive(Debug, Default, Clone)]
+#[derive(Debug, Default)]
 struct Accum {
     n: u64,
     mean: Vec<f64>,
@@ -85,7 +85,8 @@ struct Partial {
     dino: Accum,
 }
 
-/// Per-frame vectors (of `dims` values each, else an error naming `path`) as columns.
+/// Per-frame vectors as columns, one per dimension (every frame of one width, else an
+/// error naming `path`).
 fn columns<'a>(rows: impl Iterator<Item = &'a Vec<f32>>, what: &str, path: &Path) -> Result<Vec<Vec<f32>>> {
     let mut cols: Vec<Vec<f32>> = Vec::new();
     for (i, row) in rows.enumerate() {

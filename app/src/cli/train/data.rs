@@ -54,7 +54,9 @@ pub(super) fn open_data(
 ) -> Result<Data> {
     let (train, val) = episodes(data, val_data, cfg)?;
     anyhow::ensure!(!train.is_empty(), "{}: no training episodes left after the validation split", data.display());
-    let train = Arc::new(Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?);
+    let train = Arc::new(
+        Dataset::from_entries(train, tasks.to_vec(), &cfg.model)?.with_labeled_fraction(cfg.train.labeled_fraction),
+    );
     let mut batches = Vec::new();
     if !val.is_empty() && val_batches > 0 {
         let ds = Dataset::from_entries(val.clone(), tasks.to_vec(), &cfg.model)?;

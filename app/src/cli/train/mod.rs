@@ -96,6 +96,10 @@ pub struct TrainArgs {
     /// Samples per step (overrides train.batch_size).
     #[arg(long)]
     batch: Option<usize>,
+    /// Share of each batch with actions when --data has actionless episodes too (overrides
+    /// train.labeled_fraction; default 0.5)
+    #[arg(long)]
+    labeled_fraction: Option<f64>,
     /// Peak learning rate (overrides train.lr).
     #[arg(long)]
     lr: Option<f64>,
@@ -160,6 +164,9 @@ fn apply_overrides(cfg: &mut Config, args: &TrainArgs) -> Result<()> {
     let t = &mut cfg.train;
     if let Some(b) = args.batch {
         t.batch_size = b;
+    }
+    if let Some(f) = args.labeled_fraction {
+        t.labeled_fraction = f;
     }
     if let Some(lr) = args.lr {
         t.lr = lr;
