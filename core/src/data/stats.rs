@@ -162,11 +162,9 @@ mod tests {
     use super::*;
     use crate::data::episode::{EpisodeMeta, EpisodeWriter, FORMAT_VERSION, Frame};
 
-    #[test]
-    fn moments_match_the_closed_form_and_the_file_round_trips() {
-        let dir = std::env::temp_dir().join(format!("modar-stats-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let meta = EpisodeMeta {
+    /// A labeled episode of two action dimensions and nothing else.
+    fn actions_only() -> EpisodeMeta {
+        EpisodeMeta {
             format_version: FORMAT_VERSION,
             task: "t".into(),
             labeled: true,
@@ -183,7 +181,14 @@ mod tests {
             rollout: None,
             takeover: None,
             source: None,
-        };
+        }
+    }
+
+    #[test]
+    fn moments_match_the_closed_form_and_the_file_round_trips() {
+        let dir = std::env::temp_dir().join(format!("modar-stats-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let meta = actions_only();
         let path = dir.join("e.mcap");
         let mut w = EpisodeWriter::create(&path, &meta).unwrap();
         for i in 0..5 {
@@ -213,11 +218,6 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("modar-stats-merge-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let meta = EpisodeMeta {
-            format_version: FORMAT_VERSION,
-            task: "t".into(),
-            labeled: true,
-            joint_names: vec!["a".into(), "b".into()],
-            control_rate_hz: 10.0,
             camera: Some(crate::data::episode::CameraInfo {
                 width: 3,
                 height: 2,
@@ -227,16 +227,9 @@ mod tests {
                 cy: 1.0,
                 world_from_camera: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
             }),
-            has_rgb: false,
             has_depth: true,
-            has_proprio: false,
             dino_shape: Some([2, 1, 3]),
-            track_grids: vec![],
-            track_offsets: vec![],
-            units: Default::default(),
-            rollout: None,
-            takeover: None,
-            source: None,
+            ..actions_only()
         };
         let v = |e: usize, i: usize, j: usize| 1e3 + ((e * 31 + i * 7 + j * 3) % 17) as f32 * 0.25;
         let (mut acts, mut depth, mut dino) = (vec![Vec::new(); 2], Vec::new(), vec![Vec::new(); 2]);
@@ -282,11 +275,8 @@ mod tests {
         check(stats.dino.as_ref().unwrap(), &dino);
         // A third action dimension in the second episode: refused, naming that episode.
         let wide = dir.join("wide.mcap");
-        let mut w = EpisodeWriter::create(
-            &wide,
-            &EpisodeMeta { joint_names: vec!["a".into(); 3], has_depth: false, dino_shape: None, ..meta.clone() },
-        )
-        .unwrap();
+        let mut w =
+            EpisodeWriter::create(&wide, &EpisodeMeta { joint_names: vec!["a".into(); 3], ..actions_only() }).unwrap();
         w.write_frame(&Frame { action: Some(vec![1.0, 2.0, 3.0]), ..Default::default() }).unwrap();
         w.finish().unwrap();
         let e = NormStats::compute(&[files[0].clone(), wide.clone(), files[1].clone()]).unwrap_err().to_string();
