@@ -5,6 +5,8 @@
 mod common;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::Device;
 use common::{fast_alloc, max_abs_diff, micro, write_folder};
@@ -13,6 +15,7 @@ use modar_core::data::Dataset;
 use modar_core::model::NormStats;
 use modar_core::sampling::{NoObserver, SampleOptions, sample};
 use modar_core::train::Trainer;
+use modar_core::train::parallel::GradReduce;
 use modar_core::{Config, ModarError, Stream};
 
 fn data(name: &str, cfg: &Config) -> (PathBuf, Dataset, NormStats) {
@@ -298,6 +301,46 @@ fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
     assert_steps_alike(&mut one, &mut two, &batch);
     let three = modar_core::data::synthetic::batch(&cfg, 3, 1, &Device::Cpu).unwrap();
     assert!(two.step(&three).unwrap_err().to_string().contains("does not split evenly"));
+}
+
+/// A reduction that counts its calls.
+#[derive(Debug)]
+struct Counted(modar_core::train::parallel::LocalReduce, Arc<AtomicUsize>);
+
+impl GradReduce for Counted {
+    fn world(&self) -> usize {
+        self.0.world()
+    }
+    fn mean(
+        &self,
+        rank: usize,
+        grads: Vec<candle_core::Tensor>,
+        scalars: &[f32],
+    ) -> modar_core::Result<(Vec<candle_core::Tensor>, Vec<f32>)> {
+        self.1.fetch_add(1, Ordering::SeqCst);
+        self.0.mean(rank, grads, scalars)
+    }
+}
+
+/// One rank with a reduction (`modar train --gpus 1`: a one-GPU NCCL communicator) steps
+/// through it, and like a trainer without one.
+#[test]
+fn a_single_rank_reduction_steps_like_no_reduction() {
+    use modar_core::train::parallel::LocalReduce;
+    fast_alloc();
+    let cfg = micro();
+    let batch = mixed_batch(&cfg, [0, 1, 2, 3]);
+    let tasks = vec!["lift".to_string()];
+    let mut plain = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let mut reduced = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    let calls = Arc::new(AtomicUsize::new(0));
+    reduced.replicate(&[], Box::new(Counted(LocalReduce::new(1), calls.clone()))).unwrap();
+    assert_eq!(reduced.world(), 1);
+    assert_steps_alike(&mut plain, &mut reduced, &batch);
+    assert_eq!(calls.load(Ordering::SeqCst), 3, "every step goes through the reduction");
+    // a reduction of two ranks without the replica to match is refused
+    let mut wrong = Trainer::new(&cfg, None, vec!["lift".to_string()], &Device::Cpu).unwrap();
+    assert!(wrong.replicate(&[], Box::new(LocalReduce::new(2))).unwrap_err().to_string().contains("2 ranks"));
 }
 
 /// CPU ranks on their own thread pools (`--cpu-ranks`) step like one trainer too, also

@@ -381,7 +381,9 @@ impl Trainer {
         if !self.rank_pools.is_empty() {
             return self.step_cpu_ranks(batch, noise);
         }
-        if !self.replicas.is_empty() {
+        // With a reduction (`replicate`), also one of a single rank: `--gpus 1` steps
+        // through NCCL as a larger run would.
+        if self.reduce.is_some() {
             return self.step_parallel(batch, noise);
         }
         let batch = &batch.to_device(self.model.device())?;

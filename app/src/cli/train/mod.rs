@@ -39,9 +39,11 @@ pub struct TrainArgs {
     #[arg(long, default_value = "auto")]
     device: DeviceChoice,
     /// Data-parallel training on GPUs cuda:0..N-1 (NCCL all-reduce of the gradients; the
-    /// batch size must divide by N). Needs a CUDA build.
-    #[arg(long, default_value_t = 1)]
-    gpus: usize,
+    /// batch size must divide by N). Needs a CUDA build. `--gpus 1` runs one GPU through a
+    /// one-rank NCCL communicator (a check of the NCCL set-up before a larger run);
+    /// without the flag one device trains alone.
+    #[arg(long)]
+    gpus: Option<usize>,
     /// Data-parallel ranks on the CPU, one per core by default (`auto`: as many as
     /// threads that split the batch evenly); 1 runs one rank whose ops use every core.
     /// The same steps either way, up to float rounding; on small models ranks are faster.
@@ -225,6 +227,7 @@ struct Run<'a> {
 #[cfg(feature = "cuda")]
 fn data_parallel(trainer: &mut Trainer, gpus: usize) -> Result<()> {
     use modar_core::device::describe;
+    anyhow::ensure!(gpus >= 1, "--gpus must be at least 1");
     let lead = trainer.model().device().clone();
     anyhow::ensure!(lead.is_cuda(), "--gpus {gpus}: the run is on {}; use --device cuda", describe(&lead));
     let batch = trainer.config().train.batch_size;
@@ -322,9 +325,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     trainer.set_compute_dtype(args.precision.dtype());
     if let Some(spec) = node {
         let cluster = nodes::lead(spec, &trainer, args.steps)?;
-        nodes::link(&mut trainer, cluster, args.gpus)?;
-    } else if args.gpus > 1 {
-        data_parallel(&mut trainer, args.gpus)?;
+        nodes::link(&mut trainer, cluster, args.gpus.unwrap_or(1))?;
+    } else if let Some(gpus) = args.gpus {
+        data_parallel(&mut trainer, gpus)?;
     }
     cpu_ranks::replicate(&mut trainer, ranks)?;
     if trainer.state().step >= args.steps {

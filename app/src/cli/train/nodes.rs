@@ -155,7 +155,7 @@ pub fn follow(args: &TrainArgs, spec: NodeSpec, dev: &Device) -> Result<()> {
     let mut trainer = Trainer::resume(&ckpt, None, Path::new("<node 0's checkpoint>"), dev)?;
     drop(ckpt);
     trainer.set_compute_dtype(args.precision.dtype());
-    link(&mut trainer, cluster, args.gpus)?;
+    link(&mut trainer, cluster, args.gpus.unwrap_or(1))?;
     cpu_ranks::replicate(&mut trainer, ranks)?;
     // The same train/validation split as node 0's, but no validation batches: node 0 validates.
     let data = open_data(&args.data, args.val_data.as_deref(), &cfg, trainer.tasks(), 0)?;
