@@ -293,14 +293,18 @@ fn data_parallel_ranks_step_like_one_trainer_on_the_whole_batch() {
     // [labeled, actionless, labeled, actionless]: one labeled sample per half.
     let batch = mixed_batch(&cfg, [0, 1, 2, 3]);
     assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 0.0, 1.0, 0.0]);
-    let tasks = vec!["lift".to_string()];
-    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
-    let mut two = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    let mut one = lift_trainer(&cfg);
+    let mut two = lift_trainer(&cfg);
     two.replicate(&[Device::Cpu], Box::new(LocalReduce::new(2))).unwrap();
     assert_eq!(two.world(), 2);
     assert_steps_alike(&mut one, &mut two, &batch);
     let three = modar_core::data::synthetic::batch(&cfg, 3, 1, &Device::Cpu).unwrap();
     assert!(two.step(&three).unwrap_err().to_string().contains("does not split evenly"));
+}
+
+/// A fresh trainer of `cfg` for the one task `lift` (the data-parallel tests' reference and ranks).
+fn lift_trainer(cfg: &Config) -> Trainer {
+    Trainer::new(cfg, None, vec!["lift".to_string()], &Device::Cpu).unwrap()
 }
 
 /// A reduction that counts its calls.
@@ -330,16 +334,15 @@ fn a_single_rank_reduction_steps_like_no_reduction() {
     fast_alloc();
     let cfg = micro();
     let batch = mixed_batch(&cfg, [0, 1, 2, 3]);
-    let tasks = vec!["lift".to_string()];
-    let mut plain = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
-    let mut reduced = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    let mut plain = lift_trainer(&cfg);
+    let mut reduced = lift_trainer(&cfg);
     let calls = Arc::new(AtomicUsize::new(0));
     reduced.replicate(&[], Box::new(Counted(LocalReduce::new(1), calls.clone()))).unwrap();
     assert_eq!(reduced.world(), 1);
     assert_steps_alike(&mut plain, &mut reduced, &batch);
     assert_eq!(calls.load(Ordering::SeqCst), 3, "every step goes through the reduction");
     // a reduction of two ranks without the replica to match is refused
-    let mut wrong = Trainer::new(&cfg, None, vec!["lift".to_string()], &Device::Cpu).unwrap();
+    let mut wrong = lift_trainer(&cfg);
     assert!(wrong.replicate(&[], Box::new(LocalReduce::new(2))).unwrap_err().to_string().contains("2 ranks"));
 }
 
@@ -354,14 +357,13 @@ fn cpu_ranks_step_like_one_trainer_when_the_labeled_samples_are_uneven() {
     // [labeled, labeled, actionless, actionless]: rank 0 holds both labeled samples.
     let batch = mixed_batch(&cfg, [0, 2, 1, 3]);
     assert_eq!(batch.labeled.to_vec1::<f32>().unwrap(), [1.0, 1.0, 0.0, 0.0]);
-    let tasks = vec!["lift".to_string()];
-    let mut one = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
-    let mut two = Trainer::new(&cfg, None, tasks.clone(), &Device::Cpu).unwrap();
+    let mut one = lift_trainer(&cfg);
+    let mut two = lift_trainer(&cfg);
     two.replicate_on_cpu(2, 1).unwrap();
     assert_eq!(two.world(), 2);
     assert_steps_alike(&mut one, &mut two, &batch);
     // A rank count that does not divide the configured batch is refused up front.
-    let mut three = Trainer::new(&cfg, None, tasks, &Device::Cpu).unwrap();
+    let mut three = lift_trainer(&cfg);
     let e = three.replicate_on_cpu(3, 1).unwrap_err().to_string();
     assert!(e.contains("3 CPU ranks") && e.contains("batch_size 4"), "{e}");
 }
