@@ -772,9 +772,11 @@ mod tests {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
                 let cfg = Config::from_toml_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-                // Every shipped recipe is the tiny trunk on a 4x4 patch grid: the results
-                // compare them at the same token count.
-                assert_eq!((cfg.model.grid_rows(), cfg.model.grid_cols()), (4, 4), "{}", path.display());
+                // Every shipped recipe is the tiny trunk on a 4x4 patch grid, so the results
+                // compare them at the same token count; aloha-p14 is the one finer grid,
+                // ALOHA's test of the observation (8x8).
+                let grid = if path.ends_with("aloha-p14.toml") { (8, 8) } else { (4, 4) };
+                assert_eq!((cfg.model.grid_rows(), cfg.model.grid_cols()), grid, "{}", path.display());
                 n += 1;
             }
         }
